@@ -1,0 +1,61 @@
+# Ten cylinders dropped into a tote beside a WidowX 250 with a suction cup,
+# seen from above by an RGB-D camera. Units: metres, kilograms, seconds.
+random_seed: 7
+simulation_duration: 2.0          # simulated seconds after the clutter settled
+
+plant_config:
+  time_step: 0.002
+  contact_model: point
+  discrete_contact_approximation: lagged
+
+robot:
+  model: wx250s_suction.sdf       # in station/models/, or a path
+  base_pose:
+    translation: [0.0, 0.0, 0.0]
+  # waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate (rad)
+  home_positions: [0.0, -1.85, 1.55, 0.0, 0.8, 0.0]
+
+bin:                              # the tote the objects are picked from
+  pose:
+    translation: [0.30, 0.0, 0.0]
+  inner_size: [0.22, 0.30]
+  wall_height: 0.10
+
+drop_bin:
+  pose:
+    translation: [0.02, 0.33, 0.0]
+  inner_size: [0.18, 0.16]
+  wall_height: 0.08
+
+clutter:
+  count: 10
+  radius_range: [0.020, 0.035]
+  length_range: [0.040, 0.120]
+  mass_range: [0.020, 0.150]
+  drop_height: 0.05
+  settle_time: 1.5
+
+camera:
+  config:
+    name: overhead
+    width: 640
+    height: 480
+    focal: !FovDegrees { y: 45.0 }
+    z_near: 0.1
+    z_far: 2.0
+    depth: true
+    label: true
+    X_PB:
+      translation: [0.30, 0.0, 0.65]
+      rotation: !Rpy { deg: [180.0, 0.0, 90.0] }
+  depth_noise:
+    enabled: true
+    stddev_m: 0.0005
+    stddev_quadratic: 0.002
+    dropout_fraction: 0.01
+    edge_dropout: 0.5
+
+replay:
+  enabled: true
+  path: replay.html
+  frames_per_second: 30

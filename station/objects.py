@@ -1,0 +1,143 @@
+"""Bins and cylinder clutter, generated as SDF from the scenario.
+
+Cylinders get the analytic mass properties of a solid cylinder; their initial
+poses are sampled in layers above the tote so that no two overlap at release.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from station.scenario import BinConfig, ClutterConfig
+
+
+@dataclass
+class CylinderSpec:
+    """One generated cylinder: its size, mass and colour."""
+
+    name: str
+    radius: float
+    length: float
+    mass: float
+    rgba: tuple[float, float, float, float]
+
+    def inertia_diagonal(self) -> tuple[float, float, float]:
+        """Principal moments about the centre of mass (kg·m²), z along the axis."""
+        m, r, h = self.mass, self.radius, self.length
+        transverse = m * (3 * r**2 + h**2) / 12
+        return transverse, transverse, m * r**2 / 2
+
+    def bounding_radius(self) -> float:
+        return float(np.hypot(self.radius, self.length / 2))
+
+
+def _rgba(color: list[float]) -> tuple[float, float, float, float]:
+    return (color[0], color[1], color[2], color[3] if len(color) > 3 else 1.0)
+
+
+def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float],
+             rgba: str, friction: float) -> str:
+    sx, sy, sz = size
+    x, y, z = xyz
+    return f"""
+      <visual name="{name}_visual"><pose>{x} {y} {z} 0 0 0</pose>
+        <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
+        <material><diffuse>{rgba}</diffuse></material></visual>
+      <collision name="{name}"><pose>{x} {y} {z} 0 0 0</pose>
+        <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
+        <surface><friction><ode><mu>{friction}</mu><mu2>{friction}</mu2></ode></friction>
+        </surface></collision>"""
+
+
+def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
+    """An open box: a floor and four walls, frame at the centre of the outer bottom."""
+    ix, iy = config.inner_size
+    t, f, h = config.wall_thickness, config.floor_thickness, config.wall_height
+    ox, oy = ix + 2 * t, iy + 2 * t
+    wall_z = f + h / 2
+    rgba = " ".join(str(c) for c in _rgba(config.color))
+    parts = [
+        _box_xml("floor", (ox, oy, f), (0, 0, f / 2), rgba, friction),
+        _box_xml("wall_px", (t, oy, h), (ix / 2 + t / 2, 0, wall_z), rgba, friction),
+        _box_xml("wall_nx", (t, oy, h), (-ix / 2 - t / 2, 0, wall_z), rgba, friction),
+        _box_xml("wall_py", (ix, t, h), (0, iy / 2 + t / 2, wall_z), rgba, friction),
+        _box_xml("wall_ny", (ix, t, h), (0, -iy / 2 - t / 2, wall_z), rgba, friction),
+    ]
+    return f"""<?xml version="1.0"?>
+<sdf version="1.9">
+  <model name="{name}">
+    <link name="{name}_body">{"".join(parts)}
+    </link>
+  </model>
+</sdf>"""
+
+
+def cylinder_sdf(spec: CylinderSpec, *, friction: float) -> str:
+    """A free solid cylinder with analytic inertia, its axis along the body z."""
+    ixx, iyy, izz = spec.inertia_diagonal()
+    rgba = " ".join(f"{c:.3f}" for c in spec.rgba)
+    geometry = (f"<geometry><cylinder><radius>{spec.radius}</radius>"
+                f"<length>{spec.length}</length></cylinder></geometry>")
+    return f"""<?xml version="1.0"?>
+<sdf version="1.9">
+  <model name="{spec.name}">
+    <link name="{spec.name}">
+      <inertial><mass>{spec.mass}</mass>
+        <inertia><ixx>{ixx}</ixx><iyy>{iyy}</iyy><izz>{izz}</izz>
+          <ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>
+      <visual name="visual">{geometry}
+        <material><diffuse>{rgba}</diffuse></material></visual>
+      <collision name="collision">{geometry}
+        <surface><friction><ode><mu>{friction}</mu><mu2>{friction}</mu2></ode></friction>
+        </surface></collision>
+    </link>
+  </model>
+</sdf>"""
+
+
+def sample_cylinders(config: ClutterConfig, rng: np.random.Generator) -> list[CylinderSpec]:
+    """Draws ``config.count`` cylinders uniformly from the scenario's ranges."""
+    specs = []
+    for i in range(config.count):
+        specs.append(CylinderSpec(
+            name=f"cylinder_{i:02d}",
+            radius=float(rng.uniform(*config.radius_range)),
+            length=float(rng.uniform(*config.length_range)),
+            mass=float(rng.uniform(*config.mass_range)),
+            rgba=_rgba(config.colors[int(rng.integers(len(config.colors)))])))
+    return specs
+
+
+def sample_drop_poses(specs: list[CylinderSpec], *, tote: BinConfig, drop_height: float,
+                      rng: np.random.Generator, tries: int = 30) -> list[RigidTransform]:
+    """Random release poses over the tote, in layers so that no bounding spheres overlap.
+
+    Each object gets a random orientation and a random x-y inside the tote
+    (kept clear of the walls by its bounding radius); when it fits nowhere on
+    the current layer it starts a new layer above.
+    """
+    X_WT = tote.pose.GetDeterministicValue()
+    gap = 0.005
+    poses: list[RigidTransform] = []
+    layer: list[tuple[np.ndarray, float]] = []
+    layer_base = tote.floor_thickness + tote.wall_height + drop_height
+    layer_top = layer_base
+    for spec in specs:
+        r = spec.bounding_radius()
+        half = np.maximum(np.array(tote.inner_size) / 2 - (spec.radius + 0.01), 0.0)
+        placed = None
+        for _ in range(tries):
+            xy = rng.uniform(-half, half)
+            if all(np.linalg.norm(xy - other) > r + other_r + gap for other, other_r in layer):
+                placed = xy
+                break
+        if placed is None:
+            layer_base, layer = layer_top + gap, []
+            placed = rng.uniform(-half, half)
+        z = layer_base + r
+        layer.append((placed, r))
+        layer_top = max(layer_top, z + r)
+        rpy = RollPitchYaw(*rng.uniform(-np.pi, np.pi, size=3))
+        poses.append(X_WT @ RigidTransform(rpy, [placed[0], placed[1], z]))
+    return poses

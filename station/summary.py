@@ -1,0 +1,42 @@
+"""Run summaries: where each object ended up, and whether it is in a bin."""
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.systems.framework import Context
+
+from station.build import StationHandles
+from station.scenario import BinConfig
+
+
+def in_bin(p_WO: np.ndarray, config: BinConfig, *, margin: float = 0.0) -> bool:
+    """Whether a point lies inside a bin's inner volume (up to its rim, plus margin)."""
+    X_WB: RigidTransform = config.pose.GetDeterministicValue()
+    p_BO = X_WB.inverse() @ np.asarray(p_WO)
+    half = np.array(config.inner_size) / 2 + margin
+    top = config.floor_thickness + config.wall_height + margin
+    return bool(np.all(np.abs(p_BO[:2]) <= half) and -margin <= p_BO[2] <= top)
+
+
+def object_report(handles: StationHandles, plant_context: Context, *, tote: BinConfig,
+                  drop_bin: BinConfig) -> list[dict]:
+    """Pose, speed and location (tote, drop_bin or elsewhere) of every cylinder."""
+    plant = handles.plant
+    report = []
+    for spec, body in zip(handles.cylinders, handles.cylinder_bodies):
+        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
+        V_WO = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
+        p = X_WO.translation()
+        where = "tote" if in_bin(p, tote) else "drop_bin" if in_bin(p, drop_bin) else "elsewhere"
+        report.append({
+            "name": spec.name,
+            "radius_m": round(spec.radius, 6),
+            "length_m": round(spec.length, 6),
+            "mass_kg": round(spec.mass, 6),
+            "p_WO": [round(float(v), 6) for v in p],
+            "quaternion_wxyz": [round(float(v), 6) for v in X_WO.rotation().ToQuaternion().wxyz()],
+            "rpy_deg": [round(float(np.degrees(v)), 3)
+                        for v in RollPitchYaw(X_WO.rotation()).vector()],
+            "speed_m_per_s": round(float(np.linalg.norm(V_WO.translational())), 6),
+            "location": where,
+        })
+    return report

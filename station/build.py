@@ -113,7 +113,7 @@ def build_station(scenario: Scenario) -> StationDiagram:
                               rng=rng)
     plant.Finalize()
     for body, X_WO in zip(bodies, poses):
-        plant.SetDefaultFreeBodyPose(body, X_WO)
+        plant.SetDefaultFloatingBaseBodyPose(body, X_WO)
 
     sensor, noise = add_rgbd_camera(builder, scene_graph, camera=scenario.camera,
                                     seed=int(rng.integers(2**31)))

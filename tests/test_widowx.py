@@ -8,7 +8,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import JointActuatorIndex
+from pydrake.multibody.tree import JacobianWrtVariable, JointActuatorIndex
 from pydrake.solvers import Solve
 from pydrake.systems.framework import DiagramBuilder
 
@@ -87,9 +87,12 @@ class Arm:
             )
             if point_down:
                 ik.AddAngleBetweenVectorsConstraint(
-                    plant.world_frame(), np.array([0.0, 0.0, -1.0]),
-                    self.tip, np.array([0.0, 0.0, 1.0]),
-                    0.0, ANGLE_TOL,
+                    plant.world_frame(),
+                    np.array([0.0, 0.0, -1.0]),
+                    self.tip,
+                    np.array([0.0, 0.0, 1.0]),
+                    0.0,
+                    ANGLE_TOL,
                 )
             result = Solve(ik.prog(), np.asarray(q0, dtype=float))
             if result.is_success():
@@ -160,7 +163,8 @@ def test_suction_tip_frame(arm):
     # The tip z axis is the gripper_link x axis, and the cup ends at the tip plane.
     ctx = arm.plant_context
     plant.SetPositions(ctx, arm.model, np.zeros(6))
-    X_GT = plant.CalcRelativeTransform(ctx, plant.GetFrameByName("gripper_link", arm.model), arm.tip)
+    gripper = plant.GetFrameByName("gripper_link", arm.model)
+    X_GT = plant.CalcRelativeTransform(ctx, gripper, arm.tip)
     np.testing.assert_allclose(X_GT.rotation().matrix()[:, 2], [1.0, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(X_GT.translation()[1:], [0.0, 0.0], atol=1e-9)
     assert 0.09 <= X_GT.translation()[0] <= 0.13
@@ -169,7 +173,8 @@ def test_suction_tip_frame(arm):
     inspector = query.inspector()
     tip_x = arm.tip_pose(np.zeros(6)).translation()[0]
     cup = [
-        g for g in inspector.GetAllGeometryIds()
+        g
+        for g in inspector.GetAllGeometryIds()
         if inspector.GetName(g).endswith("cup") and inspector.GetProximityProperties(g)
     ]
     assert len(cup) == 1
@@ -184,11 +189,54 @@ def test_no_self_collision(arm, q):
     assert arm.close_pairs(q) == []
 
 
-def test_adjacent_pairs_only_filtered(arm):
-    """Sanity check that the collision query sees non-adjacent pairs at all."""
-    # Fold the elbow hard onto the upper arm: that must be reported.
+def test_collision_filters_only_adjacent_links(arm):
+    plant = arm.plant
+    inspector = arm.scene_graph.model_inspector()
+    geometries = {
+        name: plant.GetCollisionGeometriesForBody(plant.GetBodyByName(name, arm.model))
+        for name in LINK_CHAIN
+    }
+    assert all(geometries.values())
+    for i, a in enumerate(LINK_CHAIN):
+        for j in range(i + 1, len(LINK_CHAIN)):
+            b = LINK_CHAIN[j]
+            filtered = inspector.CollisionFiltered(geometries[a][0], geometries[b][0])
+            assert filtered == (j == i + 1), (a, b)
+
+
+def test_collision_query_detects_self_collision(arm):
+    """Sanity check of the query used above: an extreme fold must be reported."""
     q = np.array([0.0, 0.0, math.radians(92.0), 0.0, math.radians(123.0), 0.0])
     assert arm.close_pairs(q), "expected a self-collision in an extreme fold"
+
+
+def test_efforts_hold_arm_and_payload(arm):
+    """Gravity torque of the arm plus a 150 g object at the tip, over the joint range."""
+    plant, ctx = arm.plant, arm.plant_context
+    limits = np.array(
+        [plant.get_joint_actuator(JointActuatorIndex(i)).effort_limit() for i in range(6)]
+    )
+    payload = np.array([0.0, 0.0, 0.150 * 9.81])  # force the arm must supply, world frame
+    rng = np.random.default_rng(0)
+    lower, upper = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    # Arm stretched out horizontally (the worst case for shoulder and elbow), then samples.
+    beam_tilt = math.atan2(0.04975, 0.25)
+    samples = [np.array([0.0, math.pi / 2 - beam_tilt, beam_tilt - math.pi / 2, 0.0, 0.0, 0.0])]
+    samples += list(rng.uniform(lower, upper, size=(300, 6)))
+    worst = np.zeros(6)
+    for q in samples:
+        plant.SetPositions(ctx, arm.model, q)
+        J = plant.CalcJacobianTranslationalVelocity(
+            ctx,
+            JacobianWrtVariable.kQDot,
+            arm.tip,
+            np.zeros(3),
+            plant.world_frame(),
+            plant.world_frame(),
+        )
+        tau = -plant.CalcGravityGeneralizedForces(ctx) + J.T @ payload
+        worst = np.maximum(worst, np.abs(tau))
+    assert np.all(worst <= 0.5 * limits), (worst, limits)
 
 
 def _grid():

@@ -1,0 +1,79 @@
+"""Generated bins and cylinders: correct mass properties, non-overlapping release poses."""
+
+import numpy as np
+import trimesh
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.systems.framework import DiagramBuilder
+
+from station.objects import (
+    CylinderSpec,
+    bin_sdf,
+    cylinder_sdf,
+    sample_cylinders,
+    sample_drop_poses,
+)
+from station.scenario import BinConfig, ClutterConfig
+
+
+def test_cylinder_inertia_matches_trimesh():
+    spec = CylinderSpec(name="c", radius=0.03, length=0.1, mass=0.12, rgba=(1, 0, 0, 1))
+    mesh = trimesh.creation.cylinder(radius=spec.radius, height=spec.length, sections=256)
+    mesh.density = spec.mass / mesh.volume
+    expected = np.diag(mesh.moment_inertia)
+    np.testing.assert_allclose(spec.inertia_diagonal(), expected, rtol=2e-3)
+
+
+def test_cylinder_sdf_parses_with_mass_and_inertia():
+    spec = CylinderSpec(name="cyl", radius=0.025, length=0.08, mass=0.05, rgba=(0, 1, 0, 1))
+    plant = MultibodyPlant(0.001)
+    Parser(plant).AddModelsFromString(cylinder_sdf(spec, friction=0.5), "sdf")
+    plant.Finalize()
+    body = plant.GetBodyByName("cyl")
+    assert body.default_mass() == spec.mass
+    inertia = body.default_rotational_inertia().CopyToFullMatrix3()
+    np.testing.assert_allclose(np.diag(inertia), spec.inertia_diagonal(), rtol=1e-9)
+
+
+def test_bin_sdf_has_floor_and_four_walls():
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlantSceneGraph(builder, 0.001)
+    Parser(plant).AddModelsFromString(bin_sdf("tote", BinConfig()), "sdf")
+    plant.Finalize()
+    body = plant.GetBodyByName("tote_body")
+    assert len(plant.GetCollisionGeometriesForBody(body)) == 5
+
+
+def test_sampled_cylinders_respect_ranges():
+    config = ClutterConfig(count=50)
+    specs = sample_cylinders(config, np.random.default_rng(0))
+    assert len(specs) == 50
+    assert len({s.name for s in specs}) == 50
+    for s in specs:
+        assert config.radius_range[0] <= s.radius <= config.radius_range[1]
+        assert config.length_range[0] <= s.length <= config.length_range[1]
+        assert config.mass_range[0] <= s.mass <= config.mass_range[1]
+
+
+def test_sampling_is_deterministic_per_seed():
+    a = sample_cylinders(ClutterConfig(), np.random.default_rng(5))
+    b = sample_cylinders(ClutterConfig(), np.random.default_rng(5))
+    c = sample_cylinders(ClutterConfig(), np.random.default_rng(6))
+    assert a == b and a != c
+
+
+def test_drop_poses_do_not_overlap_and_lie_over_the_tote():
+    tote = BinConfig()
+    rng = np.random.default_rng(1)
+    specs = sample_cylinders(ClutterConfig(count=20), rng)
+    poses = sample_drop_poses(specs, tote=tote, drop_height=0.05, rng=rng)
+    centres = np.array([X.translation() for X in poses])
+    radii = np.array([s.bounding_radius() for s in specs])
+    for i in range(len(specs)):
+        for j in range(i):
+            assert np.linalg.norm(centres[i] - centres[j]) > radii[i] + radii[j]
+    p_T = centres - tote.pose.GetDeterministicValue().translation()
+    assert np.all(np.abs(p_T[:, 0]) <= tote.inner_size[0] / 2)
+    assert np.all(np.abs(p_T[:, 1]) <= tote.inner_size[1] / 2)
+    rim = tote.floor_thickness + tote.wall_height
+    assert np.all(p_T[:, 2] - radii >= rim)  # Everything starts above the rim.

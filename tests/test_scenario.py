@@ -1,0 +1,111 @@
+"""Scenario loading: the shipped files load, and each kind of bad input names file and key."""
+
+import pytest
+
+from station.errors import ScenarioError
+from station.scenario import Scenario, load_scenario, validate_scenario
+from tests.conftest import CYLINDERS, REPO
+
+
+def test_shipped_scenarios_load():
+    for path in sorted((REPO / "scenarios").glob("*.yaml")):
+        scenario = load_scenario(path)
+        assert isinstance(scenario, Scenario)
+
+
+def test_cylinders_scenario_values():
+    s = load_scenario(CYLINDERS)
+    assert s.clutter.count == 10
+    assert s.clutter.radius_range == [0.020, 0.035]
+    assert s.clutter.length_range == [0.040, 0.120]
+    assert s.clutter.mass_range == [0.020, 0.150]
+    assert s.camera.config.width == 640 and s.camera.config.height == 480
+    assert s.camera.config.depth and s.camera.config.label
+    assert 0.6 <= s.camera.config.X_PB.GetDeterministicValue().translation()[2] <= 0.7
+    assert s.bin.inner_size == [0.22, 0.30]
+    assert len(s.clutter.colors) >= 4
+
+
+def test_partial_sections_keep_defaults(write_scenario):
+    path = write_scenario("camera:\n  config:\n    width: 320\nclutter:\n  count: 3\n")
+    s = load_scenario(path)
+    assert s.camera.config.width == 320
+    assert s.camera.config.height == 480  # The project's default, not Drake's.
+    assert s.camera.config.depth
+    assert s.clutter.count == 3
+    assert s.clutter.radius_range == [0.020, 0.035]
+
+
+def test_overrides_replace_values():
+    s = load_scenario(CYLINDERS, overrides={"random_seed": 99, "simulation_duration": None})
+    assert s.random_seed == 99
+    assert s.simulation_duration == load_scenario(CYLINDERS).simulation_duration
+
+
+def _error(path) -> str:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert str(path) in message
+    return message
+
+
+def test_missing_file(tmp_path):
+    message = _error(tmp_path / "nope.yaml")
+    assert "not found" in message
+
+
+def test_yaml_syntax_error(write_scenario):
+    message = _error(write_scenario("clutter:\n  count: 3\n   bad: [1, 2\n"))
+    assert "YAML syntax error" in message and "line" in message
+
+
+def test_unknown_key_names_its_path(write_scenario):
+    message = _error(write_scenario("clutter:\n  cuont: 3\n"))
+    assert "clutter.cuont" in message and "unknown key" in message
+
+
+def test_unknown_key_in_drake_struct(write_scenario):
+    message = _error(write_scenario("camera:\n  config:\n    widht: 3\n"))
+    assert "camera.config.widht" in message
+
+
+def test_wrong_type(write_scenario):
+    message = _error(write_scenario("clutter:\n  count: many\n"))
+    assert "clutter.count" in message and "integer" in message
+    message = _error(write_scenario("bin:\n  inner_size: 0.3\n"))
+    assert "bin.inner_size" in message and "list" in message
+
+
+@pytest.mark.parametrize("text, key, words", [
+    ("clutter:\n  mass_range: [-0.1, 0.1]\n", "clutter.mass_range", ">="),
+    ("clutter:\n  count: -1\n", "clutter.count", ">= 0"),
+    ("clutter:\n  radius_range: [0.04, 0.02]\n", "clutter.radius_range", "min <= max"),
+    ("clutter:\n  length_range: [0.1]\n", "clutter.length_range", "[min, max]"),
+    ("bin:\n  pose:\n    translation: [1.5, 0.0, 0.0]\n", "bin.pose", "reach"),
+    ("drop_bin:\n  pose:\n    translation: [0.0, -0.9, 0.0]\n", "drop_bin.pose", "reach"),
+    ("camera:\n  config:\n    clipping_far: 0.3\n", "camera.config.clipping_far", "sees the tote"),
+    ("camera:\n  config:\n    z_near: 0.7\n    z_far: 2.0\n", "camera.config.clipping_near",
+     "sees the tote"),
+    ("camera:\n  config:\n    depth: false\n", "camera.config.depth", "depth image"),
+    ("robot:\n  home_positions: [0, 0, 0]\n", "robot.home_positions", "6 values"),
+    ("simulation_duration: -1\n", "simulation_duration", ">= 0"),
+    ("replay:\n  frames_per_second: 0\n", "replay.frames_per_second", "positive"),
+    ("camera:\n  depth_noise:\n    dropout_fraction: 2\n", "camera.depth_noise.dropout_fraction",
+     "0..1"),
+])
+def test_impossible_values(write_scenario, text, key, words):
+    message = _error(write_scenario(text))
+    assert key in message and words in message
+
+
+def test_camera_looking_away(write_scenario):
+    text = ("camera:\n  config:\n    X_PB:\n      translation: [0.3, 0, 0.65]\n"
+            "      rotation: !Rpy { deg: [0, 0, 0] }\n")
+    message = _error(write_scenario(text))
+    assert "camera.config.X_PB" in message
+
+
+def test_validate_defaults_pass():
+    validate_scenario(Scenario())

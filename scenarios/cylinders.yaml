@@ -3,10 +3,10 @@
 random_seed: 7
 simulation_duration: 2.0          # simulated seconds after the clutter settled
 
-plant_config:
-  time_step: 0.002
-  contact_model: point
-  discrete_contact_approximation: lagged
+plant_config:                     # compliant hydroelastic cylinders, SAP solver
+  time_step: 0.003
+  contact_model: hydroelastic_with_fallback
+  discrete_contact_approximation: sap
 
 robot:
   model: wx250s_suction.sdf       # in station/models/, or a path
@@ -33,7 +33,7 @@ clutter:
   length_range: [0.040, 0.120]
   mass_range: [0.020, 0.150]
   drop_height: 0.05
-  settle_time: 1.5
+  settle_time: 2.0
 
 camera:
   config:

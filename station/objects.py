@@ -11,6 +11,12 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from station.scenario import BinConfig, ClutterConfig
 
+# Compliant hydroelastic cylinders against rigid bins: stable stacks at 3 ms steps with SAP
+# (point contact between cylinders jitters and creeps; see the foundation's closing note).
+HYDRO_MODULUS = 5e6  # Pa
+HC_DISSIPATION = 5.0  # s/m
+MESH_HINT = 1.0  # mesh resolution as a multiple of the radius: coarse is fast
+
 
 @dataclass
 class CylinderSpec:
@@ -46,8 +52,11 @@ def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, floa
         <material><diffuse>{rgba}</diffuse></material></visual>
       <collision name="{name}"><pose>{x} {y} {z} 0 0 0</pose>
         <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
-        <surface><friction><ode><mu>{friction}</mu><mu2>{friction}</mu2></ode></friction>
-        </surface></collision>"""
+        <drake:proximity_properties>
+          <drake:rigid_hydroelastic/>
+          <drake:mu_dynamic>{friction}</drake:mu_dynamic>
+          <drake:mu_static>{friction}</drake:mu_static>
+        </drake:proximity_properties></collision>"""
 
 
 def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
@@ -65,7 +74,7 @@ def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
         _box_xml("wall_ny", (ix, t, h), (0, -iy / 2 - t / 2, wall_z), rgba, friction),
     ]
     return f"""<?xml version="1.0"?>
-<sdf version="1.9">
+<sdf version="1.9" xmlns:drake="http://drake.mit.edu">
   <model name="{name}">
     <link name="{name}_body">{"".join(parts)}
     </link>
@@ -80,7 +89,7 @@ def cylinder_sdf(spec: CylinderSpec, *, friction: float) -> str:
     geometry = (f"<geometry><cylinder><radius>{spec.radius}</radius>"
                 f"<length>{spec.length}</length></cylinder></geometry>")
     return f"""<?xml version="1.0"?>
-<sdf version="1.9">
+<sdf version="1.9" xmlns:drake="http://drake.mit.edu">
   <model name="{spec.name}">
     <link name="{spec.name}">
       <inertial><mass>{spec.mass}</mass>
@@ -89,8 +98,14 @@ def cylinder_sdf(spec: CylinderSpec, *, friction: float) -> str:
       <visual name="visual">{geometry}
         <material><diffuse>{rgba}</diffuse></material></visual>
       <collision name="collision">{geometry}
-        <surface><friction><ode><mu>{friction}</mu><mu2>{friction}</mu2></ode></friction>
-        </surface></collision>
+        <drake:proximity_properties>
+          <drake:compliant_hydroelastic/>
+          <drake:hydroelastic_modulus>{HYDRO_MODULUS}</drake:hydroelastic_modulus>
+          <drake:mesh_resolution_hint>{spec.radius * MESH_HINT}</drake:mesh_resolution_hint>
+          <drake:hunt_crossley_dissipation>{HC_DISSIPATION}</drake:hunt_crossley_dissipation>
+          <drake:mu_dynamic>{friction}</drake:mu_dynamic>
+          <drake:mu_static>{friction}</drake:mu_static>
+        </drake:proximity_properties></collision>
     </link>
   </model>
 </sdf>"""

@@ -50,8 +50,8 @@ class RobotConfig:
     home_positions: list[float] = field(
         default_factory=lambda: [0.0, -1.85, 1.55, 0.0, 0.8, 0.0])
     # PD gains of the joint actuators (N·m/rad, N·m·s/rad), one per joint.
-    kp: list[float] = field(default_factory=lambda: [40.0, 60.0, 50.0, 15.0, 15.0, 8.0])
-    kd: list[float] = field(default_factory=lambda: [4.0, 6.0, 5.0, 1.0, 1.0, 0.5])
+    kp: list[float] = field(default_factory=lambda: [200.0, 400.0, 300.0, 50.0, 50.0, 20.0])
+    kd: list[float] = field(default_factory=lambda: [10.0, 20.0, 15.0, 2.0, 2.0, 1.0])
 
 
 @dataclass
@@ -85,7 +85,7 @@ class ClutterConfig:
     # Height of the lowest object's centre above the tote's rim at release (m).
     drop_height: float = 0.05
     # Simulated time for the dropped clutter to come to rest (s).
-    settle_time: float = 1.5
+    settle_time: float = 2.0
     friction: float = 0.6  # Coulomb friction coefficient of the cylinders
 
 
@@ -140,7 +140,8 @@ class ReplayConfig:
 
 def _default_plant_config() -> MultibodyPlantConfig:
     return MultibodyPlantConfig(
-        time_step=0.002, contact_model="point", discrete_contact_approximation="lagged",
+        time_step=0.003, contact_model="hydroelastic_with_fallback",
+        discrete_contact_approximation="sap",
         penetration_allowance=0.001, stiction_tolerance=1e-3)
 
 

@@ -4,7 +4,7 @@ random_seed: 7
 simulation_duration: 2.0          # simulated seconds after the clutter settled
 
 plant_config:                     # compliant hydroelastic cylinders, SAP solver
-  time_step: 0.003
+  time_step: 0.004
   contact_model: hydroelastic_with_fallback
   discrete_contact_approximation: sap
 
@@ -32,7 +32,7 @@ clutter:
   radius_range: [0.020, 0.035]
   length_range: [0.040, 0.120]
   mass_range: [0.020, 0.150]
-  drop_height: 0.05
+  drop_height: 0.01                # lowest layer's release height above the floor
   settle_time: 2.0
 
 camera:

@@ -6,6 +6,8 @@ camera with its depth noise, and exports ports with dotted names:
 
 - ``robot.desired_state`` (input): the joint positions and velocities the PD
   actuators track.
+- ``suction.vacuum_command`` (input, 0..1) and ``suction.state`` (output): the
+  suction gripper, a force element on the plant's applied-spatial-force input.
 - ``robot.state``, ``plant.body_poses``, ``plant.state``, ``query_object``,
   ``contact_results`` (outputs).
 - ``camera.rgb_image``, ``camera.depth_image`` (noisy, metres, 0 = no depth),
@@ -19,6 +21,7 @@ import numpy as np
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
+    ExternallyAppliedSpatialForceMultiplexer,
     MultibodyPlant,
 )
 from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains, RigidBody
@@ -35,6 +38,8 @@ from station.objects import (
     sample_drop_poses,
 )
 from station.scenario import Scenario
+from station.settling import SettlingDrag
+from station.suction import SuctionGripper
 
 ROBOT_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 TIP_FRAME = "suction_tip"
@@ -112,13 +117,32 @@ def build_station(scenario: Scenario) -> StationDiagram:
     poses = sample_drop_poses(specs, tote=scenario.bin, drop_height=scenario.clutter.drop_height,
                               rng=rng)
     plant.Finalize()
-    for body, X_WO in zip(bodies, poses):
+    for body, X_WO in zip(bodies, poses, strict=True):
         plant.SetDefaultFloatingBaseBodyPose(body, X_WO)
+
+    suction = builder.AddSystem(SuctionGripper(
+        plant, tip_frame=plant.GetFrameByName(TIP_FRAME, robot), config=scenario.suction,
+        object_bodies=bodies))
+    suction.set_name("suction")
+    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
+    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    drag = builder.AddSystem(SettlingDrag(
+        plant, bodies=bodies, terminal_speed=scenario.clutter.drop_speed_limit,
+        until_s=scenario.clutter.settle_time))
+    drag.set_name("settling_drag")
+    builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                    drag.body_spatial_velocities_input_port())
+    forces = builder.AddSystem(ExternallyAppliedSpatialForceMultiplexer(2))
+    builder.Connect(suction.spatial_forces_output_port(), forces.get_input_port(0))
+    builder.Connect(drag.spatial_forces_output_port(), forces.get_input_port(1))
+    builder.Connect(forces.get_output_port(), plant.get_applied_spatial_force_input_port())
 
     sensor, noise = add_rgbd_camera(builder, scene_graph, camera=scenario.camera,
                                     seed=int(rng.integers(2**31)))
 
     builder.ExportInput(plant.get_desired_state_input_port(robot), "robot.desired_state")
+    builder.ExportInput(suction.vacuum_command_input_port(), "suction.vacuum_command")
+    builder.ExportOutput(suction.suction_state_output_port(), "suction.state")
     builder.ExportOutput(plant.get_state_output_port(robot), "robot.state")
     builder.ExportOutput(plant.get_state_output_port(), "plant.state")
     builder.ExportOutput(plant.get_body_poses_output_port(), "plant.body_poses")
@@ -144,12 +168,12 @@ def _add_robot(plant: MultibodyPlant, parser: Parser, scenario: Scenario) -> Mod
     base = plant.GetBodyByName("base_link", robot)
     plant.WeldFrames(plant.world_frame(), base.body_frame(),
                      config.base_pose.GetDeterministicValue())
-    for name, kp, kd in zip(ROBOT_JOINTS, config.kp, config.kd):
+    for name, kp, kd in zip(ROBOT_JOINTS, config.kp, config.kd, strict=True):
         joint = plant.GetJointByName(name, robot)
         actuator = plant.GetJointActuatorByName(name, robot) if plant.HasJointActuatorNamed(
             name, robot) else _actuator_of(plant, joint)
         actuator.set_controller_gains(PdControllerGains(p=kp, d=kd))
-    for name, q in zip(ROBOT_JOINTS, config.home_positions):
+    for name, q in zip(ROBOT_JOINTS, config.home_positions, strict=True):
         plant.GetJointByName(name, robot).set_default_angle(q)
     return robot
 

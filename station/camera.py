@@ -2,13 +2,13 @@
 
 import cv2
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     MakeRenderEngineVtk,
     RenderEngineVtkParams,
     SceneGraph,
 )
 from pydrake.math import RigidTransform
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, RgbdSensor
 

@@ -11,7 +11,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from station.scenario import BinConfig, ClutterConfig
 
-# Compliant hydroelastic cylinders against rigid bins: stable stacks at 3 ms steps with SAP
+# Compliant hydroelastic cylinders against rigid bins: stable stacks at 4 ms steps with SAP
 # (point contact between cylinders jitters and creeps; see the foundation's closing note).
 HYDRO_MODULUS = 5e6  # Pa
 HC_DISSIPATION = 5.0  # s/m
@@ -43,15 +43,18 @@ def _rgba(color: list[float]) -> tuple[float, float, float, float]:
 
 
 def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float],
-             rgba: str, friction: float) -> str:
-    sx, sy, sz = size
-    x, y, z = xyz
+             rgba: str, friction: float, *,
+             collision: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+             ) -> str:
+    """A box visual, and a collision box (by default the same, else (size, xyz))."""
+    (sx, sy, sz), (x, y, z) = size, xyz
+    (cx, cy, cz), (px, py, pz) = collision or (size, xyz)
     return f"""
       <visual name="{name}_visual"><pose>{x} {y} {z} 0 0 0</pose>
         <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
         <material><diffuse>{rgba}</diffuse></material></visual>
-      <collision name="{name}"><pose>{x} {y} {z} 0 0 0</pose>
-        <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
+      <collision name="{name}"><pose>{px} {py} {pz} 0 0 0</pose>
+        <geometry><box><size>{cx} {cy} {cz}</size></box></geometry>
         <drake:proximity_properties>
           <drake:rigid_hydroelastic/>
           <drake:mu_dynamic>{friction}</drake:mu_dynamic>
@@ -59,19 +62,36 @@ def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, floa
         </drake:proximity_properties></collision>"""
 
 
+# Collision boxes of the bins are thicker than they look, on their outer side, so
+# that fast-falling objects cannot tunnel through a thin floor or wall in one step.
+_COLLISION_PADDING = 0.04
+
+
 def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
     """An open box: a floor and four walls, frame at the centre of the outer bottom."""
     ix, iy = config.inner_size
     t, f, h = config.wall_thickness, config.floor_thickness, config.wall_height
     ox, oy = ix + 2 * t, iy + 2 * t
+    pad = _COLLISION_PADDING
     wall_z = f + h / 2
     rgba = " ".join(str(c) for c in _rgba(config.color))
+
+    def wall(label: str, axis: int, sign: int) -> str:
+        inner = (ix, iy)[axis] / 2
+        span = oy if axis == 0 else ix
+        size = [t, span, h] if axis == 0 else [span, t, h]
+        padded = [t + pad, span, h] if axis == 0 else [span, t + pad, h]
+        centre, padded_centre = [0.0, 0.0, wall_z], [0.0, 0.0, wall_z]
+        centre[axis] = sign * (inner + t / 2)
+        padded_centre[axis] = sign * (inner + (t + pad) / 2)
+        return _box_xml(label, tuple(size), tuple(centre), rgba, friction,
+                        collision=(tuple(padded), tuple(padded_centre)))
+
     parts = [
-        _box_xml("floor", (ox, oy, f), (0, 0, f / 2), rgba, friction),
-        _box_xml("wall_px", (t, oy, h), (ix / 2 + t / 2, 0, wall_z), rgba, friction),
-        _box_xml("wall_nx", (t, oy, h), (-ix / 2 - t / 2, 0, wall_z), rgba, friction),
-        _box_xml("wall_py", (ix, t, h), (0, iy / 2 + t / 2, wall_z), rgba, friction),
-        _box_xml("wall_ny", (ix, t, h), (0, -iy / 2 - t / 2, wall_z), rgba, friction),
+        _box_xml("floor", (ox, oy, f), (0, 0, f / 2), rgba, friction,
+                 collision=((ox, oy, f + pad), (0, 0, (f - pad) / 2))),
+        wall("wall_px", 0, 1), wall("wall_nx", 0, -1),
+        wall("wall_py", 1, 1), wall("wall_ny", 1, -1),
     ]
     return f"""<?xml version="1.0"?>
 <sdf version="1.9" xmlns:drake="http://drake.mit.edu">
@@ -126,21 +146,23 @@ def sample_cylinders(config: ClutterConfig, rng: np.random.Generator) -> list[Cy
 
 def sample_drop_poses(specs: list[CylinderSpec], *, tote: BinConfig, drop_height: float,
                       rng: np.random.Generator, tries: int = 30) -> list[RigidTransform]:
-    """Random release poses over the tote, in layers so that no bounding spheres overlap.
+    """Random release poses in and over the tote, in layers so that nothing overlaps.
 
-    Each object gets a random orientation and a random x-y inside the tote
-    (kept clear of the walls by its bounding radius); when it fits nowhere on
-    the current layer it starts a new layer above.
+    Each object gets a random orientation and a random x-y that keeps its
+    bounding sphere inside the tote's walls. The first layer starts
+    ``drop_height`` above the tote floor; when an object fits nowhere on the
+    current layer it starts a new layer above. Short falls keep impacts gentle,
+    so the compliant contact stays stable at the plant's time step.
     """
     X_WT = tote.pose.GetDeterministicValue()
     gap = 0.005
     poses: list[RigidTransform] = []
     layer: list[tuple[np.ndarray, float]] = []
-    layer_base = tote.floor_thickness + tote.wall_height + drop_height
+    layer_base = tote.floor_thickness + drop_height
     layer_top = layer_base
     for spec in specs:
         r = spec.bounding_radius()
-        half = np.maximum(np.array(tote.inner_size) / 2 - (spec.radius + 0.01), 0.0)
+        half = np.maximum(np.array(tote.inner_size) / 2 - r - gap, 0.0)
         placed = None
         for _ in range(tries):
             xy = rng.uniform(-half, half)

@@ -18,6 +18,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from station.build import StationDiagram, build_station, home_desired_state
 from station.errors import ScenarioError
+from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.scenario import Scenario, load_scenario
 from station.summary import object_report
@@ -57,6 +58,10 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     station: StationDiagram = builder.AddSystem(build_station(scenario))
     home = builder.AddSystem(ConstantVectorSource(home_desired_state(scenario)))
     builder.Connect(home.get_output_port(), station.GetInputPort("robot.desired_state"))
+    vacuum_off = builder.AddSystem(ConstantVectorSource([0.0]))
+    builder.Connect(vacuum_off.get_output_port(), station.GetInputPort("suction.vacuum_command"))
+    event_log = builder.AddSystem(SuctionEventLog(period_s=scenario.suction.update_period_s))
+    builder.Connect(station.GetOutputPort("suction.state"), event_log.suction_state_input_port())
     recorder = None
     if replay:
         recorder = ReplayRecorder(builder, station.GetOutputPort("query_object"),
@@ -102,6 +107,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "realtime_factor": round(sim_time / wall, 3) if wall > 0 else None,
         "replay_bytes": replay_bytes,
         "files": files,
+        "events": event_log.events(event_log.GetMyContextFromRoot(simulator.get_context())),
         "objects": object_report(station.handles, plant_context, tote=scenario.bin,
                                  drop_bin=scenario.drop_bin),
     }

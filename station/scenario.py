@@ -26,6 +26,7 @@ from pydrake.systems.sensors import CameraConfig
 from pydrake.visualization import VisualizationConfig
 
 from station.errors import ScenarioError
+from station.suction import SuctionConfig, config_problem
 
 # Horizontal reach of the WidowX 250 (published working range 650 mm), less
 # the suction tool hanging down for a vertical approach.
@@ -82,10 +83,14 @@ class ClutterConfig:
         [0.90, 0.20, 0.20, 1.0], [0.20, 0.75, 0.30, 1.0], [0.95, 0.80, 0.20, 1.0],
         [0.95, 0.50, 0.10, 1.0], [0.60, 0.30, 0.80, 1.0], [0.20, 0.70, 0.85, 1.0],
         [0.95, 0.95, 0.95, 1.0], [0.85, 0.40, 0.60, 1.0]])
-    # Height of the lowest object's centre above the tote's rim at release (m).
-    drop_height: float = 0.05
+    # Release height of the lowest layer of objects above the tote floor (m); the
+    # other layers stack above it without overlap.
+    drop_height: float = 0.01
     # Simulated time for the dropped clutter to come to rest (s).
     settle_time: float = 2.0
+    # Terminal falling speed while settling (m/s): a drag pours the objects in
+    # gently and switches off at settle_time.
+    drop_speed_limit: float = 1.0
     friction: float = 0.6  # Coulomb friction coefficient of the cylinders
 
 
@@ -140,7 +145,7 @@ class ReplayConfig:
 
 def _default_plant_config() -> MultibodyPlantConfig:
     return MultibodyPlantConfig(
-        time_step=0.003, contact_model="hydroelastic_with_fallback",
+        time_step=0.004, contact_model="hydroelastic_with_fallback",
         discrete_contact_approximation="sap",
         penetration_allowance=0.001, stiction_tolerance=1e-3)
 
@@ -163,6 +168,7 @@ class Scenario:
         color=[0.55, 0.55, 0.55, 1.0]))
     clutter: ClutterConfig = field(default_factory=ClutterConfig)
     camera: CameraSection = field(default_factory=CameraSection)
+    suction: SuctionConfig = field(default_factory=SuctionConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
 
@@ -376,6 +382,7 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
         rgba(f"clutter.colors[{i}]", color)
     non_negative("clutter.drop_height", clutter.drop_height)
     non_negative("clutter.settle_time", clutter.settle_time)
+    positive("clutter.drop_speed_limit", clutter.drop_speed_limit)
     positive("clutter.friction", clutter.friction)
     if 2 * clutter.radius_range[1] > min(scenario.bin.inner_size):
         fail("clutter.radius_range", "expected cylinders narrower than the tote "
@@ -393,6 +400,10 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
                  f"{getattr(noise, key)}")
     if noise.min_range_m >= noise.max_range_m:
         fail("camera.depth_noise.min_range_m", "expected min_range_m < max_range_m")
+
+    problem = config_problem(scenario.suction)
+    if problem is not None:
+        fail(f"suction.{problem[0]}", problem[1])
 
     positive("replay.frames_per_second", scenario.replay.frames_per_second)
     if not scenario.replay.path:

@@ -7,13 +7,16 @@ from pydrake.systems.framework import Context
 from station.build import StationHandles
 from station.scenario import BinConfig
 
+# Objects piled this far above a bin's rim, inside its walls, still count as in it.
+PILE_ABOVE_RIM_M = 0.15
+
 
 def in_bin(p_WO: np.ndarray, config: BinConfig, *, margin: float = 0.0) -> bool:
-    """Whether a point lies inside a bin's inner volume (up to its rim, plus margin)."""
+    """Whether a point lies inside a bin's walls, from its floor to a pile above its rim."""
     X_WB: RigidTransform = config.pose.GetDeterministicValue()
     p_BO = X_WB.inverse() @ np.asarray(p_WO)
     half = np.array(config.inner_size) / 2 + margin
-    top = config.floor_thickness + config.wall_height + margin
+    top = config.floor_thickness + config.wall_height + PILE_ABOVE_RIM_M + margin
     return bool(np.all(np.abs(p_BO[:2]) <= half) and -margin <= p_BO[2] <= top)
 
 
@@ -22,7 +25,7 @@ def object_report(handles: StationHandles, plant_context: Context, *, tote: BinC
     """Pose, speed and location (tote, drop_bin or elsewhere) of every cylinder."""
     plant = handles.plant
     report = []
-    for spec, body in zip(handles.cylinders, handles.cylinder_bodies):
+    for spec, body in zip(handles.cylinders, handles.cylinder_bodies, strict=True):
         X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
         V_WO = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
         p = X_WO.translation()

@@ -83,4 +83,5 @@ def test_in_bin_geometry():
     centre = scenario.bin.pose.GetDeterministicValue().translation() + [0, 0, 0.05]
     assert in_bin(centre, scenario.bin)
     assert not in_bin(centre + [0.2, 0, 0], scenario.bin)
-    assert not in_bin(centre + [0, 0, 0.2], scenario.bin)
+    assert in_bin(centre + [0, 0, 0.15], scenario.bin)  # A pile above the rim.
+    assert not in_bin(centre + [0, 0, 0.3], scenario.bin)

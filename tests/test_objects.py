@@ -73,7 +73,7 @@ def test_drop_poses_do_not_overlap_and_lie_over_the_tote():
         for j in range(i):
             assert np.linalg.norm(centres[i] - centres[j]) > radii[i] + radii[j]
     p_T = centres - tote.pose.GetDeterministicValue().translation()
-    assert np.all(np.abs(p_T[:, 0]) <= tote.inner_size[0] / 2)
-    assert np.all(np.abs(p_T[:, 1]) <= tote.inner_size[1] / 2)
-    rim = tote.floor_thickness + tote.wall_height
-    assert np.all(p_T[:, 2] - radii >= rim)  # Everything starts above the rim.
+    # Bounding spheres inside the walls and above the floor.
+    assert np.all(np.abs(p_T[:, 0]) + radii <= tote.inner_size[0] / 2)
+    assert np.all(np.abs(p_T[:, 1]) + radii <= tote.inner_size[1] / 2)
+    assert np.all(p_T[:, 2] - radii >= tote.floor_thickness)

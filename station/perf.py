@@ -1,0 +1,107 @@
+"""Speed figures of the station: settling real-time factor, render time, replay size.
+
+    python -m station.perf scenarios/cylinders.yaml [--counts 10 20] [--seeds 3]
+
+Prints a Markdown table; the figures are wall-clock on this machine.
+"""
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from station.build import build_station, home_desired_state
+from station.errors import ScenarioError
+from station.replay import ReplayRecorder
+from station.scenario import Scenario, load_scenario
+
+
+def settle_realtime_factor(scenario: Scenario) -> float:
+    """Simulated over wall time of dropping and settling the clutter (no camera, no replay)."""
+    station = build_station(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    simulator.Initialize()
+    start = time.perf_counter()
+    simulator.AdvanceTo(scenario.clutter.settle_time)
+    return scenario.clutter.settle_time / (time.perf_counter() - start)
+
+
+def render_times(scenario: Scenario, *, frames: int = 10) -> tuple[float, float]:
+    """Seconds for the first RGB + depth + label render, and the median of later ones."""
+    station = build_station(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    ports = [station.GetOutputPort(name) for name in
+             ("camera.rgb_image", "camera.depth_image", "camera.label_image")]
+    times = []
+    for i in range(frames + 1):
+        simulator.AdvanceTo(0.01 * (i + 1))  # New poses, so nothing is cached.
+        station_context = station.GetMyContextFromRoot(context)
+        start = time.perf_counter()
+        for port in ports:
+            port.Eval(station_context)
+        times.append(time.perf_counter() - start)
+    return times[0], statistics.median(times[1:])
+
+
+def replay_bytes_per_second(scenario: Scenario) -> float:
+    """Growth of the HTML replay per simulated second (two recording lengths)."""
+    sizes = []
+    for duration in (1.0, 3.0):
+        builder = DiagramBuilder()
+        station = builder.AddSystem(build_station(scenario))
+        home = builder.AddSystem(ConstantVectorSource(home_desired_state(scenario)))
+        builder.Connect(home.get_output_port(), station.GetInputPort("robot.desired_state"))
+        recorder = ReplayRecorder(builder, station.GetOutputPort("query_object"),
+                                  replay=scenario.replay, visualization=scenario.visualization)
+        simulator = Simulator(builder.Build())
+        recorder.start()
+        simulator.AdvanceTo(duration)
+        with tempfile.TemporaryDirectory() as tmp:
+            sizes.append(recorder.save(Path(tmp) / "replay.html"))
+    return (sizes[1] - sizes[0]) / 2.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m station.perf", description=__doc__)
+    parser.add_argument("scenario")
+    parser.add_argument("--counts", type=int, nargs="+", default=[10, 20])
+    parser.add_argument("--seeds", type=int, default=3)
+    args = parser.parse_args(argv)
+    try:
+        base = load_scenario(args.scenario)
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"| figure | value ({args.scenario}, seeds 0..{args.seeds - 1}) |\n|---|---|")
+    for count in args.counts:
+        rates = []
+        for seed in range(args.seeds):
+            scenario = load_scenario(args.scenario, overrides={"random_seed": seed})
+            scenario.clutter.count = count
+            rates.append(settle_realtime_factor(scenario))
+        print(f"| settling RTF, {count} cylinders ({base.clutter.settle_time} s) | "
+              f"median {statistics.median(rates):.2f} (min {min(rates):.2f}, "
+              f"max {max(rates):.2f}) |", flush=True)
+    first, later = render_times(base)
+    width, height = base.camera.config.width, base.camera.config.height
+    print(f"| render RGB+depth+label {width}x{height}, first frame | {first * 1e3:.0f} ms |")
+    print(f"| render RGB+depth+label {width}x{height}, later frames (median) | "
+          f"{later * 1e3:.1f} ms |")
+    rate = replay_bytes_per_second(base)
+    print(f"| replay size per simulated second ({base.replay.frames_per_second:g} fps) | "
+          f"{rate / 1e3:.0f} kB/s |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,555 @@
+"""A vacuum suction-cup gripper modelled as a force element (not a weld).
+
+The gripper watches the geometry in front of its cup. When the cup sits on a
+single surface that it can seal against (close enough, not tilted too far, no
+edge under the rim, not curved more tightly than the lip can conform to), the
+cup vacuum builds with first-order dynamics and pulls the sealed object toward
+the cup with force ``vacuum * Δp * A``. The equal and opposite force acts on the
+tool, so the pair is internal to the plant and momentum is conserved. Contact
+between the cup and the object pushes back, so a held object simply rests
+against the cup face; gravity, inertia and contact decide whether it stays.
+
+Everything expensive (signed-distance ray casts against the scene) happens in a
+periodic update; the force output only re-evaluates the stored contact point
+against the current body poses.
+"""
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryId, QueryObject
+from pydrake.math import RigidTransform
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlant
+from pydrake.multibody.tree import BodyIndex, Frame, RigidBody
+from pydrake.systems.framework import Context, InputPort, LeafSystem, OutputPort, State
+
+# Sphere-tracing ray cast: a ray has hit when |φ| is below this (m).
+_HIT_TOLERANCE = 1e-5
+# Sphere-tracing iteration cap; rays that have not converged by then count as misses
+# (they only fail to converge when grazing a surface, which cannot seal anyway).
+_MAX_TRACE_STEPS = 12
+# Rays start this far (m) behind the cup face (inside the cup), in addition to the
+# tilt allowance, so that a cup pressed slightly into an object still starts outside it.
+_RAY_BACKOFF = 0.002
+# Below this vacuum level the stored target is forgotten (no force).
+_VACUUM_EPSILON = 1e-4
+
+
+@dataclass
+class SuctionConfig:
+    """Physical parameters of the suction cup and its vacuum supply.
+
+    All lengths are in metres, times in seconds, angles in degrees.
+
+    Attributes:
+        cup_diameter: Effective sealing diameter of the cup lip (m). Sets the area
+            A = π (d/2)² the pressure difference acts on. Valid: > 0 (typically
+            0.005-0.05).
+        vacuum_kpa: Supply vacuum, i.e. pressure below ambient at full command
+            (kPa). Valid: 0 < vacuum_kpa < 101.325 (cannot exceed a full
+            vacuum). 60 kPa on a 20 mm cup gives about 18.8 N.
+        seal_distance: Axial gap (m) between cup face and surface at which the
+            cup can still seal and pull; the pull falls smoothly from full at
+            contact to zero at this distance. Valid: > 0 (a few mm; it stands for
+            the bellows/lip travel).
+        max_seal_angle_deg: Largest angle (deg) between the cup axis and the
+            surface normal (pointing back at the cup) that still seals.
+            Valid: 0 <= angle < 90 (typically 10-30).
+        rise_time_s: First-order time constant (s) of the cup vacuum building up
+            after a seal with the pump commanded on. Valid: > 0.
+        decay_time_s: First-order time constant (s) of the cup vacuum venting when
+            the command drops or the seal is lost. Valid: > 0.
+        update_period_s: Period (s) of the seal detection / vacuum update. Valid:
+            > 0, and should be well below rise_time_s and decay_time_s (e.g.
+            <= 1/5 of them) for the discrete dynamics to resolve them.
+        rim_samples: Number of points sampled on the lip circle (plus the centre)
+            for the seal test. Valid: integer >= 3 (8-12 recommended; more is
+            slower but catches smaller edges).
+        max_rim_gap: Leakage tolerance (m): the largest deviation of the surface
+            under the lip from a plane (best-fit through the sampled lip and
+            centre points) that the compliant lip can still close.
+            Valid: > 0 (about 0.5-2 mm for a soft lip).
+        min_radius_of_curvature_factor: A surface seals only if its radius of
+            curvature under the cup (estimated from the normals at the lip) is at
+            least this multiple of the cup radius. Valid: >= 1 (a cup cannot wrap
+            around something narrower than itself); 2 is a soft single-lip cup.
+    """
+
+    cup_diameter: float = 0.020
+    vacuum_kpa: float = 60.0
+    seal_distance: float = 0.004
+    max_seal_angle_deg: float = 20.0
+    rise_time_s: float = 0.03
+    decay_time_s: float = 0.03
+    update_period_s: float = 0.005
+    rim_samples: int = 8
+    max_rim_gap: float = 0.001
+    min_radius_of_curvature_factor: float = 2.0
+
+
+@dataclass
+class SuctionState:
+    """What the gripper is doing right now (the suction_state output).
+
+    Attributes:
+        sealed: The lip currently seals on an object surface.
+        body_index: Index of the sealed body, or None.
+        body_name: Name of the sealed body, or None.
+        seal_quality: 0..1 measure of how well the lip conforms (1 = flat
+            surface, 0 = at the leakage tolerance or no seal).
+        vacuum: Current cup vacuum level 0..1 (after rise/decay dynamics).
+        holding_force_N: Magnitude of the force currently pulling the object.
+        distance_m: Current axial gap between cup face and the contact point on
+            the target (negative when pressed in); inf when there is no target.
+    """
+
+    sealed: bool = False
+    body_index: BodyIndex | None = None
+    body_name: str | None = None
+    seal_quality: float = 0.0
+    vacuum: float = 0.0
+    holding_force_N: float = 0.0
+    distance_m: float = math.inf
+
+
+@dataclass(frozen=True)
+class _SealMemory:
+    """Abstract state: the last seal-detection result and the pull target."""
+
+    sealed: bool = False
+    # Target of the pull; kept after the seal is lost while residual vacuum remains.
+    body_index: int | None = None
+    p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seal_quality: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Hit:
+    """A ray hit: axial parameter t, world point, outward normal, geometry's body."""
+
+    t: float
+    p_WH: np.ndarray
+    n_W: np.ndarray
+    body_index: int
+
+
+@dataclass
+class _SealResult:
+    """Outcome of one seal test (before vacuum dynamics)."""
+
+    sealed: bool
+    body_index: int | None = None
+    p_WC: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    seal_quality: float = 0.0
+
+
+def _distance_factor(gap: float, seal_distance: float) -> float:
+    """Smooth pull profile: 1 for gap <= 0, 0 for gap >= seal_distance.
+
+    Uses 1 - smoothstep, whose zero slope at contact means the pull adds no
+    stiffness once the object rests on the cup, and zero slope at the cutoff
+    means no force discontinuity when an object enters range.
+    """
+    x = min(max(gap / seal_distance, 0.0), 1.0)
+    return 1.0 - x * x * (3.0 - 2.0 * x)
+
+
+class SuctionGripper(LeafSystem):
+    """Suction cup force element for a MultibodyPlant.
+
+    .. pydrake_system::
+
+        name: SuctionGripper
+        input_ports:
+        - query_object
+        - body_poses
+        - vacuum_command
+        output_ports:
+        - spatial_forces
+        - suction_state
+
+    - query_object: SceneGraph's QueryObject (abstract).
+    - body_poses: plant.get_body_poses_output_port() (abstract list of
+      RigidTransform, indexed by BodyIndex).
+    - vacuum_command: 1-vector, pump command, clipped to 0..1 (unconnected = 0).
+    - spatial_forces: abstract list of ExternallyAppliedSpatialForce, for
+      plant.get_applied_spatial_force_input_port(). Empty when nothing is pulled.
+    - suction_state: abstract SuctionState.
+
+    Seal test (periodic, every update_period_s): rays parallel to the cup axis are
+    cast (sphere tracing on the signed-distance field of the candidate bodies)
+    from the cup centre and from rim_samples points on the lip circle. A seal
+    needs every ray to hit the same body; the centre within seal_distance; the
+    centre normal within max_seal_angle_deg of the (reversed) cup axis; the hit
+    points within max_rim_gap of their best-fit plane; and the curvature radius
+    estimated from the normals (chord / (2 sin(Δθ/2))) at least
+    min_radius_of_curvature_factor × cup radius.
+
+    Vacuum: v ← v* + (v - v*) exp(-h/τ) with v* = command if sealed else 0 and τ
+    = rise_time_s when rising, decay_time_s when falling.
+
+    Force: F = v · Δp · A · f(gap), pulling the target toward the cup along the
+    cup axis, applied at the stored contact point Bq on the target; -F acts on
+    the tool at the same world point, so the pair has zero net force and moment.
+    f is 1 at contact and falls smoothly to 0 at seal_distance. No damping is
+    added: the pull has zero stiffness at contact (where a held object sits) and
+    the contact model already dissipates the approach; the only region with
+    stiffness (pull-in over a few mm) is passed through once.
+    """
+
+    def __init__(
+        self,
+        plant: MultibodyPlant,
+        *,
+        tip_frame: Frame,
+        config: SuctionConfig,
+        object_bodies: Sequence[RigidBody] | None = None,
+    ) -> None:
+        """Builds the gripper.
+
+        Args:
+            plant: A finalized MultibodyPlant registered with a SceneGraph.
+            tip_frame: The cup's suction_tip frame: origin at the cup face, +z
+                pointing out of the cup.
+            config: Suction parameters.
+            object_bodies: Bodies that may be picked. Default: every free body
+                (floating base body, or child of a quaternion/rpy floating joint
+                to World) not in the tool's model instance.
+        """
+        super().__init__()
+        if not plant.is_finalized():
+            raise ValueError("SuctionGripper needs a finalized MultibodyPlant")
+        if not plant.geometry_source_is_registered():
+            raise ValueError("SuctionGripper needs a plant registered with a SceneGraph")
+        _check_config(config)
+        self._config = config
+        self._tool_body = tip_frame.body()
+        self._X_BT = tip_frame.GetFixedPoseInBodyFrame()
+        self._radius = 0.5 * config.cup_diameter
+        self._area = math.pi * self._radius**2
+        self._max_force = config.vacuum_kpa * 1e3 * self._area
+        self._tan_max_angle = math.tan(math.radians(config.max_seal_angle_deg))
+        self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
+
+        if object_bodies is None:
+            tool_instance = self._tool_body.model_instance()
+            object_bodies = [
+                body for body in _free_bodies(plant) if body.model_instance() != tool_instance
+            ]
+        self._body_names: dict[int, str] = {}
+        self._geometry_to_body: dict[GeometryId, int] = {}
+        for body in object_bodies:
+            if body.index() == self._tool_body.index():
+                raise ValueError("object_bodies must not contain the tool body")
+            self._body_names[int(body.index())] = body.name()
+            for geometry_id in plant.GetCollisionGeometriesForBody(body):
+                self._geometry_to_body[geometry_id] = int(body.index())
+
+        # Ray origins in the tip frame T: the centre and the lip circle.
+        angles = 2.0 * math.pi * np.arange(config.rim_samples) / config.rim_samples
+        rim = np.stack(
+            [self._radius * np.cos(angles), self._radius * np.sin(angles), np.zeros_like(angles)],
+            axis=1,
+        )
+        self._p_TS = np.vstack([np.zeros((1, 3)), rim])
+        self._backoff = _RAY_BACKOFF + self._radius * self._tan_max_angle
+
+        self._query_port = self.DeclareAbstractInputPort(
+            "query_object", AbstractValue.Make(QueryObject())
+        )
+        self._poses_port = self.DeclareAbstractInputPort(
+            "body_poses", AbstractValue.Make([RigidTransform()])
+        )
+        self._command_port = self.DeclareVectorInputPort("vacuum_command", 1)
+
+        self._vacuum_index = self.DeclareDiscreteState(1)
+        self._memory_index = self.DeclareAbstractState(AbstractValue.Make(_SealMemory()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(
+            config.update_period_s, 0.0, self._unrestricted_update
+        )
+        self.DeclareForcedUnrestrictedUpdateEvent(self._unrestricted_update)
+
+        # Outputs depend on the stored state and the body poses only (never on the
+        # geometry query), so evaluating the forces each plant step stays cheap.
+        output_prerequisites = {
+            self.all_state_ticket(),
+            self.input_port_ticket(self._poses_port.get_index()),
+        }
+        self._forces_port = self.DeclareAbstractOutputPort(
+            "spatial_forces",
+            lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
+            self._calc_spatial_forces,
+            prerequisites_of_calc=output_prerequisites,
+        )
+        self._state_port = self.DeclareAbstractOutputPort(
+            "suction_state",
+            lambda: AbstractValue.Make(SuctionState()),
+            self._calc_suction_state,
+            prerequisites_of_calc=output_prerequisites,
+        )
+
+    # ---- Port accessors -------------------------------------------------------
+
+    def query_object_input_port(self) -> InputPort:
+        """Returns the QueryObject input port."""
+        return self._query_port
+
+    def body_poses_input_port(self) -> InputPort:
+        """Returns the body poses (list of RigidTransform) input port."""
+        return self._poses_port
+
+    def vacuum_command_input_port(self) -> InputPort:
+        """Returns the 1-vector vacuum command input port (0..1)."""
+        return self._command_port
+
+    def spatial_forces_output_port(self) -> OutputPort:
+        """Returns the output port of ExternallyAppliedSpatialForce list."""
+        return self._forces_port
+
+    def suction_state_output_port(self) -> OutputPort:
+        """Returns the SuctionState output port."""
+        return self._state_port
+
+    # ---- Public helpers -------------------------------------------------------
+
+    def config(self) -> SuctionConfig:
+        """Returns the configuration this gripper was built with."""
+        return self._config
+
+    def max_holding_force(self) -> float:
+        """Returns Δp · A (N): the pull at full vacuum and contact."""
+        return self._max_force
+
+    def object_body_indices(self) -> list[BodyIndex]:
+        """Returns the indices of the bodies this gripper may pick."""
+        return [BodyIndex(i) for i in sorted(self._body_names)]
+
+    # ---- Periodic update (expensive) -----------------------------------------
+
+    def _unrestricted_update(self, context: Context, state: State) -> None:
+        """Runs the seal test and advances the vacuum dynamics by one period."""
+        cfg = self._config
+        command = self._read_command(context)
+        vacuum = float(context.get_discrete_state(self._vacuum_index).GetAtIndex(0))
+        memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
+
+        poses = self._poses_port.Eval(context)
+        seal = self._detect_seal(context, poses)
+
+        target = command if seal.sealed else 0.0
+        tau = cfg.rise_time_s if target > vacuum else cfg.decay_time_s
+        vacuum = target + (vacuum - target) * math.exp(-cfg.update_period_s / tau)
+        vacuum = min(max(vacuum, 0.0), 1.0)
+
+        if seal.sealed:
+            X_WB = poses[seal.body_index]
+            p_BoBq_B = X_WB.inverse().multiply(seal.p_WC)
+            memory = _SealMemory(
+                sealed=True,
+                body_index=seal.body_index,
+                p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
+                seal_quality=seal.seal_quality,
+            )
+        elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
+            # Seal lost: residual vacuum keeps pulling the last target while it vents.
+            memory = _SealMemory(
+                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B
+            )
+        else:
+            memory = _SealMemory()
+            vacuum = 0.0
+
+        state.get_mutable_discrete_state(self._vacuum_index).SetAtIndex(0, vacuum)
+        state.get_mutable_abstract_state(self._memory_index).set_value(memory)
+
+    def _read_command(self, context: Context) -> float:
+        """Returns the clipped vacuum command (0 when the port is unconnected)."""
+        if not self._command_port.HasValue(context):
+            return 0.0
+        value = float(self._command_port.Eval(context)[0])
+        if not math.isfinite(value):
+            return 0.0
+        return min(max(value, 0.0), 1.0)
+
+    def _detect_seal(self, context: Context, poses: list[RigidTransform]) -> _SealResult:
+        """Casts the centre and rim rays and applies the seal rules."""
+        cfg = self._config
+        query: QueryObject = self._query_port.Eval(context)
+        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
+        R_WT = X_WT.rotation().matrix()
+        z_W = R_WT[:, 2]
+        p_WS = X_WT.translation() + (self._p_TS - self._backoff * np.array([0, 0, 1])) @ R_WT.T
+
+        # Centre first: with nothing in range (the common case) this is one query.
+        centre_range = self._backoff + cfg.seal_distance
+        centre = self._cast(query, p_WS[0], z_W, centre_range)
+        if centre is None:
+            return _SealResult(sealed=False)
+        # Surface normal must point back at the cup within the allowed angle.
+        if -float(centre.n_W @ z_W) < self._cos_max_angle:
+            return _SealResult(sealed=False)
+
+        rim_range = centre_range + self._radius * self._tan_max_angle + cfg.max_rim_gap
+        hits = [centre]
+        for p_WSi in p_WS[1:]:
+            hit = self._cast(query, p_WSi, z_W, rim_range)
+            if hit is None or hit.body_index != centre.body_index:
+                return _SealResult(sealed=False)
+            hits.append(hit)
+
+        # Curvature: radius of the arc through the centre and each rim hit, from the
+        # turn of the normal over the chord. Rejects edges (normal jumps) and tight
+        # cylinders/spheres the lip cannot wrap.
+        min_radius = cfg.min_radius_of_curvature_factor * self._radius
+        for hit in hits[1:]:
+            cos_turn = min(max(float(hit.n_W @ centre.n_W), -1.0), 1.0)
+            half_turn = 0.5 * math.acos(cos_turn)
+            chord = float(np.linalg.norm(hit.p_WH - centre.p_WH))
+            if half_turn > 1e-9 and chord < 2.0 * min_radius * math.sin(half_turn):
+                return _SealResult(sealed=False)
+
+        # Leakage: deviation of the lip contact points from their best-fit plane.
+        points = np.array([hit.p_WH for hit in hits])
+        offsets = points - points.mean(axis=0)
+        plane_normal = np.linalg.svd(offsets)[2][2]
+        rim_gap = float(np.max(np.abs(offsets @ plane_normal)))
+        if rim_gap > cfg.max_rim_gap:
+            return _SealResult(sealed=False)
+
+        quality = min(max(1.0 - rim_gap / cfg.max_rim_gap, 0.0), 1.0)
+        return _SealResult(
+            sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
+        )
+
+    def _cast(
+        self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float
+    ) -> _Hit | None:
+        """Sphere-traces the ray p_WS + t z_W, t in [0, max_range], on candidate bodies.
+
+        Returns the first hit, or None if the ray leaves the range, the nearest
+        geometry is not a candidate body's, or it does not converge.
+        """
+        t = 0.0
+        for _ in range(_MAX_TRACE_STEPS):
+            p_WQ = p_WS + t * z_W
+            remaining = max_range - t
+            best = None
+            for result in query.ComputeSignedDistanceToPoint(p_WQ, remaining + _HIT_TOLERANCE):
+                if result.id_G in self._geometry_to_body and (
+                    best is None or result.distance < best.distance
+                ):
+                    best = result
+            if best is None:
+                return None
+            if abs(best.distance) <= _HIT_TOLERANCE:
+                n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
+                return _Hit(
+                    t=t,
+                    p_WH=p_WQ,
+                    n_W=n_W / max(np.linalg.norm(n_W), 1e-12),
+                    body_index=self._geometry_to_body[best.id_G],
+                )
+            t += best.distance
+            if t > max_range:
+                return None
+        return None
+
+    # ---- Outputs (cheap) ------------------------------------------------------
+
+    def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
+        """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
+        memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
+        if memory.body_index is None:
+            return None
+        vacuum = float(context.get_discrete_state(self._vacuum_index).GetAtIndex(0))
+        poses = self._poses_port.Eval(context)
+        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
+        z_W = X_WT.rotation().matrix()[:, 2]
+        p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
+        gap = float((p_WBq - X_WT.translation()) @ z_W)
+        magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
+        return magnitude, gap, p_WBq, z_W
+
+    def _calc_spatial_forces(self, context: Context, output: AbstractValue) -> None:
+        """Equal and opposite pulls on the target and the tool at the same point."""
+        pull = self._pull(context)
+        forces: list[ExternallyAppliedSpatialForce] = []
+        if pull is not None and pull[0] > 0.0:
+            magnitude, _, p_WBq, z_W = pull
+            memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
+            poses = self._poses_port.Eval(context)
+            X_WTool = poses[int(self._tool_body.index())]
+            f_W = magnitude * z_W  # Force on the tool; the object gets -f_W (toward cup).
+
+            on_object = ExternallyAppliedSpatialForce()
+            on_object.body_index = BodyIndex(memory.body_index)
+            on_object.p_BoBq_B = np.array(memory.p_BoBq_B)
+            on_object.F_Bq_W = SpatialForce(tau=np.zeros(3), f=-f_W)
+
+            on_tool = ExternallyAppliedSpatialForce()
+            on_tool.body_index = self._tool_body.index()
+            on_tool.p_BoBq_B = X_WTool.inverse().multiply(p_WBq)
+            on_tool.F_Bq_W = SpatialForce(tau=np.zeros(3), f=f_W)
+            forces = [on_object, on_tool]
+        output.set_value(forces)
+
+    def _calc_suction_state(self, context: Context, output: AbstractValue) -> None:
+        """Reports seal, vacuum, force and gap."""
+        memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
+        vacuum = float(context.get_discrete_state(self._vacuum_index).GetAtIndex(0))
+        pull = self._pull(context)
+        sealed_index = memory.body_index if memory.sealed else None
+        output.set_value(
+            SuctionState(
+                sealed=memory.sealed,
+                body_index=None if sealed_index is None else BodyIndex(sealed_index),
+                body_name=None if sealed_index is None else self._body_names[sealed_index],
+                seal_quality=memory.seal_quality if memory.sealed else 0.0,
+                vacuum=vacuum,
+                holding_force_N=0.0 if pull is None else pull[0],
+                distance_m=math.inf if pull is None else pull[1],
+            )
+        )
+
+
+def _free_bodies(plant: MultibodyPlant) -> list[RigidBody]:
+    """Bodies with six free dofs to World: floating base bodies and explicit floating joints."""
+    bodies = {int(index): plant.get_body(index) for index in plant.GetFloatingBaseBodies()}
+    for joint_index in plant.GetJointIndices():
+        joint = plant.get_joint(joint_index)
+        if joint.parent_body().index() == plant.world_body().index() and joint.type_name() in (
+            "quaternion_floating",
+            "rpy_floating",
+        ):
+            bodies[int(joint.child_body().index())] = joint.child_body()
+    return [bodies[index] for index in sorted(bodies)]
+
+
+def config_problem(config: SuctionConfig) -> tuple[str, str] | None:
+    """The first SuctionConfig field outside its valid range, as (field, expected), or None."""
+    for name in ("cup_diameter", "seal_distance", "rise_time_s", "decay_time_s",
+                 "update_period_s", "max_rim_gap"):
+        value = getattr(config, name)
+        if not (math.isfinite(value) and value > 0.0):
+            return name, f"expected a positive number, got {value}"
+    if not 0.0 < config.vacuum_kpa < 101.325:
+        return "vacuum_kpa", f"expected 0 < vacuum_kpa < 101.325 (kPa), got {config.vacuum_kpa}"
+    if not 0.0 <= config.max_seal_angle_deg < 90.0:
+        return "max_seal_angle_deg", f"expected 0 <= angle < 90, got {config.max_seal_angle_deg}"
+    if int(config.rim_samples) != config.rim_samples or config.rim_samples < 3:
+        return "rim_samples", f"expected an integer >= 3, got {config.rim_samples}"
+    if config.min_radius_of_curvature_factor < 1.0:
+        return ("min_radius_of_curvature_factor",
+                f"expected >= 1, got {config.min_radius_of_curvature_factor}")
+    return None
+
+
+def _check_config(config: SuctionConfig) -> None:
+    """Raises ValueError when a SuctionConfig field is outside its valid range."""
+    problem = config_problem(config)
+    if problem is not None:
+        raise ValueError(f"SuctionConfig.{problem[0]}: {problem[1]}")

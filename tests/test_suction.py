@@ -1,0 +1,505 @@
+"""Tests for station.suction: seal rules, force model and lift/hold/release in simulation."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.geometry import (
+    AddCompliantHydroelasticProperties,
+    AddContactMaterial,
+    AddRigidHydroelasticProperties,
+    Box,
+    Cylinder,
+    ProximityProperties,
+    SceneGraph,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import (
+    AddMultibodyPlant,
+    CoulombFriction,
+    MultibodyPlant,
+    MultibodyPlantConfig,
+)
+from pydrake.multibody.tree import (
+    FixedOffsetFrame,
+    PdControllerGains,
+    PrismaticJoint,
+    QuaternionFloatingJoint,
+    RigidBody,
+    SpatialInertia,
+)
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder
+from pydrake.systems.primitives import TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
+
+from station.suction import SuctionConfig, SuctionGripper, SuctionState
+
+_CUP_RADIUS = 0.010
+_CUP_LENGTH = 0.020
+_G = 9.81
+# Pose of the cup face (tip frame) when pointing straight down at p_WT.
+_R_DOWN = RotationMatrix.MakeXRotation(math.pi)
+
+
+def _proximity(*, compliant: bool, resolution_hint: float = 0.005) -> ProximityProperties:
+    """Contact properties: friction 1.0, hydroelastic compliant or rigid."""
+    props = ProximityProperties()
+    AddContactMaterial(
+        dissipation=None,
+        point_stiffness=None,
+        friction=CoulombFriction(1.0, 1.0),
+        properties=props,
+    )
+    if compliant:
+        AddCompliantHydroelasticProperties(resolution_hint, 5e6, props)
+    else:
+        AddRigidHydroelasticProperties(resolution_hint, props)
+    return props
+
+
+def _add_tool(plant: MultibodyPlant) -> tuple[RigidBody, FixedOffsetFrame]:
+    """Adds a 0.5 kg tool with a 20 mm cup below its origin and a suction_tip frame."""
+    instance = plant.AddModelInstance("tool")
+    body = plant.AddRigidBody(
+        "tool_body", instance, SpatialInertia.SolidBoxWithMass(0.5, 0.04, 0.04, 0.03)
+    )
+    plant.RegisterCollisionGeometry(
+        body,
+        RigidTransform([0.0, 0.0, -0.5 * _CUP_LENGTH]),
+        Cylinder(_CUP_RADIUS, _CUP_LENGTH),
+        "cup",
+        _proximity(compliant=True, resolution_hint=0.004),
+    )
+    # Cup face at z = -L in the body frame; tip z points out of the cup (body -z).
+    tip = plant.AddFrame(
+        FixedOffsetFrame(
+            "suction_tip",
+            body.body_frame(),
+            RigidTransform(RotationMatrix.MakeXRotation(math.pi), [0.0, 0.0, -_CUP_LENGTH]),
+        )
+    )
+    return body, tip
+
+
+def _add_object(
+    plant: MultibodyPlant, name: str, shape: Box | Cylinder, mass: float, *, lying: bool = False
+) -> RigidBody:
+    """Adds a free body with one compliant collision shape (a cylinder may lie along x)."""
+    instance = plant.AddModelInstance(name)
+    if isinstance(shape, Box):
+        inertia = SpatialInertia.SolidBoxWithMass(
+            mass, shape.width(), shape.depth(), shape.height()
+        )
+        X_BG = RigidTransform()
+    else:
+        axis = [1.0, 0.0, 0.0] if lying else [0.0, 0.0, 1.0]
+        inertia = SpatialInertia.SolidCylinderWithMass(mass, shape.radius(), shape.length(), axis)
+        X_BG = (
+            RigidTransform(RotationMatrix.MakeYRotation(math.pi / 2)) if lying else RigidTransform()
+        )
+    body = plant.AddRigidBody(name, instance, inertia)
+    # Coarse hydroelastic mesh (10 mm) keeps the simulation fast; the seal test uses exact shapes.
+    props = _proximity(compliant=True, resolution_hint=0.01)
+    plant.RegisterCollisionGeometry(body, X_BG, shape, name, props)
+    return body
+
+
+def _X_WTool(tip: FixedOffsetFrame, X_WT: RigidTransform) -> RigidTransform:
+    """Tool body pose that puts the tip frame at X_WT."""
+    return X_WT.multiply(tip.GetFixedPoseInBodyFrame().inverse())
+
+
+# ---------------------------------------------------------------------------------------------
+# Unit rig: every body free, poses set directly, seal updates forced.
+
+
+@dataclass
+class _UnitRig:
+    diagram: Diagram
+    plant: MultibodyPlant
+    suction: SuctionGripper
+    tool: RigidBody
+    tip: FixedOffsetFrame
+    bodies: dict[str, RigidBody]
+
+
+def _build_unit_rig(config: SuctionConfig) -> _UnitRig:
+    """Free tool and objects (box, lying cylinders of radius 8, 15, 20 and 40 mm)."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.001), builder)
+    tool, tip = _add_tool(plant)
+    bodies = {
+        "box": _add_object(plant, "box", Box(0.06, 0.06, 0.04), 0.2),
+        "thin": _add_object(plant, "thin", Cylinder(0.008, 0.08), 0.05, lying=True),
+        "drum": _add_object(plant, "drum", Cylinder(0.04, 0.06), 0.5, lying=True),
+        "mid": _add_object(plant, "mid", Cylinder(0.02, 0.06), 0.2, lying=True),
+        "r15": _add_object(plant, "r15", Cylinder(0.015, 0.06), 0.1, lying=True),
+    }
+    plant.Finalize()
+    suction = builder.AddSystem(SuctionGripper(plant, tip_frame=tip, config=config))
+    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
+    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    builder.ExportInput(suction.vacuum_command_input_port(), "vacuum_command")
+    return _UnitRig(builder.Build(), plant, suction, tool, tip, bodies)
+
+
+@pytest.fixture(scope="module")
+def unit_rig() -> _UnitRig:
+    return _build_unit_rig(SuctionConfig())
+
+
+def _unit_context(
+    rig: _UnitRig, *, target: str, X_WT: RigidTransform, command: float = 1.0
+) -> Context:
+    """Parks all objects 1 m apart, puts `target` at the origin, the tip at X_WT."""
+    context = rig.diagram.CreateDefaultContext()
+    plant_context = rig.plant.GetMyContextFromRoot(context)
+    for i, (name, body) in enumerate(rig.bodies.items()):
+        p = [0.0, 0.0, 0.0] if name == target else [1.0 + i, 0.0, 0.0]
+        rig.plant.SetFreeBodyPose(plant_context, body, RigidTransform(p))
+    rig.plant.SetFreeBodyPose(plant_context, rig.tool, _X_WTool(rig.tip, X_WT))
+    rig.diagram.get_input_port(0).FixValue(context, [command])
+    return context
+
+
+def _update(rig: _UnitRig, context: Context, n: int = 60) -> None:
+    """Forces n periodic seal/vacuum updates (60 × 5 ms: vacuum at 1 - e^-10)."""
+    suction_context = rig.suction.GetMyContextFromRoot(context)
+    for _ in range(n):
+        rig.suction.ExecuteForcedEvents(suction_context, publish=False)
+
+
+def _state(rig: _UnitRig, context: Context) -> SuctionState:
+    return rig.suction.suction_state_output_port().Eval(rig.suction.GetMyContextFromRoot(context))
+
+
+def _forces(rig: _UnitRig, context: Context) -> list:
+    return rig.suction.spatial_forces_output_port().Eval(rig.suction.GetMyContextFromRoot(context))
+
+
+def _down_at(p_WT, *, tilt_deg: float = 0.0) -> RigidTransform:
+    """Tip pointing down at p_WT, optionally tilted about world x."""
+    return RigidTransform(RotationMatrix.MakeXRotation(math.radians(tilt_deg)) @ _R_DOWN, p_WT)
+
+
+_BOX_TOP = 0.02  # Box centre at the origin, 40 mm tall.
+
+
+def test_yaml_loads_config() -> None:
+    config = yaml_load_typed(schema=SuctionConfig, data="vacuum_kpa: 50.0\nrim_samples: 12\n")
+    assert config.vacuum_kpa == 50.0
+    assert config.rim_samples == 12
+    assert config.cup_diameter == 0.020
+
+
+def test_rejects_invalid_config(unit_rig: _UnitRig) -> None:
+    with pytest.raises(ValueError):
+        SuctionGripper(unit_rig.plant, tip_frame=unit_rig.tip, config=SuctionConfig(vacuum_kpa=0))
+
+
+def test_default_object_bodies_exclude_tool(unit_rig: _UnitRig) -> None:
+    names = {unit_rig.plant.get_body(i).name() for i in unit_rig.suction.object_body_indices()}
+    assert names == set(unit_rig.bodies)
+
+
+def test_default_object_bodies_include_explicit_floating_joints() -> None:
+    plant = MultibodyPlant(0.001)
+    scene_graph = SceneGraph()
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    _, tip = _add_tool(plant)
+    floating = _add_object(plant, "floating", Box(0.05, 0.05, 0.05), 0.1)
+    jointed = _add_object(plant, "jointed", Box(0.05, 0.05, 0.05), 0.1)
+    welded = _add_object(plant, "welded", Box(0.05, 0.05, 0.05), 0.1)
+    plant.AddJoint(QuaternionFloatingJoint("free", plant.world_frame(), jointed.body_frame()))
+    plant.WeldFrames(plant.world_frame(), welded.body_frame())
+    plant.Finalize()
+    suction = SuctionGripper(plant, tip_frame=tip, config=SuctionConfig())
+    assert suction.object_body_indices() == [floating.index(), jointed.index()]
+
+
+def test_no_force_when_off(unit_rig: _UnitRig) -> None:
+    context = _unit_context(
+        unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 2e-4]), command=0.0
+    )
+    _update(unit_rig, context)
+    state = _state(unit_rig, context)
+    assert state.sealed  # The geometry seals, but the pump is off.
+    assert state.vacuum == 0.0
+    assert state.holding_force_N == 0.0
+    assert _forces(unit_rig, context) == []
+
+
+def test_force_is_pressure_times_area_toward_cup(unit_rig: _UnitRig) -> None:
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0.005, -0.004, _BOX_TOP + 2e-4]))
+    _update(unit_rig, context)
+    state = _state(unit_rig, context)
+    expected = 60e3 * math.pi * _CUP_RADIUS**2
+    assert unit_rig.suction.max_holding_force() == pytest.approx(expected)
+    assert state.sealed and state.body_name == "box"
+    assert state.seal_quality == pytest.approx(1.0, abs=1e-6)
+    assert state.distance_m == pytest.approx(2e-4, abs=1e-5)
+    assert state.holding_force_N == pytest.approx(expected, rel=0.05)
+    on_box = next(
+        f for f in _forces(unit_rig, context) if f.body_index == unit_rig.bodies["box"].index()
+    )
+    # Pulled straight up (toward the cup), at the point under the cup centre on the top face.
+    np.testing.assert_allclose(
+        on_box.F_Bq_W.translational(), [0, 0, state.holding_force_N], atol=1e-9
+    )
+    np.testing.assert_allclose(on_box.p_BoBq_B, [0.005, -0.004, _BOX_TOP], atol=2e-5)
+
+
+def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unit_rig: _UnitRig) -> None:
+    full = unit_rig.suction.max_holding_force()
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
+    _update(unit_rig, context)
+    assert _state(unit_rig, context).holding_force_N == pytest.approx(0.5 * full, rel=0.01)
+
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.0045]))
+    _update(unit_rig, context)
+    state = _state(unit_rig, context)
+    assert not state.sealed
+    assert state.holding_force_N == 0.0
+    assert _forces(unit_rig, context) == []
+
+
+def test_vacuum_rises_and_decays_first_order(unit_rig: _UnitRig) -> None:
+    config = unit_rig.suction.config()
+    step = 1.0 - math.exp(-config.update_period_s / config.rise_time_s)
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP]))
+    _update(unit_rig, context, n=1)
+    assert _state(unit_rig, context).vacuum == pytest.approx(step)
+    _update(unit_rig, context, n=59)
+    unit_rig.diagram.get_input_port(0).FixValue(context, [2.0])  # Clipped to 1.
+    _update(unit_rig, context, n=1)
+    assert _state(unit_rig, context).vacuum == pytest.approx(1.0, abs=1e-4)
+    unit_rig.diagram.get_input_port(0).FixValue(context, [0.0])
+    _update(unit_rig, context, n=1)
+    decay = math.exp(-config.update_period_s / config.decay_time_s)
+    assert _state(unit_rig, context).vacuum == pytest.approx(decay, abs=1e-4)
+
+
+@pytest.mark.parametrize("tilt_deg, sealed", [(15.0, True), (25.0, False)])
+def test_tilt_limit(unit_rig: _UnitRig, tilt_deg: float, sealed: bool) -> None:
+    context = _unit_context(
+        unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.001], tilt_deg=tilt_deg)
+    )
+    _update(unit_rig, context)
+    assert _state(unit_rig, context).sealed == sealed
+
+
+@pytest.mark.parametrize(
+    "p_xy, sealed",
+    [
+        ((0.0175, 0.0), True),  # Lip 2.5 mm inside the edge.
+        ((0.030, 0.0), False),  # Centred on an edge.
+        ((0.025, 0.0), False),  # Lip 5 mm over the edge.
+        ((0.030, 0.030), False),  # Centred on a corner.
+    ],
+)
+def test_no_seal_over_edges(unit_rig: _UnitRig, p_xy: tuple[float, float], sealed: bool) -> None:
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([*p_xy, _BOX_TOP + 5e-4]))
+    _update(unit_rig, context)
+    assert _state(unit_rig, context).sealed == sealed
+    assert (len(_forces(unit_rig, context)) > 0) == sealed
+
+
+@pytest.mark.parametrize(
+    "target, radius, sealed",
+    [("thin", 0.008, False), ("r15", 0.015, False), ("mid", 0.02, False), ("drum", 0.04, True)],
+)
+def test_curvature_limit_on_lying_cylinders(
+    unit_rig: _UnitRig, target: str, radius: float, sealed: bool
+) -> None:
+    context = _unit_context(unit_rig, target=target, X_WT=_down_at([0, 0, radius + 5e-4]))
+    _update(unit_rig, context)
+    assert _state(unit_rig, context).sealed == sealed
+
+
+@pytest.mark.parametrize("target, radius, sealed", [("r15", 0.015, False), ("drum", 0.04, True)])
+def test_curvature_rule_alone(target: str, radius: float, sealed: bool) -> None:
+    """With the leakage rule disabled, R >= 2 x cup radius (20 mm) is still required."""
+    rig = _build_unit_rig(SuctionConfig(max_rim_gap=1.0))
+    context = _unit_context(rig, target=target, X_WT=_down_at([0, 0, radius + 5e-4]))
+    _update(rig, context, n=2)
+    assert _state(rig, context).sealed == sealed
+
+
+def test_forces_and_moments_cancel(unit_rig: _UnitRig) -> None:
+    X_WT = _down_at([0.004, 0.006, _BOX_TOP + 0.0015], tilt_deg=12.0)
+    context = _unit_context(unit_rig, target="box", X_WT=X_WT)
+    _update(unit_rig, context)
+    forces = _forces(unit_rig, context)
+    assert len(forces) == 2
+    poses = unit_rig.plant.get_body_poses_output_port().Eval(
+        unit_rig.plant.GetMyContextFromRoot(context)
+    )
+    net_f = np.zeros(3)
+    net_m_Wo = np.zeros(3)
+    for force in forces:
+        p_WBq = poses[int(force.body_index)].multiply(force.p_BoBq_B)
+        f = force.F_Bq_W.translational()
+        net_f += f
+        net_m_Wo += force.F_Bq_W.rotational() + np.cross(p_WBq, f)
+    assert np.linalg.norm(forces[0].F_Bq_W.translational()) > 5.0
+    np.testing.assert_allclose(net_f, 0.0, atol=1e-9)
+    np.testing.assert_allclose(net_m_Wo, 0.0, atol=1e-9)
+    # The pull is along the (tilted) cup axis, toward the cup.
+    on_box = next(f for f in forces if f.body_index == unit_rig.bodies["box"].index())
+    z_W = X_WT.rotation().col(2)
+    f_box = on_box.F_Bq_W.translational()
+    np.testing.assert_allclose(f_box / np.linalg.norm(f_box), -z_W, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulation rig: tool on a PD-driven vertical prismatic joint above an object on the ground.
+
+_FACE_START = 0.02  # Initial cup face height above the object's top face.
+_APPROACH_GAP = 5e-4  # Cup face stops this far above the top face.
+
+
+@dataclass
+class _SimLog:
+    t: np.ndarray
+    gap: np.ndarray  # Cup face to object top face along world z (m).
+    lateral: np.ndarray  # Horizontal offset of the object from the cup axis (m).
+    object_z: np.ndarray
+    sealed: np.ndarray
+    vacuum: np.ndarray
+    force: np.ndarray
+
+
+def _simulate(
+    *, shape: Box | Cylinder, mass: float, height: float, off_time: float, end_time: float
+) -> _SimLog:
+    """Approach (0-0.3 s), dwell, lift 10 cm (0.6-1.6 s), hold; vacuum off at off_time."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(
+            time_step=0.001,
+            contact_model="hydroelastic_with_fallback",
+            discrete_contact_approximation="sap",
+        ),
+        builder,
+    )
+    plant.RegisterCollisionGeometry(
+        plant.world_body(),
+        RigidTransform([0, 0, -0.05]),
+        Box(0.5, 0.5, 0.1),
+        "ground",
+        _proximity(compliant=False),
+    )
+    tool, tip = _add_tool(plant)
+    joint = plant.AddJoint(
+        PrismaticJoint("tool_z", plant.world_frame(), tool.body_frame(), [0.0, 0.0, 1.0])
+    )
+    actuator = plant.AddJointActuator("tool_z", joint)
+    actuator.set_controller_gains(PdControllerGains(p=2e4, d=300.0))
+    plant.gravity_field().set_enabled(tool.model_instance(), False)
+    obj = _add_object(plant, "object", shape, mass)
+    plant.Finalize()
+
+    # Desired tool body height: tip face is _CUP_LENGTH below the body origin.
+    def z_tool(face_above_top: float) -> float:
+        return height + face_above_top + _CUP_LENGTH
+
+    times = [0.0, 0.3, 0.6, 1.6, end_time]
+    heights = [_FACE_START, _APPROACH_GAP, _APPROACH_GAP, _APPROACH_GAP + 0.1, _APPROACH_GAP + 0.1]
+    trajectory = PiecewisePolynomial.FirstOrderHold(times, [[z_tool(h) for h in heights]])
+    source = builder.AddSystem(TrajectorySource(trajectory, output_derivative_order=1))
+    builder.Connect(
+        source.get_output_port(), plant.get_desired_state_input_port(tool.model_instance())
+    )
+
+    suction = builder.AddSystem(SuctionGripper(plant, tip_frame=tip, config=SuctionConfig()))
+    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
+    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    builder.Connect(
+        suction.spatial_forces_output_port(), plant.get_applied_spatial_force_input_port()
+    )
+    builder.ExportInput(suction.vacuum_command_input_port(), "vacuum_command")
+    diagram = builder.Build()
+
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyContextFromRoot(context)
+    suction_context = suction.GetMyContextFromRoot(context)
+    joint.set_translation(plant_context, z_tool(_FACE_START))
+    plant.SetFreeBodyPose(plant_context, obj, RigidTransform([0, 0, 0.5 * height]))
+    diagram.get_input_port(0).FixValue(context, [1.0])
+
+    simulator = Simulator(diagram, context)
+    rows = []
+    dt = 0.005
+    for k in range(1, int(round(end_time / dt)) + 1):
+        t = k * dt
+        if abs(t - off_time) < 0.5 * dt:
+            diagram.get_input_port(0).FixValue(context, [0.0])
+        simulator.AdvanceTo(t)
+        X_WO = plant.EvalBodyPoseInWorld(plant_context, obj)
+        X_WT = tip.CalcPoseInWorld(plant_context)
+        state: SuctionState = suction.suction_state_output_port().Eval(suction_context)
+        p_WO = X_WO.translation()
+        rows.append(
+            (
+                t,
+                X_WT.translation()[2] - (p_WO[2] + 0.5 * height),
+                np.linalg.norm(p_WO[:2] - X_WT.translation()[:2]),
+                p_WO[2],
+                state.sealed,
+                state.vacuum,
+                state.holding_force_N,
+            )
+        )
+    columns = list(zip(*rows, strict=True))
+    return _SimLog(*(np.array(c) for c in columns))
+
+
+@pytest.fixture(scope="module")
+def lift_log() -> _SimLog:
+    """100 g standing cylinder (r 20 mm, h 50 mm): lift, hold 5 s, vacuum off at 6.6 s."""
+    return _simulate(shape=Cylinder(0.02, 0.05), mass=0.1, height=0.05, off_time=6.6, end_time=7.0)
+
+
+def test_lifts_and_holds_light_cylinder(lift_log: _SimLog) -> None:
+    log = lift_log
+    lifted = log.t >= 1.6
+    held = lifted & (log.t < 6.6)
+    # The tool rose 10 cm, and the object with it.
+    assert np.all(log.object_z[held] > 0.025 + 0.095)
+    assert np.all(log.sealed[held])
+    assert np.all(np.abs(log.gap[held]) < 0.003)
+    assert np.all(log.lateral[held] < 0.003)
+    # Held at contact: full vacuum and full pull (contact with the cup pushes back).
+    assert np.all(log.vacuum[held] > 0.99)
+    t_seal = log.t[np.argmax(log.sealed)]
+    t_hold = log.t[np.argmax(log.force > 0.1 * _G * 2)]
+    print(
+        f"\nseal at t={t_seal:.3f} s (gap then {log.gap[np.argmax(log.sealed)] * 1e3:.2f} mm), "
+        f"force > 2x weight at t={t_hold:.3f} s, holding force {np.median(log.force[held]):.2f} N"
+    )
+    assert t_seal < 0.3 and t_hold < 0.45
+
+
+def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
+    log = lift_log
+    after = log.t > 6.6
+    separated = after & (log.gap > 0.01)
+    assert np.any(separated)
+    t_release = log.t[np.argmax(separated)] - 6.6
+    print(f"\nseparated by 1 cm {t_release:.3f} s after vacuum off")
+    assert t_release < 0.3
+    assert log.force[-1] < 1e-3
+
+
+def test_does_not_lift_heavy_object() -> None:
+    """A 2.5 kg box weighs 24.5 N, more than the 18.8 N the cup can pull."""
+    log = _simulate(shape=Box(0.08, 0.08, 0.08), mass=2.5, height=0.08, off_time=-1.0, end_time=1.8)
+    assert np.any(log.sealed)  # It did seal on the top face before the lift.
+    assert np.max(np.abs(log.object_z - 0.04)) < 0.002
+    assert log.gap[-1] > 0.09
+    assert log.force[-1] == 0.0

@@ -6,6 +6,13 @@ from pydrake.systems.framework import Context, LeafSystem, State
 from station.suction import SuctionState
 
 
+class _Log(tuple):
+    """An immutable tuple of events; Drake copies state often, so copies share it."""
+
+    def __deepcopy__(self, memo: dict) -> "_Log":
+        return self
+
+
 class SuctionEventLog(LeafSystem):
     """Samples the gripper's suction_state and records each seal and release.
 
@@ -22,9 +29,10 @@ class SuctionEventLog(LeafSystem):
         super().__init__()
         self._input = self.DeclareAbstractInputPort(
             "suction_state", AbstractValue.Make(SuctionState()))
-        self._log_index = self.DeclareAbstractState(AbstractValue.Make(()))
+        self._log_index = self.DeclareAbstractState(AbstractValue.Make(_Log()))
         self._sealed_index = self.DeclareAbstractState(AbstractValue.Make(None))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._record)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._record)  # For tests and callers.
 
     def suction_state_input_port(self):
         return self._input
@@ -47,5 +55,5 @@ class SuctionEventLog(LeafSystem):
             log.append({"t": time, "event": "seal", "body": sealed_on,
                         "holding_force_N": round(suction.holding_force_N, 3),
                         "seal_quality": round(suction.seal_quality, 3)})
-        state.get_mutable_abstract_state(self._log_index).set_value(tuple(log))
+        state.get_mutable_abstract_state(self._log_index).set_value(_Log(log))
         state.get_mutable_abstract_state(self._sealed_index).set_value(sealed_on)

@@ -20,6 +20,7 @@ from station.build import build_station, home_desired_state
 from station.errors import ScenarioError
 from station.replay import ReplayRecorder
 from station.scenario import Scenario, load_scenario
+from station.suction import SuctionGripper
 
 
 def settle_realtime_factor(scenario: Scenario) -> float:
@@ -32,6 +33,45 @@ def settle_realtime_factor(scenario: Scenario) -> float:
     start = time.perf_counter()
     simulator.AdvanceTo(scenario.clutter.settle_time)
     return scenario.clutter.settle_time / (time.perf_counter() - start)
+
+
+def suction_cost_share(scenario: Scenario) -> tuple[float, float]:
+    """Share of simulation wall time spent in the SuctionGripper, and its mean update cost (s).
+
+    Times the gripper's periodic update and its output calculations during the
+    settle phase plus one second of task, with the vacuum on.
+    """
+    spent = {"total": 0.0, "updates": 0}
+
+    def timed(method, *, counts_update: bool):
+        def wrapper(self, *args):
+            start = time.perf_counter()
+            try:
+                return method(self, *args)
+            finally:
+                spent["total"] += time.perf_counter() - start
+                spent["updates"] += int(counts_update)
+        return wrapper
+
+    originals = {name: getattr(SuctionGripper, name) for name in
+                 ("_unrestricted_update", "_calc_spatial_forces", "_calc_suction_state")}
+    try:
+        for name, method in originals.items():
+            setattr(SuctionGripper, name, timed(method, counts_update=name ==
+                                                "_unrestricted_update"))
+        station = build_station(scenario)
+    finally:
+        for name, method in originals.items():
+            setattr(SuctionGripper, name, method)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    station.GetInputPort("suction.vacuum_command").FixValue(context, [1.0])
+    simulator.Initialize()
+    start = time.perf_counter()
+    simulator.AdvanceTo(scenario.clutter.settle_time + 1.0)
+    wall = time.perf_counter() - start
+    return spent["total"] / wall, spent["total"] / max(spent["updates"], 1)
 
 
 def render_times(scenario: Scenario, *, frames: int = 10) -> tuple[float, float]:
@@ -92,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| settling RTF, {count} cylinders ({base.clutter.settle_time} s) | "
               f"median {statistics.median(rates):.2f} (min {min(rates):.2f}, "
               f"max {max(rates):.2f}) |", flush=True)
+    share, per_update = suction_cost_share(base)
+    print(f"| suction gripper share of simulation wall time (idle cup, vacuum on) | "
+          f"{100 * share:.1f}% ({per_update * 1e6:.0f} us per update and outputs) |")
     first, later = render_times(base)
     width, height = base.camera.config.width, base.camera.config.height
     print(f"| render RGB+depth+label {width}x{height}, first frame | {first * 1e3:.0f} ms |")

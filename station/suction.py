@@ -20,7 +20,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import GeometryId, QueryObject
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Cylinder,
+    Ellipsoid,
+    GeometryId,
+    QueryObject,
+    Shape,
+    Sphere,
+)
 from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlant
@@ -108,7 +117,7 @@ class SuctionState:
     """
 
     sealed: bool = False
-    body_index: BodyIndex | None = None
+    body_index: int | None = None  # a plain int, so the state can be copied
     body_name: str | None = None
     seal_quality: float = 0.0
     vacuum: float = 0.0
@@ -125,6 +134,9 @@ class _SealMemory:
     body_index: int | None = None
     p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seal_quality: float = 0.0
+
+    def __deepcopy__(self, memo: dict) -> "_SealMemory":
+        return self  # Immutable: Drake copies state often, no need to copy this.
 
 
 @dataclass(frozen=True)
@@ -256,6 +268,7 @@ class SuctionGripper(LeafSystem):
             axis=1,
         )
         self._p_TS = np.vstack([np.zeros((1, 3)), rim])
+        self._bounds: dict[int, float] | None = None  # Filled from the first QueryObject.
         self._backoff = _RAY_BACKOFF + self._radius * self._tan_max_angle
 
         self._query_port = self.DeclareAbstractInputPort(
@@ -375,17 +388,40 @@ class SuctionGripper(LeafSystem):
             return 0.0
         return min(max(value, 0.0), 1.0)
 
+    def _bounding_radii(self, query: QueryObject) -> dict[int, float]:
+        """Radius about each candidate body's origin that holds all its collision geometry."""
+        if self._bounds is None:
+            inspector = query.inspector()
+            bounds: dict[int, float] = {}
+            for geometry_id, body_index in self._geometry_to_body.items():
+                offset = float(np.linalg.norm(inspector.GetPoseInFrame(geometry_id).translation()))
+                radius = offset + _shape_radius(inspector.GetShape(geometry_id))
+                bounds[body_index] = max(bounds.get(body_index, 0.0), radius)
+            self._bounds = bounds
+        return self._bounds
+
+    def _any_body_near(self, query: QueryObject, poses: list[RigidTransform],
+                       p_WT: np.ndarray, reach: float) -> bool:
+        """Cheap pre-check on bounding spheres: can any candidate body be within reach?"""
+        bounds = self._bounding_radii(query)
+        centres = np.array([poses[index].translation() for index in bounds])
+        radii = np.fromiter(bounds.values(), float, len(bounds))
+        return bool(np.any(np.linalg.norm(centres - p_WT, axis=1) - radii <= reach))
+
     def _detect_seal(self, context: Context, poses: list[RigidTransform]) -> _SealResult:
         """Casts the centre and rim rays and applies the seal rules."""
         cfg = self._config
         query: QueryObject = self._query_port.Eval(context)
         X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
+        centre_range = self._backoff + cfg.seal_distance
+        reach = centre_range + self._radius * (1.0 + self._tan_max_angle) + cfg.max_rim_gap
+        if not self._any_body_near(query, poses, X_WT.translation(), reach):
+            return _SealResult(sealed=False)
         R_WT = X_WT.rotation().matrix()
         z_W = R_WT[:, 2]
         p_WS = X_WT.translation() + (self._p_TS - self._backoff * np.array([0, 0, 1])) @ R_WT.T
 
-        # Centre first: with nothing in range (the common case) this is one query.
-        centre_range = self._backoff + cfg.seal_distance
+        # Centre first: with nothing in range this is one query.
         centre = self._cast(query, p_WS[0], z_W, centre_range)
         if centre is None:
             return _SealResult(sealed=False)
@@ -506,7 +542,7 @@ class SuctionGripper(LeafSystem):
         output.set_value(
             SuctionState(
                 sealed=memory.sealed,
-                body_index=None if sealed_index is None else BodyIndex(sealed_index),
+                body_index=sealed_index,
                 body_name=None if sealed_index is None else self._body_names[sealed_index],
                 seal_quality=memory.seal_quality if memory.sealed else 0.0,
                 vacuum=vacuum,
@@ -514,6 +550,21 @@ class SuctionGripper(LeafSystem):
                 distance_m=math.inf if pull is None else pull[1],
             )
         )
+
+
+def _shape_radius(shape: Shape) -> float:
+    """Radius of a sphere about the shape's origin that holds it (inf when unknown)."""
+    if isinstance(shape, Sphere):
+        return shape.radius()
+    if isinstance(shape, Cylinder):
+        return math.hypot(shape.radius(), 0.5 * shape.length())
+    if isinstance(shape, Box):
+        return 0.5 * float(np.linalg.norm(shape.size()))
+    if isinstance(shape, Capsule):
+        return shape.radius() + 0.5 * shape.length()
+    if isinstance(shape, Ellipsoid):
+        return max(shape.a(), shape.b(), shape.c())
+    return math.inf
 
 
 def _free_bodies(plant: MultibodyPlant) -> list[RigidBody]:

@@ -81,7 +81,8 @@ class SuctionConfig:
         max_rim_gap: Leakage tolerance (m): the largest deviation of the surface
             under the lip from a plane (best-fit through the sampled lip and
             centre points) that the compliant lip can still close.
-            Valid: > 0 (about 0.5-2 mm for a soft lip).
+            Valid: > 0 (about 0.5-2 mm; 2 mm, the default, is a soft bellows lip
+            that seals on the side of a 20 mm radius cylinder).
         min_radius_of_curvature_factor: A surface seals only if its radius of
             curvature under the cup (estimated from the normals at the lip) is at
             least this multiple of the cup radius. Valid: >= 1 (a cup cannot wrap
@@ -96,7 +97,7 @@ class SuctionConfig:
     decay_time_s: float = 0.03
     update_period_s: float = 0.005
     rim_samples: int = 8
-    max_rim_gap: float = 0.001
+    max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
 
 

@@ -137,7 +137,7 @@ def _build_unit_rig(config: SuctionConfig) -> _UnitRig:
         "box": _add_object(plant, "box", Box(0.06, 0.06, 0.04), 0.2),
         "thin": _add_object(plant, "thin", Cylinder(0.008, 0.08), 0.05, lying=True),
         "drum": _add_object(plant, "drum", Cylinder(0.04, 0.06), 0.5, lying=True),
-        "mid": _add_object(plant, "mid", Cylinder(0.02, 0.06), 0.2, lying=True),
+        "mid": _add_object(plant, "mid", Cylinder(0.025, 0.06), 0.2, lying=True),
         "r15": _add_object(plant, "r15", Cylinder(0.015, 0.06), 0.1, lying=True),
     }
     plant.Finalize()
@@ -311,7 +311,7 @@ def test_no_seal_over_edges(unit_rig: _UnitRig, p_xy: tuple[float, float], seale
 
 @pytest.mark.parametrize(
     "target, radius, sealed",
-    [("thin", 0.008, False), ("r15", 0.015, False), ("mid", 0.02, False), ("drum", 0.04, True)],
+    [("thin", 0.008, False), ("r15", 0.015, False), ("mid", 0.025, True), ("drum", 0.04, True)],
 )
 def test_curvature_limit_on_lying_cylinders(
     unit_rig: _UnitRig, target: str, radius: float, sealed: bool

@@ -1,7 +1,7 @@
 # Ten cylinders dropped into a tote beside a WidowX 250 with a suction cup,
 # seen from above by an RGB-D camera. Units: metres, kilograms, seconds.
 random_seed: 7
-simulation_duration: 2.0          # simulated seconds after the clutter settled
+simulation_duration: 90.0         # at most this long after the clutter settled (s)
 
 plant_config:                     # compliant hydroelastic cylinders, SAP solver
   time_step: 0.004
@@ -54,6 +54,28 @@ camera:
     stddev_quadratic: 0.002
     dropout_fraction: 0.01
     edge_dropout: 0.5
+
+suction:                          # a 20 mm bellows cup on a 60 kPa vacuum (about 18.8 N)
+  cup_diameter: 0.020
+  vacuum_kpa: 60.0
+  seal_distance: 0.004
+  max_seal_angle_deg: 20.0
+  rise_time_s: 0.03
+  decay_time_s: 0.03
+
+detector:
+  source: oracle                  # ground-truth candidates
+
+planner:
+  approach: auto                  # vertical (the paper), normal, or auto: vertical unless the face tilts
+  pregrasp_standoff_m: 0.06
+  lift_height_m: 0.10
+  drop_height_m: 0.12
+
+task:                             # stop after this many attempts or this long
+  max_attempts: 30
+  max_time_s: 90.0
+  max_consecutive_failures: 5
 
 replay:
   enabled: true

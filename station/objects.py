@@ -63,8 +63,9 @@ def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, floa
 
 
 # Collision boxes of the bins are thicker than they look, on their outer side, so
-# that fast-falling objects cannot tunnel through a thin floor or wall in one step.
-_COLLISION_PADDING = 0.04
+# that fast-moving objects cannot tunnel through a thin floor or wall in one step.
+_FLOOR_PADDING = 0.04
+_WALL_PADDING = 0.01
 
 
 def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
@@ -72,7 +73,7 @@ def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
     ix, iy = config.inner_size
     t, f, h = config.wall_thickness, config.floor_thickness, config.wall_height
     ox, oy = ix + 2 * t, iy + 2 * t
-    pad = _COLLISION_PADDING
+    pad = _WALL_PADDING
     wall_z = f + h / 2
     rgba = " ".join(str(c) for c in _rgba(config.color))
 
@@ -89,7 +90,7 @@ def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
 
     parts = [
         _box_xml("floor", (ox, oy, f), (0, 0, f / 2), rgba, friction,
-                 collision=((ox, oy, f + pad), (0, 0, (f - pad) / 2))),
+                 collision=((ox, oy, f + _FLOOR_PADDING), (0, 0, (f - _FLOOR_PADDING) / 2))),
         wall("wall_px", 0, 1), wall("wall_nx", 0, -1),
         wall("wall_py", 1, 1), wall("wall_ny", 1, -1),
     ]

@@ -18,6 +18,7 @@ from pydrake.multibody.tree import RigidBody
 from pydrake.systems.framework import Context, LeafSystem
 
 from perception.candidates import SuctionCandidate, sort_candidates
+from planning.regions import BinRegion
 from station.objects import CylinderSpec
 from station.suction import SuctionConfig
 
@@ -49,10 +50,18 @@ def side_seals(*, cylinder_radius: float, config: SuctionConfig) -> bool:
 
 
 def face_candidates(spec: CylinderSpec, X_WO: RigidTransform, *,
-                    config: SuctionConfig, tilt_margin_deg: float = 5.0
+                    config: SuctionConfig, tilt_margin_deg: float = 5.0,
+                    max_tilt_deg: float | None = None
                     ) -> list[tuple[np.ndarray, np.ndarray, str]]:
-    """Sealable upward faces of one cylinder for a vertical approach: (p_W, n_W, face)."""
-    max_tilt = math.radians(config.max_seal_angle_deg - tilt_margin_deg)
+    """Sealable upward faces of one cylinder: (p_W, n_W, face).
+
+    By default only faces a vertical approach can seal on (tilted less than the
+    seal angle, with a margin); ``max_tilt_deg`` admits steeper faces for a
+    planner that approaches along the surface normal.
+    """
+    if max_tilt_deg is None:
+        max_tilt_deg = config.max_seal_angle_deg - tilt_margin_deg
+    max_tilt = math.radians(max_tilt_deg)
     cup = config.cup_diameter / 2
     axis = X_WO.rotation().matrix()[:, 2]
     centre = X_WO.translation()
@@ -70,10 +79,11 @@ def face_candidates(spec: CylinderSpec, X_WO: RigidTransform, *,
 
 
 def corridor_clear(query: QueryObject, p_W: np.ndarray, *, clearance: float,
-                   own_geometries: set) -> bool:
-    """Whether a vertical corridor of the given radius above p_W is free of other geometry."""
+                   own_geometries: set, direction_W: np.ndarray = _UP) -> bool:
+    """Whether a corridor of the given radius from p_W along direction_W is free of
+    other geometry (vertical by default: the cup's way in)."""
     for height in _CORRIDOR_HEIGHTS:
-        for result in query.ComputeSignedDistanceToPoint(p_W + height * _UP, clearance):
+        for result in query.ComputeSignedDistanceToPoint(p_W + height * direction_W, clearance):
             if result.id_G not in own_geometries:
                 return False
     return True
@@ -91,13 +101,20 @@ class OracleCandidates(LeafSystem):
         output_ports:
         - candidates
 
-    Computed only when the output is evaluated (the supervisor asks at capture).
+    Only points inside ``region`` (the tote), when given, are offered; with
+    ``max_tilt_deg`` faces up to that tilt are offered, their corridor checked
+    along the normal (for a planner that follows it), else only faces a vertical
+    approach seals on. Computed
+    only when the output is evaluated (the supervisor asks at capture).
     """
 
     def __init__(self, plant: MultibodyPlant, *, bodies: Sequence[RigidBody],
                  specs: Sequence[CylinderSpec], suction: SuctionConfig,
+                 region: BinRegion | None = None, max_tilt_deg: float | None = None,
                  tool_clearance_m: float = 0.010):
         super().__init__()
+        self._region = region
+        self._max_tilt_deg = max_tilt_deg
         self._items = [(body.index(), spec, set(plant.GetCollisionGeometriesForBody(body)))
                        for body, spec in zip(bodies, specs, strict=True)]
         self._suction = suction
@@ -124,9 +141,13 @@ class OracleCandidates(LeafSystem):
         candidates = []
         for body_index, spec, geometries in self._items:
             for p_W, n_W, face in face_candidates(spec, poses[int(body_index)],
-                                                  config=self._suction):
+                                                  config=self._suction,
+                                                  max_tilt_deg=self._max_tilt_deg):
+                if self._region is not None and not self._region.contains(p_W):
+                    continue
+                approach_W = _UP if self._max_tilt_deg is None else n_W
                 if not corridor_clear(query, p_W, clearance=self._clearance,
-                                      own_geometries=geometries):
+                                      own_geometries=geometries, direction_W=approach_W):
                     continue
                 # Higher first; flat end faces are the surer seal.
                 score = float(p_W[2]) + (0.01 if face != "side" else 0.0)

@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
 
-from station.build import StationDiagram, build_station, home_desired_state
+from station.build import StationDiagram, build_station
+from station.controller import add_pick_and_place
 from station.errors import ScenarioError
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
@@ -56,10 +56,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     """Simulates the scenario: clutter settles, then the task phase; writes the outputs."""
     builder = DiagramBuilder()
     station: StationDiagram = builder.AddSystem(build_station(scenario))
-    home = builder.AddSystem(ConstantVectorSource(home_desired_state(scenario)))
-    builder.Connect(home.get_output_port(), station.GetInputPort("robot.desired_state"))
-    vacuum_off = builder.AddSystem(ConstantVectorSource([0.0]))
-    builder.Connect(vacuum_off.get_output_port(), station.GetInputPort("suction.vacuum_command"))
+    supervisor = add_pick_and_place(builder, station, scenario)
     event_log = builder.AddSystem(SuctionEventLog(period_s=scenario.suction.update_period_s))
     builder.Connect(station.GetOutputPort("suction.state"), event_log.suction_state_input_port())
     recorder = None
@@ -80,7 +77,10 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     station_context = station.GetMyContextFromRoot(simulator.get_context())
     rgb = station.GetOutputPort("camera.rgb_image").Eval(station_context).data
     depth = station.GetOutputPort("camera.depth_image").Eval(station_context).data
-    _advance_with_progress(simulator, end, label="task", wall_start=wall_start)
+    supervisor_context = supervisor.GetMyContextFromRoot(simulator.get_context())
+    _advance_with_progress(simulator, end, label="task", wall_start=wall_start,
+                           stop=lambda: supervisor.status(supervisor_context)[0] == "done",
+                           describe=lambda: _describe_progress(supervisor, supervisor_context))
     wall = time.perf_counter() - wall_start
 
     out.mkdir(parents=True, exist_ok=True)
@@ -98,6 +98,10 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     plant = station.plant()
     plant_context = plant.GetMyContextFromRoot(simulator.get_context())
     sim_time = simulator.get_context().get_time()
+    objects = object_report(station.handles, plant_context, tote=scenario.bin,
+                            drop_bin=scenario.drop_bin)
+    attempts = supervisor.attempts(supervisor_context)
+    mode, reason = supervisor.status(supervisor_context)
     summary = {
         "scenario": str(scenario_path),
         "seed": scenario.random_seed,
@@ -107,25 +111,57 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "realtime_factor": round(sim_time / wall, 3) if wall > 0 else None,
         "replay_bytes": replay_bytes,
         "files": files,
+        "detector_source": scenario.detector.source,
+        "stopped": reason or "simulation_duration",
+        "picked": sum(o["location"] == "drop_bin" for o in objects),
+        "remaining": sum(o["location"] == "tote" for o in objects),
+        "attempts": attempts,
+        "planning_time_s": _stats(supervisor.planning_times_s),
+        "detection_time_s": _stats(supervisor.detection_times_s),
         "events": event_log.events(event_log.GetMyContextFromRoot(simulator.get_context())),
-        "objects": object_report(station.handles, plant_context, tote=scenario.bin,
-                                 drop_bin=scenario.drop_bin),
+        "objects": objects,
     }
     write_atomically(out / files["summary"], (json.dumps(summary, indent=2) + "\n").encode())
     return summary
 
 
 def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
-                           wall_start: float, step: float = 0.1) -> None:
-    """Advances the simulator in small steps, printing one updating progress line."""
+                           wall_start: float, step: float = 0.1,
+                           stop=lambda: False, describe=lambda: "") -> None:
+    """Advances the simulator in small steps, printing one updating progress line.
+
+    Stops early, half a second after ``stop()`` turns true.
+    """
     context = simulator.get_context()
+    stop_at = None
     while context.get_time() < until - 1e-9:
+        if stop_at is None and stop():
+            stop_at = context.get_time() + 0.5
+        if stop_at is not None and context.get_time() >= stop_at - 1e-9:
+            break
         simulator.AdvanceTo(min(until, context.get_time() + step))
         wall = time.perf_counter() - wall_start
         rate = context.get_time() / wall if wall > 0 else 0.0
-        print(f"\r{label:<18} sim {context.get_time():6.2f} / {until:6.2f} s   "
-              f"realtime factor {rate:5.2f}", end="", file=sys.stderr, flush=True)
+        print(f"\r{label:<10} sim {context.get_time():6.2f} / {until:6.2f} s  "
+              f"realtime factor {rate:5.2f}  {describe():<40}", end="", file=sys.stderr,
+              flush=True)
     print(file=sys.stderr)
+
+
+def _describe_progress(supervisor, context) -> str:
+    attempts = supervisor.attempts(context)
+    picked = sum(a["outcome"] == "success" for a in attempts)
+    mode, _ = supervisor.status(context)
+    return f"{mode:<9} attempts {len(attempts):3d}  picked {picked:3d}"
+
+
+def _stats(values: list[float]) -> dict:
+    """Median, mean and max of a list of durations (s), rounded."""
+    if not values:
+        return {"count": 0}
+    array = np.asarray(values)
+    return {"count": len(values), "median": round(float(np.median(array)), 5),
+            "mean": round(float(array.mean()), 5), "max": round(float(array.max()), 5)}
 
 
 def depth_preview(depth_m: np.ndarray) -> np.ndarray:

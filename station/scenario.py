@@ -25,6 +25,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from pydrake.systems.sensors import CameraConfig
 from pydrake.visualization import VisualizationConfig
 
+from planning.pick_and_place import PlannerConfig, TaskConfig
 from station.errors import ScenarioError
 from station.suction import SuctionConfig, config_problem
 
@@ -143,6 +144,17 @@ class ReplayConfig:
     frames_per_second: float = 30.0
 
 
+DETECTOR_SOURCES = ("oracle",)
+
+
+@dataclass
+class DetectorConfig:
+    """Where the supervisor's suction candidates come from."""
+
+    # "oracle": ground truth (the upward, sealable, exposed faces of the objects).
+    source: str = "oracle"
+
+
 def _default_plant_config() -> MultibodyPlantConfig:
     return MultibodyPlantConfig(
         time_step=0.004, contact_model="hydroelastic_with_fallback",
@@ -155,8 +167,9 @@ class Scenario:
     """Everything that defines one run of the station."""
 
     random_seed: int = 0
-    # Simulated time after the clutter has settled (s).
-    simulation_duration: float = 2.0
+    # Longest simulated time after the clutter has settled (s); the run ends
+    # sooner when the supervisor is done.
+    simulation_duration: float = 90.0
     simulator_config: SimulatorConfig = field(default_factory=SimulatorConfig)
     plant_config: MultibodyPlantConfig = field(default_factory=_default_plant_config)
     visualization: VisualizationConfig = field(default_factory=lambda: VisualizationConfig(
@@ -169,6 +182,9 @@ class Scenario:
     clutter: ClutterConfig = field(default_factory=ClutterConfig)
     camera: CameraSection = field(default_factory=CameraSection)
     suction: SuctionConfig = field(default_factory=SuctionConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
 
@@ -405,9 +421,39 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
     if problem is not None:
         fail(f"suction.{problem[0]}", problem[1])
 
+    if scenario.detector.source not in DETECTOR_SOURCES:
+        fail("detector.source", f"expected one of: {', '.join(DETECTOR_SOURCES)}, got "
+             f"{scenario.detector.source!r}")
+    _validate_planner(scenario, fail)
+
     positive("replay.frames_per_second", scenario.replay.frames_per_second)
     if not scenario.replay.path:
         fail("replay.path", "expected a file name such as replay.html")
+
+
+def _validate_planner(scenario: Scenario, fail) -> None:
+    planner, task = scenario.planner, scenario.task
+    if planner.approach not in ("vertical", "normal", "auto"):
+        fail("planner.approach", f"expected vertical, normal or auto, got {planner.approach!r}")
+    if not 0 <= planner.vertical_cone_deg <= planner.max_tilt_deg < 90:
+        fail("planner.max_tilt_deg", "expected 0 <= vertical_cone_deg <= max_tilt_deg < 90")
+    for key in ("pregrasp_standoff_m", "lift_height_m", "drop_height_m", "update_period_s",
+                "velocity_limit", "acceleration_limit"):
+        value = getattr(planner, key)
+        if not (math.isfinite(value) and value > 0):
+            fail(f"planner.{key}", f"expected a positive number, got {value}")
+    for key in ("descend_overshoot_m", "suppress_radius_m", "seal_wait_s", "no_seal_wait_s",
+                "release_wait_s"):
+        value = getattr(planner, key)
+        if not (math.isfinite(value) and value >= 0):
+            fail(f"planner.{key}", f"expected a number >= 0, got {value}")
+    if planner.max_candidates_tried < 1:
+        fail("planner.max_candidates_tried", "expected at least 1")
+    for key in ("max_attempts", "max_consecutive_failures"):
+        if getattr(task, key) < 1:
+            fail(f"task.{key}", f"expected at least 1, got {getattr(task, key)}")
+    if not task.max_time_s > 0:
+        fail("task.max_time_s", f"expected a positive time, got {task.max_time_s}")
 
 
 def _pose(transform: Transform, key: str, fail) -> RigidTransform:

@@ -1,23 +1,25 @@
 """Run summaries: where each object ended up, and whether it is in a bin."""
 
 import numpy as np
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.math import RollPitchYaw
 from pydrake.systems.framework import Context
 
+from planning.regions import BinRegion
 from station.build import StationHandles
 from station.scenario import BinConfig
 
-# Objects piled this far above a bin's rim, inside its walls, still count as in it.
-PILE_ABOVE_RIM_M = 0.15
+
+def bin_region(config: BinConfig) -> BinRegion:
+    """The planning-side region of a bin of the scenario."""
+    return BinRegion(X_WB=config.pose.GetDeterministicValue(),
+                     inner_size=(config.inner_size[0], config.inner_size[1]),
+                     floor_z=config.floor_thickness,
+                     rim_z=config.floor_thickness + config.wall_height)
 
 
 def in_bin(p_WO: np.ndarray, config: BinConfig, *, margin: float = 0.0) -> bool:
     """Whether a point lies inside a bin's walls, from its floor to a pile above its rim."""
-    X_WB: RigidTransform = config.pose.GetDeterministicValue()
-    p_BO = X_WB.inverse() @ np.asarray(p_WO)
-    half = np.array(config.inner_size) / 2 + margin
-    top = config.floor_thickness + config.wall_height + PILE_ABOVE_RIM_M + margin
-    return bool(np.all(np.abs(p_BO[:2]) <= half) and -margin <= p_BO[2] <= top)
+    return bin_region(config).contains(p_WO, margin=margin)
 
 
 def object_report(handles: StationHandles, plant_context: Context, *, tote: BinConfig,

@@ -1,0 +1,199 @@
+"""Planning speed on the station: IK over tote points and the planning of whole picks.
+
+    python -m planning.bench_ik [scenarios/cylinders.yaml] [--points 100]
+
+Prints Markdown: IK solve times over random tote points (vertical approach, the
+clutter parked out of the way), then the planning time of a full pick of every
+settled object from above (pre-grasp IK, grasp IK, descend line, lift line,
+drop-pose IK, carry move and its collision check). Wall-clock on this machine.
+
+The planning package itself does not depend on the station; this entry point
+does (it needs a plant to plan on), so it imports the station inside main().
+"""
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import RigidBody
+from pydrake.systems.framework import Context
+
+from planning.ik import SuctionIk
+from planning.trajectory import JointLimits, first_collision, plan_joint_move, plan_straight_line
+
+DOWN = np.array([0.0, 0.0, -1.0])
+STANDOFF_M = 0.06
+LIFT_M = 0.08
+# Objects whose axis is within this of vertical are picked on their end face.
+_END_FACE_TILT_DEG = 30.0
+_WALL_MARGIN_M = 0.025
+
+
+@dataclass
+class PickTiming:
+    """Wall time of each planning step of one pick (s); None where a step failed."""
+
+    pregrasp: float
+    grasp: float | None = None
+    descend: float | None = None
+    lift: float | None = None
+    carry: float | None = None
+    total: float = 0.0
+    success: bool = False
+
+
+def tote_points(count: int, *, centre: np.ndarray, half: np.ndarray, floor_z: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """Random points over the tote floor, _WALL_MARGIN_M in from the walls, 1-8 cm up."""
+    inner = half - _WALL_MARGIN_M
+    return np.column_stack([rng.uniform(centre[0] - inner[0], centre[0] + inner[0], count),
+                            rng.uniform(centre[1] - inner[1], centre[1] + inner[1], count),
+                            rng.uniform(floor_z + 0.01, floor_z + 0.08, count)])
+
+
+def top_point(X_WO: RigidTransform, *, radius: float, length: float) -> np.ndarray:
+    """The highest point of a cylinder's end face (if nearly upright) or of its side."""
+    z_O = X_WO.rotation().matrix()[:, 2]
+    p_WO = X_WO.translation()
+    if abs(z_O[2]) >= math.cos(math.radians(_END_FACE_TILT_DEG)):
+        return p_WO + math.copysign(length / 2, z_O[2]) * z_O
+    up = np.array([0.0, 0.0, 1.0]) - z_O[2] * z_O
+    return p_WO + radius * up / np.linalg.norm(up)
+
+
+def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
+              robot, target: RigidBody, p_WS: np.ndarray, q_now: np.ndarray,
+              q_drop: np.ndarray, limits: JointLimits) -> PickTiming:
+    """Times each step of planning one vertical pick of target at p_WS."""
+    start = time.perf_counter()
+    ignore = (target,)
+    pre = ik.solve(plant_context, p_WS=p_WS, z_W=DOWN, standoff_m=STANDOFF_M, q_seed=q_now,
+                   ignore_bodies=ignore)
+    timing = PickTiming(pregrasp=time.perf_counter() - start)
+    if not pre.success:
+        timing.total = time.perf_counter() - start
+        return timing
+    step = time.perf_counter()
+    grasp = ik.solve(plant_context, p_WS=p_WS, z_W=DOWN, q_seed=pre.q, ignore_bodies=ignore)
+    timing.grasp = time.perf_counter() - step
+    step = time.perf_counter()
+    descend = grasp.success and plan_straight_line(
+        ik, plant_context, p_start_W=p_WS - STANDOFF_M * DOWN, p_end_W=p_WS, z_W=DOWN,
+        q_start=pre.q, limits=limits, ignore_bodies=ignore)
+    timing.descend = time.perf_counter() - step
+    if not descend:
+        timing.total = time.perf_counter() - start
+        return timing
+    step = time.perf_counter()
+    q_grasped = descend.value(descend.end_time()).ravel()
+    lift = plan_straight_line(ik, plant_context, p_start_W=p_WS, p_end_W=p_WS - LIFT_M * DOWN,
+                              z_W=DOWN, q_start=q_grasped, limits=limits, ignore_bodies=ignore)
+    timing.lift = time.perf_counter() - step
+    if lift is None:
+        timing.total = time.perf_counter() - start
+        return timing
+    step = time.perf_counter()
+    carry = plan_joint_move(lift.value(lift.end_time()).ravel(), q_drop, limits=limits)
+    clear = first_collision(plant, plant_context, carry, robot=robot, samples=40,
+                            ignore_bodies=ignore) is None
+    timing.carry = time.perf_counter() - step
+    timing.total = time.perf_counter() - start
+    timing.success = clear
+    return timing
+
+
+def _ms(values: list[float]) -> str:
+    return f"{1e3 * float(np.median(values)):.1f}" if values else "-"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pydrake.systems.analysis import Simulator
+
+    from station.build import TIP_FRAME, build_station, home_desired_state
+    from station.errors import ScenarioError
+    from station.scenario import load_scenario
+
+    parser = argparse.ArgumentParser(prog="python -m planning.bench_ik", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenario", nargs="?", default="scenarios/cylinders.yaml")
+    parser.add_argument("--points", type=int, default=100)
+    args = parser.parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as error:
+        print(error, file=sys.stderr)
+        return 2
+    station = build_station(scenario)
+    plant, handles = station.plant(), station.handles
+    simulator = Simulator(station)
+    root = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(root, home_desired_state(scenario))
+    station.GetInputPort("suction.vacuum_command").FixValue(root, [0.0])
+    simulator.AdvanceTo(scenario.clutter.settle_time)  # the release poses stack up to 0.7 m
+    settled = plant.GetPositions(plant.GetMyContextFromRoot(root)).copy()
+
+    # A planning context of its own, as a supervisor would keep.
+    planning = station.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(planning)
+    home_q = np.asarray(scenario.robot.home_positions, dtype=float)
+    tip = plant.GetFrameByName(TIP_FRAME, handles.robot)
+    ik = SuctionIk(plant, robot=handles.robot, tip_frame=tip, nominal_q=home_q)
+    limits = JointLimits()
+
+    # 1. IK over tote points with the clutter parked far away.
+    for i, body in enumerate(handles.cylinder_bodies):
+        plant.SetFreeBodyPose(plant_context, body, RigidTransform([2.0 + 0.3 * i, 2.0, 0.5]))
+    X_WB = scenario.bin.pose.GetDeterministicValue()
+    floor_z = X_WB.translation()[2] + scenario.bin.floor_thickness
+    points = tote_points(args.points, centre=X_WB.translation(),
+                         half=np.asarray(scenario.bin.inner_size) / 2, floor_z=floor_z,
+                         rng=np.random.default_rng(scenario.random_seed))
+    solutions = [ik.solve(plant_context, p_WS=p, z_W=DOWN) for p in points]
+    times = [s.solve_time_s for s in solutions]
+    solved = sum(s.success for s in solutions)
+
+    # 2. Whole picks of every object, in the settled clutter.
+    plant.SetPositions(plant_context, settled)
+    plant.SetPositions(plant_context, handles.robot, home_q)
+    X_WD = scenario.drop_bin.pose.GetDeterministicValue()
+    p_drop = X_WD.translation() + [0.0, 0.0, scenario.drop_bin.floor_thickness
+                                   + scenario.drop_bin.wall_height + 0.10]
+    drop = ik.solve(plant_context, p_WS=p_drop, z_W=DOWN, q_seed=home_q)
+    if not drop.success:
+        print(f"the drop pose above {np.round(p_drop, 3)} has no IK solution", file=sys.stderr)
+        return 1
+    picks = []
+    for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
+        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
+        p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
+        picks.append(plan_pick(ik, plant, plant_context, robot=handles.robot, target=body,
+                               p_WS=p_WS, q_now=home_q, q_drop=drop.q, limits=limits))
+    planned = [p for p in picks if p.success]
+
+    print(f"## IK and pick planning ({args.scenario}, seed {scenario.random_seed})\n")
+    print("| measure | value |")
+    print("|---|---|")
+    print(f"| tote points solved (vertical approach) | {solved} / {len(points)} |")
+    print(f"| IK solve time, median | {_ms(times)} ms |")
+    print(f"| IK solve time, 95th percentile | {1e3 * np.percentile(times, 95):.1f} ms |")
+    print(f"| picks planned (top of each settled object) | {len(planned)} / {len(picks)} |")
+    print(f"| pick planning time, median | {_ms([p.total for p in planned])} ms |")
+    print(f"| pick planning time, max | "
+          f"{1e3 * max((p.total for p in planned), default=math.nan):.1f} ms |")
+    print("\n| step (planned picks) | median |")
+    print("|---|---|")
+    for label, name in (("pre-grasp IK", "pregrasp"), ("grasp IK", "grasp"),
+                        ("descend line (10 IK samples)", "descend"),
+                        ("lift line (10 IK samples)", "lift"),
+                        ("carry move + collision check (40 samples)", "carry")):
+        print(f"| {label} | {_ms([getattr(p, name) for p in planned])} ms |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,465 @@
+"""The pick-and-place supervisor: a state machine that clears the tote by suction.
+
+capture -> select -> approach -> descend (until seal or the depth limit) ->
+seal_wait -> lift -> carry -> release -> capture ... until the tote is empty,
+nothing is pickable, or a task limit is hit. Each attempt is logged with its
+outcome: ``success``, ``no_candidate``, ``unreachable``, ``no_seal``,
+``dropped`` or ``missed_drop_bin``.
+"""
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import Frame, ModelInstanceIndex, RigidBody
+from pydrake.systems.framework import Context, LeafSystem, State
+from pydrake.trajectories import PiecewisePolynomial, Trajectory
+
+from perception.candidates import SuctionCandidate
+from planning.ik import IkOptions, SuctionIk
+from planning.regions import BinRegion
+from planning.trajectory import JointLimits, plan_joint_move, plan_straight_line
+
+_DOWN = np.array([0.0, 0.0, -1.0])
+
+
+@dataclass
+class PlannerConfig:
+    """How the supervisor plans each pick (lengths in m, times in s)."""
+
+    # "vertical" (the paper's), "normal" (along the surface normal) or "auto"
+    # (vertical unless the surface tilts more than vertical_cone_deg).
+    approach: str = "vertical"
+    vertical_cone_deg: float = 10.0
+    max_tilt_deg: float = 50.0  # steepest approach off vertical ("normal" and "auto")
+    pregrasp_standoff_m: float = 0.06  # pre-grasp distance back along the approach axis
+    descend_overshoot_m: float = 0.008  # depth limit: how far past the surface to push
+    lift_height_m: float = 0.10  # straight lift along the approach axis before carrying
+    drop_height_m: float = 0.12  # tip height above the drop bin's rim at release
+    suppress_radius_m: float = 0.03  # candidates this close to a failed point are skipped
+    seal_wait_s: float = 0.08  # after the seal, before lifting (vacuum builds)
+    no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
+    recapture_wait_s: float = 0.5  # after a capture that found nothing to pick
+    release_wait_s: float = 0.35  # after vacuum off, before judging the drop
+    max_candidates_tried: int = 6  # per capture, best first
+    update_period_s: float = 0.01
+    velocity_limit: float = math.pi  # rad/s, every joint
+    acceleration_limit: float = 8.0  # rad/s^2, every joint
+    ik: IkOptions = field(default_factory=IkOptions)
+
+
+@dataclass
+class TaskConfig:
+    """When the supervisor stops."""
+
+    max_attempts: int = 30
+    max_time_s: float = 120.0  # simulated time after the task starts
+    max_consecutive_failures: int = 5
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The supervisor's abstract state: immutable, replaced at each update."""
+
+    mode: str = "wait"
+    trajectory: Trajectory | None = None
+    t0: float = 0.0
+    vacuum: float = 0.0
+    target_body: int | None = None
+    target: SuctionCandidate | None = None
+    lost: bool = False
+    attempt: dict | None = None
+    attempts: tuple = ()
+    failed_points: tuple = ()
+    consecutive_failures: int = 0
+    done_reason: str | None = None
+
+    def __deepcopy__(self, memo: dict) -> "_Plan":
+        return self  # Immutable; Drake copies state often.
+
+
+class PickAndPlaceSupervisor(LeafSystem):
+    """Plans and sequences suction picks from the tote into the drop bin.
+
+    .. pydrake_system::
+
+        name: PickAndPlaceSupervisor
+        input_ports:
+        - robot_state
+        - candidates
+        - suction_state
+        - body_poses
+        output_ports:
+        - desired_state
+        - vacuum_command
+
+    ``candidates`` is a list of :class:`SuctionCandidate` (world frame), read
+    only at capture, so a camera and detector upstream run once per attempt.
+    ``suction_state`` needs ``sealed`` and ``body_index`` attributes.
+    ``body_poses`` (the plant's) keep the planning model's objects current and
+    tell whether an object reached the drop bin.
+
+    ``planning_context`` is a context of ``plant`` (its own, not the
+    simulator's) whose geometry query input is connected, e.g. from
+    ``diagram.CreateDefaultContext()`` of a diagram holding the plant and its
+    SceneGraph: the supervisor moves its robot and objects to plan.
+    """
+
+    def __init__(self, plant: MultibodyPlant, *, planning_context: Context,
+                 robot: ModelInstanceIndex, tip_frame: Frame,
+                 object_bodies: Sequence[RigidBody], tote: BinRegion, drop_bin: BinRegion,
+                 home_q: np.ndarray, start_time_s: float, config: PlannerConfig | None = None,
+                 task: TaskConfig | None = None):
+        super().__init__()
+        self._plant = plant
+        self._robot = robot
+        self._tip_frame = tip_frame
+        self._config = config or PlannerConfig()
+        self._task = task or TaskConfig()
+        self._tote, self._drop_bin = tote, drop_bin
+        self._start = float(start_time_s)
+        self._home_q = np.asarray(home_q, dtype=float)
+        self._objects = {int(body.index()): body for body in object_bodies}
+        self._nq = plant.num_positions(robot)
+        self._limits = JointLimits(
+            velocity=np.full(self._nq, self._config.velocity_limit),
+            acceleration=np.full(self._nq, self._config.acceleration_limit))
+        self._planning_context = planning_context
+        self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
+                             options=self._config.ik)
+        self._drop_q = self._solve_drop_pose()
+
+        self._robot_state = self.DeclareVectorInputPort("robot_state", 2 * self._nq)
+        self._candidates = self.DeclareAbstractInputPort("candidates", AbstractValue.Make([]))
+        self._suction = self.DeclareAbstractInputPort("suction_state", AbstractValue.Make(None))
+        self._poses = self.DeclareAbstractInputPort("body_poses",
+                                                    AbstractValue.Make([RigidTransform()]))
+        hold = PiecewisePolynomial(self._home_q.reshape(-1, 1))
+        self._plan_index = self.DeclareAbstractState(AbstractValue.Make(
+            _Plan(trajectory=hold)))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._config.update_period_s, 0.0,
+                                                    self._update)
+        self.DeclareVectorOutputPort("desired_state", 2 * self._nq, self._calc_desired_state,
+                                     prerequisites_of_calc={self.all_state_ticket(),
+                                                            self.time_ticket()})
+        self.DeclareVectorOutputPort("vacuum_command", 1, self._calc_vacuum,
+                                     prerequisites_of_calc={self.all_state_ticket()})
+        self.planning_times_s: list[float] = []  # Wall time of each plan, for benchmarks.
+        self.detection_times_s: list[float] = []  # Wall time of each candidates evaluation.
+
+    # ---- Ports and results --------------------------------------------------
+
+    def robot_state_input_port(self):
+        return self._robot_state
+
+    def candidates_input_port(self):
+        return self._candidates
+
+    def suction_state_input_port(self):
+        return self._suction
+
+    def body_poses_input_port(self):
+        return self._poses
+
+    def desired_state_output_port(self):
+        return self.GetOutputPort("desired_state")
+
+    def vacuum_command_output_port(self):
+        return self.GetOutputPort("vacuum_command")
+
+    def drop_q(self) -> np.ndarray:
+        """The joint pose over the drop bin; also the pose clear of the camera's view."""
+        return self._drop_q.copy()
+
+    def attempts(self, context: Context) -> list[dict]:
+        """Every attempt so far: start and end time, target, object, outcome."""
+        return [dict(a) for a in self._plan(context).attempts]
+
+    def status(self, context: Context) -> tuple[str, str | None]:
+        """The current mode and, once finished, why it stopped."""
+        plan = self._plan(context)
+        return plan.mode, plan.done_reason
+
+    # ---- Outputs -------------------------------------------------------------
+
+    def _plan(self, context: Context) -> _Plan:
+        return context.get_abstract_state(self._plan_index).get_value()
+
+    def _calc_desired_state(self, context: Context, output) -> None:
+        plan = self._plan(context)
+        t = context.get_time() - plan.t0
+        trajectory = plan.trajectory
+        t = min(max(t, trajectory.start_time()), trajectory.end_time())
+        q = trajectory.value(t).ravel()
+        v = (trajectory.EvalDerivative(t, 1).ravel() if trajectory.end_time() > 0
+             else np.zeros(self._nq))
+        output.SetFromVector(np.concatenate([q, v]))
+
+    def _calc_vacuum(self, context: Context, output) -> None:
+        output.SetAtIndex(0, self._plan(context).vacuum)
+
+    # ---- The state machine ---------------------------------------------------
+
+    def _update(self, context: Context, state: State) -> None:
+        plan = self._plan(context)
+        t = context.get_time()
+        new_plan = self._step(context, plan, t)
+        if new_plan is not plan:
+            state.get_mutable_abstract_state(self._plan_index).set_value(new_plan)
+
+    def _step(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        config = self._config
+        elapsed = t - plan.t0
+        finished = plan.trajectory is not None and elapsed >= plan.trajectory.end_time()
+        if plan.mode == "done":
+            return plan
+        if plan.mode == "wait":
+            if t < self._start:
+                return plan
+            return dataclasses.replace(plan, mode="capture")
+        if plan.mode == "capture":
+            if plan.trajectory is not None and plan.attempt is None and elapsed < 0:
+                return plan
+            return self._capture(context, plan, t)
+        sealed_on = self._sealed_body(context)
+        if plan.mode == "approach" and finished:
+            return self._begin(plan, t, mode="descend", trajectory=plan.attempt["_descend"],
+                               vacuum=1.0)
+        if plan.mode == "descend":
+            if sealed_on is not None:
+                hold = self._hold(plan, t)
+                return self._begin(plan, t, mode="seal_wait", trajectory=hold,
+                                   target_body=sealed_on)
+            if elapsed >= plan.trajectory.end_time() + config.no_seal_wait_s:
+                return self._retreat(context, plan, t, outcome="no_seal")
+            return plan
+        if plan.mode == "seal_wait" and elapsed >= config.seal_wait_s:
+            lift = self._plan_lift(context, plan, t)
+            if lift is None:
+                return self._retreat(context, plan, t, outcome="unreachable", keep_vacuum=True)
+            return self._begin(plan, t, mode="lift", trajectory=lift)
+        if plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost:
+            plan = dataclasses.replace(plan, lost=True)
+        if plan.mode == "lift" and finished:
+            q_now = self._hold_q(plan, t)
+            start = time.perf_counter()
+            carry = plan_joint_move(q_now, self._drop_q, limits=self._limits)
+            self.planning_times_s.append(time.perf_counter() - start)
+            return self._begin(plan, t, mode="carry", trajectory=carry)
+        if plan.mode == "carry" and finished:
+            return self._begin(plan, t, mode="release", trajectory=self._hold(plan, t),
+                               vacuum=0.0)
+        if plan.mode == "release" and elapsed >= config.release_wait_s:
+            outcome = self._judge_delivery(context, plan)
+            return self._finish_attempt(plan, t, outcome=outcome, mode="capture")
+        if plan.mode == "retreat" and finished:
+            return dataclasses.replace(plan, mode="capture")
+        return plan
+
+    def _begin(self, plan: _Plan, t: float, *, mode: str, trajectory: Trajectory,
+               **changes) -> _Plan:
+        return dataclasses.replace(plan, mode=mode, trajectory=trajectory, t0=t, **changes)
+
+    def _hold_q(self, plan: _Plan, t: float) -> np.ndarray:
+        trajectory = plan.trajectory
+        s = min(max(t - plan.t0, trajectory.start_time()), trajectory.end_time())
+        return trajectory.value(s).ravel()
+
+    def _hold(self, plan: _Plan, t: float) -> PiecewisePolynomial:
+        return PiecewisePolynomial(self._hold_q(plan, t).reshape(-1, 1))
+
+    # ---- Capture and select ----------------------------------------------------
+
+    def _capture(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        task = self._task
+        if len(plan.attempts) >= task.max_attempts:
+            return self._done(plan, t, "max_attempts")
+        if t - self._start >= task.max_time_s:
+            return self._done(plan, t, "max_time")
+        if plan.consecutive_failures >= task.max_consecutive_failures:
+            return self._done(plan, t, "nothing_pickable")
+        poses = self._poses.Eval(context)
+        if not any(self._tote.contains(poses[i].translation()) for i in self._objects):
+            return self._done(plan, t, "tote_empty")
+
+        start = time.perf_counter()
+        candidates: list[SuctionCandidate] = list(self._candidates.Eval(context))
+        self.detection_times_s.append(time.perf_counter() - start)
+        attempt = {"start_s": round(t, 4), "candidates": len(candidates)}
+        usable = [c for c in candidates if self._tote.contains(c.p_W, margin=0.01)
+                  and not self._suppressed(plan, c.p_W)]
+        if not usable:
+            return self._fail_at_capture(plan, t, attempt, "no_candidate", points=[])
+
+        start = time.perf_counter()
+        self._sync_planning_context(context, poses)
+        q_now = self._hold_q(plan, t)
+        for candidate in usable[:self._config.max_candidates_tried]:
+            picked = self._plan_pick(candidate, q_now)
+            if picked is not None:
+                approach, descend, body = picked
+                self.planning_times_s.append(time.perf_counter() - start)
+                attempt.update(target_p_W=[round(float(x), 4) for x in candidate.p_W],
+                               target_n_W=[round(float(x), 4) for x in candidate.n_W],
+                               score=round(candidate.score, 4), _descend=descend,
+                               object=self._objects[body].name() if body in self._objects
+                               else None)
+                if candidate.pixel is not None:
+                    attempt["pixel"] = [int(candidate.pixel[0]), int(candidate.pixel[1])]
+                return self._begin(plan, t, mode="approach", trajectory=approach, vacuum=0.0,
+                                   target=candidate, target_body=body, lost=False,
+                                   attempt=attempt)
+        self.planning_times_s.append(time.perf_counter() - start)
+        tried = [c.p_W for c in usable[:self._config.max_candidates_tried]]
+        return self._fail_at_capture(plan, t, attempt, "unreachable", points=tried)
+
+    def _suppressed(self, plan: _Plan, p_W: np.ndarray) -> bool:
+        radius = self._config.suppress_radius_m
+        return any(np.linalg.norm(p_W - q) < radius for q in plan.failed_points)
+
+    def _approach_axis(self, candidate: SuctionCandidate) -> np.ndarray | None:
+        """The direction the cup points (tip z): down, or into the surface; None if too steep."""
+        config = self._config
+        if config.approach == "vertical":
+            return _DOWN
+        tilt = math.degrees(math.acos(min(max(-float(candidate.n_W @ _DOWN), -1.0), 1.0)))
+        if tilt > config.max_tilt_deg:
+            return None
+        if config.approach == "auto" and tilt <= config.vertical_cone_deg:
+            return _DOWN
+        return -candidate.n_W
+
+    def _plan_pick(self, candidate: SuctionCandidate, q_now: np.ndarray):
+        """Pre-grasp and grasp IK, the joint move and the descend line, or None."""
+        config = self._config
+        z_W = self._approach_axis(candidate)
+        if z_W is None:
+            return None
+        body = self._body_at(candidate.p_W)
+        ignore = () if body is None else (self._objects[body],)
+        pre = self._ik.solve(self._planning_context, p_WS=candidate.p_W, z_W=z_W,
+                             standoff_m=config.pregrasp_standoff_m, q_seed=q_now,
+                             ignore_bodies=ignore)
+        if not pre.success:
+            return None
+        end = candidate.p_W + config.descend_overshoot_m * z_W
+        descend = plan_straight_line(
+            self._ik, self._planning_context,
+            p_start_W=candidate.p_W - config.pregrasp_standoff_m * z_W, p_end_W=end, z_W=z_W,
+            q_start=pre.q, limits=self._limits, ignore_bodies=ignore)
+        if descend is None:
+            return None
+        approach = plan_joint_move(q_now, pre.q, limits=self._limits)
+        return approach, descend, body
+
+    def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
+        start = time.perf_counter()
+        self._sync_planning_context(context, self._poses.Eval(context))
+        q_now = self._hold_q(plan, t)
+        X_WT = self._tip_pose(q_now)
+        z_W = X_WT.rotation().matrix()[:, 2]
+        p_start = X_WT.translation()
+        p_end = p_start - self._config.lift_height_m * z_W
+        ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
+        lift = plan_straight_line(self._ik, self._planning_context, p_start_W=p_start,
+                                  p_end_W=p_end, z_W=z_W, q_start=q_now, limits=self._limits,
+                                  ignore_bodies=ignore)
+        self.planning_times_s.append(time.perf_counter() - start)
+        return lift
+
+    def _tip_pose(self, q: np.ndarray) -> RigidTransform:
+        self._plant.SetPositions(self._planning_context, self._robot, q)
+        return self._tip_frame.CalcPoseInWorld(self._planning_context)
+
+    def _body_at(self, p_W: np.ndarray) -> int | None:
+        """The object whose surface is nearest the point (within 1 cm), from the model."""
+        query = self._plant.get_geometry_query_input_port().Eval(self._planning_context)
+        best, best_distance = None, 0.01
+        inspector = query.inspector()
+        for result in query.ComputeSignedDistanceToPoint(p_W, 0.01):
+            body = self._plant.GetBodyFromFrameId(inspector.GetFrameId(result.id_G))
+            index = int(body.index())
+            if index in self._objects and abs(result.distance) < best_distance:
+                best, best_distance = index, abs(result.distance)
+        return best
+
+    def _sync_planning_context(self, context: Context, poses) -> None:
+        for index, body in self._objects.items():
+            self._plant.SetFreeBodyPose(self._planning_context, body, poses[index])
+
+    def _sealed_body(self, context: Context) -> int | None:
+        suction = self._suction.Eval(context)
+        if suction is None or not getattr(suction, "sealed", False):
+            return None
+        index = getattr(suction, "body_index", None)
+        return None if index is None else int(index)
+
+    # ---- Endings ---------------------------------------------------------------
+
+    def _judge_delivery(self, context: Context, plan: _Plan) -> str:
+        if plan.target_body is None:
+            return "dropped"
+        p_W = self._poses.Eval(context)[plan.target_body].translation()
+        if self._drop_bin.contains(p_W):
+            return "success"
+        return "dropped" if plan.lost else "missed_drop_bin"
+
+    def _retreat(self, context: Context, plan: _Plan, t: float, *, outcome: str,
+                 keep_vacuum: bool = False) -> _Plan:
+        """Back away to the pose clear of the camera, logging a failed attempt."""
+        q_now = self._hold_q(plan, t)
+        X_WT = self._tip_pose(q_now)
+        via = None
+        lift = self._ik.solve(self._planning_context,
+                              p_WS=X_WT.translation() + np.array([0, 0, 0.06]),
+                              z_W=X_WT.rotation().matrix()[:, 2], q_seed=q_now,
+                              check_collisions=False)
+        if lift.success:
+            via = [lift.q]
+        move = plan_joint_move(q_now, self._drop_q, limits=self._limits, via=via)
+        failed = plan.failed_points + ((plan.target.p_W,) if plan.target is not None else ())
+        plan = dataclasses.replace(plan, failed_points=failed)
+        plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
+        return self._begin(plan, t, mode="retreat", trajectory=move,
+                           vacuum=plan.vacuum if keep_vacuum else 0.0)
+
+    def _fail_at_capture(self, plan: _Plan, t: float, attempt: dict, outcome: str, *,
+                         points: list[np.ndarray]) -> _Plan:
+        failed = plan.failed_points + tuple(points)
+        plan = dataclasses.replace(plan, attempt=attempt, failed_points=failed)
+        plan = self._finish_attempt(plan, t, outcome=outcome, mode="capture")
+        # Hold still a while before capturing again (t0 in the future).
+        return dataclasses.replace(plan, trajectory=self._hold(plan, t),
+                                   t0=t + self._config.recapture_wait_s)
+
+    def _finish_attempt(self, plan: _Plan, t: float, *, outcome: str, mode: str) -> _Plan:
+        attempt = {k: v for k, v in (plan.attempt or {}).items() if not k.startswith("_")}
+        attempt.update(end_s=round(t, 4), outcome=outcome)
+        success = outcome == "success"
+        failures = 0 if success else plan.consecutive_failures + 1
+        failed_points = plan.failed_points
+        if outcome in ("dropped", "missed_drop_bin") and plan.target is not None:
+            failed_points = failed_points + (plan.target.p_W,)
+        return dataclasses.replace(plan, mode=mode, attempts=plan.attempts + (attempt,),
+                                   attempt=None, consecutive_failures=failures, lost=False,
+                                   failed_points=failed_points, target=None)
+
+    def _done(self, plan: _Plan, t: float, reason: str) -> _Plan:
+        return dataclasses.replace(plan, mode="done", done_reason=reason,
+                                   trajectory=self._hold(plan, t), t0=t, vacuum=0.0)
+
+    def _solve_drop_pose(self) -> np.ndarray:
+        p_W = self._drop_bin.point_above_centre(self._config.drop_height_m)
+        self._plant.SetPositions(self._planning_context, self._robot, self._home_q)
+        result = self._ik.solve(self._planning_context, p_WS=p_W, z_W=_DOWN,
+                                q_seed=self._home_q, check_collisions=False)
+        if not result.success:
+            raise ValueError(f"the drop bin is not reachable: no IK solution for the tip at "
+                             f"{np.round(p_W, 3)} pointing down")
+        return result.q

@@ -1,0 +1,332 @@
+"""Joint trajectories within velocity and acceleration limits, and collision checks of them.
+
+- :func:`plan_joint_move`: straight joint-space segments (through optional via
+  points), each with the synchronized trapezoidal profile that is time-optimal
+  for that segment under per-joint velocity and acceleration limits. It stops
+  at each via point: the path has a corner there, which only a stop can turn
+  within finite acceleration.
+- :func:`plan_straight_line`: a Cartesian straight line of the suction tip
+  (descend, lift) by IK at samples along the line; a C2 spline through them in
+  a path parameter s, a trapezoidal profile s(t) sized from the path's
+  derivatives, resampled as a cubic Hermite trajectory and, if need be,
+  slowed down until it provably keeps the limits.
+- :func:`first_collision`: the first sampled time at which the robot is in
+  collision.
+
+All trajectories are ``PiecewisePolynomial`` of degree at most three starting
+at t = 0, at rest at both ends; their ``derivative()`` is exact, and the
+limits are checked on the polynomial coefficients, not on samples.
+"""
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import ModelInstanceIndex, RigidBody
+from pydrake.systems.framework import Context
+from pydrake.trajectories import PiecewisePolynomial, Trajectory
+
+from planning.ik import (
+    SELF_MIN_DISTANCE_M,
+    SuctionIk,
+    collision_geometries,
+    robot_distance_pairs,
+    robot_geometries,
+)
+
+# A move shorter than this (rad, every joint) is a hold of this duration (s).
+_STILL_RAD = 1e-9
+_HOLD_S = 1e-3
+# A straight line whose tip leaves the line by more than this between samples (a branch
+# change between IK samples) is rejected (m).
+_LINE_TOLERANCE_M = 2e-3
+# Trapezoids with a shorter cruise are triangles (no near-duplicate break times) (s).
+_MIN_CRUISE_S = 1e-6
+# Points per unit of the path parameter when sizing the straight-line profile.
+_PATH_GRID = 200
+
+
+def _default_velocity() -> np.ndarray:
+    return np.full(6, math.pi)
+
+
+def _default_acceleration() -> np.ndarray:
+    return np.full(6, 8.0)
+
+
+@dataclass
+class JointLimits:
+    """Per-joint speed and acceleration limits of planned motions.
+
+    Attributes:
+        velocity: rad/s per joint. Default pi: the wx250s model's joint velocity
+            limit (about the no-load speed of its slowest servo, the XM540).
+        acceleration: rad/s² per joint. Default 8: full speed in 0.4 s, a brisk
+            but gentle arm. At the WidowX's ~0.45 m reach it gives a tip
+            acceleration of ~3.6 m/s² (0.37 g), so a 150 g object on the 20 mm
+            cup (about 19 N of pull) feels ~0.5 N of inertial load, well inside
+            the seal's margin, and the PD-controlled servos track it closely.
+    """
+
+    velocity: np.ndarray = field(default_factory=_default_velocity)
+    acceleration: np.ndarray = field(default_factory=_default_acceleration)
+
+    def __post_init__(self) -> None:
+        self.velocity = np.asarray(self.velocity, dtype=float).ravel()
+        self.acceleration = np.asarray(self.acceleration, dtype=float).ravel()
+        if self.velocity.shape != self.acceleration.shape:
+            raise ValueError(f"JointLimits: velocity has {self.velocity.size} joints, "
+                             f"acceleration {self.acceleration.size}")
+        if np.any(~(self.velocity > 0)) or np.any(~(self.acceleration > 0)):
+            raise ValueError("JointLimits: velocity and acceleration limits must be > 0")
+
+
+def plan_joint_move(q_start: np.ndarray, q_goal: np.ndarray, *, limits: JointLimits,
+                    via: Sequence[np.ndarray] | None = None) -> PiecewisePolynomial:
+    """A rest-to-rest joint move through optional via points, as fast as the limits allow.
+
+    Each straight segment gets the synchronized trapezoid (or triangle) that the
+    most limiting joint dictates, so a single-joint move takes exactly the
+    analytic minimum time. The arm stops at every via point.
+    """
+    points = [np.asarray(q, dtype=float).ravel() for q in (q_start, *(via or ()), q_goal)]
+    _check_size(points, limits)
+    breaks, values, rates = [0.0], [points[0]], [np.zeros_like(points[0])]
+    for q_a, q_b in zip(points[:-1], points[1:], strict=True):
+        offset = breaks[-1]
+        for t, s, s_dot in _trapezoid(q_b - q_a, limits)[1:]:
+            breaks.append(offset + t)
+            values.append(q_a + s * (q_b - q_a))
+            rates.append(s_dot * (q_b - q_a))
+    # Exact already; the check only guards against rounding.
+    return _enforce_limits(_hermite(breaks, values, rates), limits)
+
+
+def _check_size(points: list[np.ndarray], limits: JointLimits) -> None:
+    for q in points:
+        if q.shape != limits.velocity.shape:
+            raise ValueError(f"joint vector of size {q.size}, limits for "
+                             f"{limits.velocity.size} joints")
+
+
+def _trapezoid(delta: np.ndarray, limits: JointLimits) -> list[tuple[float, float, float]]:
+    """(time, s, s_dot) at the profile's corners for q = q_a + s * delta, s from 0 to 1.
+
+    The scalar profile's limits are the tightest per-joint ones scaled by |delta|.
+    """
+    moving = np.abs(delta) > _STILL_RAD
+    if not np.any(moving):
+        return [(0.0, 0.0, 0.0), (_HOLD_S, 1.0, 0.0)]
+    return _scalar_trapezoid(float(np.min(limits.velocity[moving] / np.abs(delta[moving]))),
+                             float(np.min(limits.acceleration[moving] / np.abs(delta[moving]))))
+
+
+def _hermite(breaks: list[float], values: list[np.ndarray],
+             rates: list[np.ndarray]) -> PiecewisePolynomial:
+    """A cubic Hermite trajectory; exact for the quadratic pieces of trapezoidal profiles."""
+    return PiecewisePolynomial.CubicHermite(np.asarray(breaks), np.column_stack(values),
+                                            np.column_stack(rates))
+
+
+def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.ndarray,
+                       p_end_W: np.ndarray, z_W: np.ndarray, q_start: np.ndarray,
+                       limits: JointLimits, samples: int = 10,
+                       ignore_bodies: Sequence[RigidBody] = ()) -> PiecewisePolynomial | None:
+    """The tip along the straight line p_start_W -> p_end_W, cup along z_W, rest to rest.
+
+    IK at ``samples`` evenly spaced points (both ends included; the first is
+    q_start), each warm-started from the one before and kept clear of everything
+    but ignore_bodies. Returns None if any sample has no solution, or if the tip
+    strays from the line between samples. The trajectory starts at q_start as
+    given (it should put the tip at p_start_W).
+    """
+    p_start = np.asarray(p_start_W, dtype=float).ravel()
+    p_end = np.asarray(p_end_W, dtype=float).ravel()
+    q_start = np.asarray(q_start, dtype=float).ravel()
+    _check_size([q_start], limits)
+    count = max(int(samples), 2)
+    s_knots = np.linspace(0.0, 1.0, count)
+    qs = [q_start]
+    for s in s_knots[1:]:
+        solution = ik.solve(plant_context, p_WS=(1 - s) * p_start + s * p_end, z_W=z_W,
+                            q_seed=qs[-1], ignore_bodies=ignore_bodies)
+        if not solution.success:
+            return None
+        qs.append(solution.q)
+    path = _spline(s_knots, qs)
+    if _line_deviation(ik, plant_context, path, p_start=p_start, p_end=p_end) > _LINE_TOLERANCE_M:
+        return None
+    return _time_parameterize(path, limits)
+
+
+def _line_deviation(ik: SuctionIk, plant_context: Context, path: PiecewisePolynomial, *,
+                    p_start: np.ndarray, p_end: np.ndarray) -> float:
+    """Largest distance of the tip from the line midway between the samples (m).
+
+    Large only when consecutive IK samples ended on different branches.
+    """
+    plant, robot, tip = ik.plant, ik.robot, ik.tip_frame
+    q_saved = plant.GetPositions(plant_context, robot).copy()
+    knots = np.asarray(path.get_segment_times())
+    direction = p_end - p_start
+    length_sq = float(direction @ direction)
+    worst = 0.0
+    try:
+        for s in 0.5 * (knots[:-1] + knots[1:]):
+            plant.SetPositions(plant_context, robot, path.value(s).ravel())
+            offset = tip.CalcPoseInWorld(plant_context).translation() - p_start
+            along = (offset @ direction) / length_sq if length_sq > 0 else 0.0
+            worst = max(worst, float(np.linalg.norm(offset - along * direction)))
+    finally:
+        plant.SetPositions(plant_context, robot, q_saved)
+    return worst
+
+
+def _spline(s_knots: np.ndarray, qs: list[np.ndarray]) -> PiecewisePolynomial:
+    """q(s), a C2 cubic spline through the samples (a line for two of them)."""
+    values = np.column_stack(qs)
+    if len(qs) == 2:
+        return PiecewisePolynomial.FirstOrderHold(s_knots, values)
+    slope_start = (qs[1] - qs[0]) / (s_knots[1] - s_knots[0])
+    slope_end = (qs[-1] - qs[-2]) / (s_knots[-1] - s_knots[-2])
+    return PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+        s_knots, values, slope_start.reshape(-1, 1), slope_end.reshape(-1, 1))
+
+
+def _time_parameterize(path: PiecewisePolynomial, limits: JointLimits) -> PiecewisePolynomial:
+    """q(t) = path(s(t)) with a trapezoidal s(t) sized so that the limits hold.
+
+    With |s_dot| <= 1/V and B s_dot² + C |s_ddot| <= 1 (V, B, C the worst |q'|/v,
+    |q''|/a and |q'|/a along the path), q_dot = q' s_dot and q_ddot = q'' s_dot² +
+    q' s_ddot keep their limits; the split between s_dot and s_ddot is the one
+    with the shortest duration. The composition is resampled as a cubic Hermite
+    trajectory, whose limits are then checked exactly (and time stretched if the
+    resampling overshot them).
+    """
+    grid = np.union1d(np.linspace(0.0, 1.0, _PATH_GRID + 1), path.get_segment_times())
+    d1 = np.abs(path.derivative(1).vector_values(grid))
+    d2 = np.abs(path.derivative(2).vector_values(grid))
+    v_path = float(np.max(d1 / limits.velocity[:, None]))
+    b = float(np.max(d2 / limits.acceleration[:, None]))
+    c = float(np.max(d1 / limits.acceleration[:, None]))
+    if v_path <= _STILL_RAD:
+        q = path.value(0.0).ravel()
+        return _hermite([0.0, _HOLD_S], [q, q], [np.zeros_like(q)] * 2)
+    corners = _scalar_trapezoid(*_best_scalar_limits(v_path, b, c))
+    times = [0.0]
+    for (t_a, _, _), (t_b, _, _) in zip(corners[:-1], corners[1:], strict=True):
+        pieces = max(2, math.ceil((t_b - t_a) / corners[-1][0] * 4 * path.get_number_of_segments()))
+        times.extend(np.linspace(t_a, t_b, pieces + 1)[1:])
+    values, rates = [], []
+    for t in times:
+        s, s_dot = _scalar_state(corners, t)
+        values.append(path.value(s).ravel())
+        rates.append(path.EvalDerivative(s, 1).ravel() * s_dot)
+    return _enforce_limits(_hermite(times, values, rates), limits)
+
+
+def _best_scalar_limits(v_path: float, b: float, c: float) -> tuple[float, float]:
+    """The (s_dot_max, s_ddot_max) with B s_dot² + C s_ddot <= 1, s_dot <= 1/V, fastest."""
+    top = 1.0 / v_path if b <= 0 else min(1.0 / v_path, math.sqrt(1.0 / b))
+    best = None
+    for s_dot in top * np.linspace(0.02, 1.0, 50)[::-1]:
+        s_ddot = (1.0 - b * s_dot * s_dot) / c
+        if s_ddot <= 0:
+            continue
+        duration = _scalar_trapezoid(s_dot, s_ddot)[-1][0]
+        if best is None or duration < best[0]:
+            best = (duration, float(s_dot), float(s_ddot))
+    return best[1], best[2]
+
+
+def _scalar_trapezoid(v: float, a: float) -> list[tuple[float, float, float]]:
+    """(time, s, s_dot) at the corners of the fastest rest-to-rest s: 0 -> 1 within v, a.
+
+    A cruise shorter than _MIN_CRUISE_S is dropped (a triangle, whose peak speed then
+    exceeds v by a relative ~_MIN_CRUISE_S * v / 2, which _enforce_limits takes back).
+    """
+    t_a = v / a
+    s_a = 0.5 * v * t_a
+    t_c = (1.0 - 2 * s_a) / v
+    if t_c < _MIN_CRUISE_S:
+        t_a = math.sqrt(1.0 / a)
+        return [(0.0, 0.0, 0.0), (t_a, 0.5, a * t_a), (2 * t_a, 1.0, 0.0)]
+    return [(0.0, 0.0, 0.0), (t_a, s_a, v), (t_a + t_c, 1.0 - s_a, v), (2 * t_a + t_c, 1.0, 0.0)]
+
+
+def _scalar_state(corners: list[tuple[float, float, float]], t: float) -> tuple[float, float]:
+    """s and s_dot of a trapezoidal profile at time t (constant acceleration between corners)."""
+    last = len(corners) - 2
+    for index, ((t_a, s_a, v_a), (t_b, _, v_b)) in enumerate(
+            zip(corners[:-1], corners[1:], strict=True)):
+        if t <= t_b or index == last:
+            tau = min(max(t - t_a, 0.0), t_b - t_a)
+            accel = (v_b - v_a) / (t_b - t_a)
+            return min(s_a + v_a * tau + 0.5 * accel * tau * tau, 1.0), v_a + accel * tau
+    return 1.0, 0.0
+
+
+def _enforce_limits(trajectory: PiecewisePolynomial, limits: JointLimits) -> PiecewisePolynomial:
+    """Stretches time (in place) just enough that the exact peak rates keep the limits."""
+    peak_v, peak_a = max_rates(trajectory)
+    ratio = max(float(np.max(peak_v / limits.velocity)),
+                math.sqrt(float(np.max(peak_a / limits.acceleration))))
+    if ratio > 1.0 + 1e-9:
+        trajectory.ScaleTime(ratio * (1.0 + 1e-9))
+    return trajectory
+
+
+def max_rates(trajectory: PiecewisePolynomial) -> tuple[np.ndarray, np.ndarray]:
+    """Exact per-row peaks of |q_dot| and |q_ddot| of a trajectory of degree <= 3.
+
+    From the segments' coefficients: q_ddot is linear in each segment (peaks at its
+    ends), q_dot quadratic (peaks at its ends or where q_ddot vanishes).
+    """
+    rows = trajectory.rows()
+    peak_v, peak_a = np.zeros(rows), np.zeros(rows)
+    for segment in range(trajectory.get_number_of_segments()):
+        if trajectory.getSegmentPolynomialDegree(segment) > 3:
+            raise ValueError("max_rates: needs polynomials of degree <= 3")
+        h = trajectory.duration(segment)
+        for row in range(rows):
+            c = np.zeros(4)
+            coefficients = trajectory.getPolynomial(segment, row, 0).GetCoefficients()
+            c[:len(coefficients)] = coefficients
+            taus = [0.0, h]
+            if c[3] != 0.0 and 0.0 < -c[2] / (3 * c[3]) < h:
+                taus.append(-c[2] / (3 * c[3]))
+            peak_v[row] = max(peak_v[row], *(abs(c[1] + 2 * c[2] * t + 3 * c[3] * t * t)
+                                             for t in taus))
+            peak_a[row] = max(peak_a[row], abs(2 * c[2]), abs(2 * c[2] + 6 * c[3] * h))
+    return peak_v, peak_a
+
+
+def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: Trajectory, *,
+                    robot: ModelInstanceIndex, samples: int,
+                    ignore_bodies: Sequence[RigidBody] = (), min_distance: float = 0.0
+                    ) -> float | None:
+    """The first of ``samples`` evenly spaced times at which the robot is in collision.
+
+    In collision: closer than min_distance to the environment or an object (other
+    than ignore_bodies), or penetrating itself (non-adjacent links). Pairs that do
+    not involve the robot are not considered. The context's robot positions are
+    restored afterwards. Returns None when every sample is clear.
+    """
+    robot_ids = robot_geometries(plant, robot)
+    ignore = collision_geometries(plant, ignore_bodies)
+    q_saved = plant.GetPositions(plant_context, robot).copy()
+    max_distance = max(min_distance, SELF_MIN_DISTANCE_M)
+    try:
+        for t in np.linspace(trajectory.start_time(), trajectory.end_time(), max(samples, 2)):
+            plant.SetPositions(plant_context, robot, trajectory.value(t).ravel())
+            query = plant.get_geometry_query_input_port().Eval(plant_context)
+            for pair, is_self in robot_distance_pairs(query, robot_geometries=robot_ids,
+                                                      max_distance=max_distance,
+                                                      ignore_geometries=ignore):
+                if pair.distance < (SELF_MIN_DISTANCE_M if is_self else min_distance):
+                    return float(t)
+    finally:
+        plant.SetPositions(plant_context, robot, q_saved)
+    return None

@@ -1,0 +1,197 @@
+"""Joint moves, straight tip lines and collision checks of trajectories."""
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+
+from planning.ik import SuctionIk
+from planning.trajectory import (
+    JointLimits,
+    first_collision,
+    max_rates,
+    plan_joint_move,
+    plan_straight_line,
+)
+from station.build import TIP_FRAME, build_station
+from station.scenario import load_scenario
+from tests.conftest import CYLINDERS
+
+DOWN = np.array([0.0, 0.0, -1.0])
+LIMITS = JointLimits()
+
+
+def assert_keeps_limits(trajectory, limits: JointLimits, *, samples: int = 4001) -> None:
+    times = np.linspace(trajectory.start_time(), trajectory.end_time(), samples)
+    qdot = trajectory.derivative(1).vector_values(times)
+    qddot = trajectory.derivative(2).vector_values(times)
+    assert np.all(np.abs(qdot) <= limits.velocity[:, None] * (1 + 1e-3))
+    assert np.all(np.abs(qddot) <= limits.acceleration[:, None] * (1 + 1e-2))
+
+
+def assert_rest_to_rest(trajectory, q_start: np.ndarray, q_end: np.ndarray | None) -> None:
+    assert trajectory.start_time() == 0.0
+    np.testing.assert_allclose(trajectory.value(0.0).ravel(), q_start, atol=1e-9)
+    if q_end is not None:
+        np.testing.assert_allclose(trajectory.value(trajectory.end_time()).ravel(), q_end,
+                                   atol=1e-9)
+    for t in (trajectory.start_time(), trajectory.end_time()):
+        np.testing.assert_allclose(trajectory.EvalDerivative(t, 1).ravel(), 0.0, atol=1e-9)
+
+
+def minimum_time(distance: float, v: float, a: float) -> float:
+    """The fastest rest-to-rest move of one joint: a trapezoid, or a triangle when short."""
+    if distance >= v * v / a:
+        return distance / v + v / a
+    return 2.0 * math.sqrt(distance / a)
+
+
+@pytest.mark.parametrize("distance", [0.3, 1.0, 2.5])
+def test_single_joint_move_takes_the_minimum_time(distance):
+    q_start = np.array([0.0, -1.0, 1.0, 0.0, 0.5, 0.0])
+    q_goal = q_start.copy()
+    q_goal[2] -= distance
+    trajectory = plan_joint_move(q_start, q_goal, limits=LIMITS)
+    assert_rest_to_rest(trajectory, q_start, q_goal)
+    assert_keeps_limits(trajectory, LIMITS)
+    fastest = minimum_time(distance, math.pi, 8.0)
+    assert fastest * (1 - 1e-6) <= trajectory.end_time() <= fastest * 1.1
+
+
+def test_multi_joint_move_through_a_via_point_keeps_per_joint_limits():
+    limits = JointLimits(velocity=[3.0, 2.0, 2.5, 4.0, 4.0, 5.0],
+                         acceleration=[6.0, 5.0, 8.0, 10.0, 10.0, 12.0])
+    q_start = np.array([0.0, -1.85, 1.55, 0.0, 0.8, 0.0])
+    via = np.array([0.3, -1.2, 1.0, 0.2, 0.9, 0.5])
+    q_goal = np.array([1.2, 0.3, 0.2, -0.4, 1.2, -1.0])
+    trajectory = plan_joint_move(q_start, q_goal, limits=limits, via=[via])
+    assert_rest_to_rest(trajectory, q_start, q_goal)
+    assert_keeps_limits(trajectory, limits)
+    times = np.linspace(0.0, trajectory.end_time(), 4001)
+    closest = np.min(np.linalg.norm(trajectory.vector_values(times) - via[:, None], axis=0))
+    assert closest < 1e-3
+    # No slower than the two segments each at their own minimum time.
+    direct = (plan_joint_move(q_start, via, limits=limits).end_time()
+              + plan_joint_move(via, q_goal, limits=limits).end_time())
+    assert trajectory.end_time() == pytest.approx(direct, rel=1e-9)
+
+
+def test_exact_peak_rates_match_dense_samples():
+    trajectory = plan_joint_move(np.zeros(6), np.array([0.5, -0.2, 1.0, 0.0, 0.3, 2.0]),
+                                 limits=LIMITS)
+    peak_v, peak_a = max_rates(trajectory)
+    times = np.linspace(0.0, trajectory.end_time(), 20001)
+    sampled_v = np.max(np.abs(trajectory.derivative(1).vector_values(times)), axis=1)
+    np.testing.assert_allclose(peak_v, sampled_v, rtol=1e-3, atol=1e-9)
+    assert np.all(peak_a <= LIMITS.acceleration * (1 + 1e-9))
+
+
+def test_a_move_to_where_it_is_is_a_short_hold():
+    q = np.array([0.1, -1.0, 1.0, 0.0, 0.5, 0.0])
+    trajectory = plan_joint_move(q, q, limits=LIMITS)
+    assert_rest_to_rest(trajectory, q, q)
+    assert trajectory.end_time() < 0.01
+
+
+def test_joint_limits_are_validated():
+    with pytest.raises(ValueError):
+        JointLimits(velocity=[1.0] * 6, acceleration=[1.0] * 5)
+    with pytest.raises(ValueError):
+        JointLimits(velocity=[1.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError):
+        plan_joint_move(np.zeros(5), np.ones(5), limits=LIMITS)
+
+
+class Scene:
+    """The station's plant, a planning context and an IK, cylinders parked out of the way."""
+
+    def __init__(self):
+        station = build_station(load_scenario(CYLINDERS))
+        self.plant = station.plant()
+        self.robot = station.handles.robot
+        self.cylinders = station.handles.cylinder_bodies
+        self.specs = station.handles.cylinders
+        self.context = station.CreateDefaultContext()
+        self.plant_context = self.plant.GetMyMutableContextFromRoot(self.context)
+        self.tip = self.plant.GetFrameByName(TIP_FRAME, self.robot)
+        for i, body in enumerate(self.cylinders):
+            self.plant.SetFreeBodyPose(self.plant_context, body,
+                                       RigidTransform([2.0 + 0.3 * i, 2.0, 0.5]))
+        self.home_q = self.plant.GetPositions(self.plant_context, self.robot).copy()
+        self.ik = SuctionIk(self.plant, robot=self.robot, tip_frame=self.tip,
+                            nominal_q=self.home_q)
+
+    def solve(self, p_WS, **kwargs) -> np.ndarray:
+        solution = self.ik.solve(self.plant_context, p_WS=np.asarray(p_WS), z_W=DOWN, **kwargs)
+        assert solution.success, solution
+        return solution.q
+
+    def tip_position(self, q: np.ndarray) -> np.ndarray:
+        self.plant.SetPositions(self.plant_context, self.robot, q)
+        return self.tip.CalcPoseInWorld(self.plant_context).translation()
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene()
+
+
+def test_straight_descent_keeps_the_tip_on_the_line(scene):
+    p_start, p_end = np.array([0.31, 0.04, 0.11]), np.array([0.31, 0.04, 0.04])
+    q_start = scene.solve(p_start)
+    line = plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start,
+                              p_end_W=p_end, z_W=DOWN, q_start=q_start, limits=LIMITS)
+    assert line is not None
+    assert_rest_to_rest(line, q_start, None)
+    assert_keeps_limits(line, LIMITS)
+    direction = (p_end - p_start) / np.linalg.norm(p_end - p_start)
+    deviations = []
+    for t in np.linspace(0.0, line.end_time(), 400):
+        offset = scene.tip_position(line.value(t).ravel()) - p_start
+        deviations.append(np.linalg.norm(offset - (offset @ direction) * direction))
+        assert -1e-3 <= offset @ direction <= np.linalg.norm(p_end - p_start) + 1e-3
+    assert max(deviations) < 2e-3
+    np.testing.assert_allclose(scene.tip_position(line.value(line.end_time()).ravel()), p_end,
+                               atol=1e-3)
+
+
+def test_straight_line_into_the_table_fails(scene):
+    p_start = np.array([0.30, 0.0, 0.06])
+    line = plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start,
+                              p_end_W=np.array([0.30, 0.0, -0.04]), z_W=DOWN,
+                              q_start=scene.solve(p_start), limits=LIMITS, samples=5)
+    assert line is None
+
+
+def test_first_collision_finds_the_tote_wall(scene):
+    inside = scene.solve([0.30, 0.0, 0.06])
+    outside = scene.solve([0.30, 0.26, 0.06])  # beyond the tote's +y wall, as low
+    through_wall = plan_joint_move(inside, outside, limits=LIMITS)
+    t = first_collision(scene.plant, scene.plant_context, through_wall, robot=scene.robot,
+                        samples=60)
+    assert t is not None and 0.0 < t < through_wall.end_time()
+    over_wall = plan_joint_move(inside, outside, limits=LIMITS,
+                                via=[scene.solve([0.30, 0.0, 0.22]),
+                                     scene.solve([0.30, 0.26, 0.22])])
+    assert first_collision(scene.plant, scene.plant_context, over_wall, robot=scene.robot,
+                           samples=60) is None
+
+
+def test_first_collision_ignores_the_target_and_restores_the_context(scene):
+    target, top = scene.cylinders[0], 0.09
+    scene.plant.SetFreeBodyPose(scene.plant_context, target,
+                                RigidTransform([0.30, 0.0, top - scene.specs[0].length / 2]))
+    try:
+        above = scene.solve([0.30, 0.0, top + 0.06])
+        # Pressed 5 mm into the top face, as a descend with overshoot ends.
+        on_top = scene.solve([0.30, 0.0, top - 0.005], ignore_bodies=[target])
+        before = scene.plant.GetPositions(scene.plant_context).copy()
+        press = plan_joint_move(above, on_top, limits=LIMITS)
+        assert first_collision(scene.plant, scene.plant_context, press, robot=scene.robot,
+                               samples=30, ignore_bodies=[target]) is None
+        assert first_collision(scene.plant, scene.plant_context, press, robot=scene.robot,
+                               samples=30) is not None
+        np.testing.assert_array_equal(scene.plant.GetPositions(scene.plant_context), before)
+    finally:
+        scene.plant.SetFreeBodyPose(scene.plant_context, target, RigidTransform([2.0, 2.0, 0.5]))

@@ -145,6 +145,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             _Plan(trajectory=hold)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._config.update_period_s, 0.0,
                                                     self._update)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)  # For tests.
         self.DeclareVectorOutputPort("desired_state", 2 * self._nq, self._calc_desired_state,
                                      prerequisites_of_calc={self.all_state_ticket(),
                                                             self.time_ticket()})

@@ -1,0 +1,200 @@
+"""PickAndPlaceSupervisor alone: its transitions with fixed inputs and forced updates."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+
+from perception.candidates import SuctionCandidate
+from planning.pick_and_place import PickAndPlaceSupervisor, TaskConfig
+from station.build import TIP_FRAME, build_station
+from station.scenario import load_scenario
+from station.summary import bin_region
+from tests.conftest import CYLINDERS
+
+FLOOR_Z = 0.01
+START = 1.0
+
+
+@dataclass
+class FakeSuction:
+    sealed: bool = False
+    body_index: int | None = None
+
+
+@pytest.fixture(scope="module")
+def rig():
+    scenario = load_scenario(CYLINDERS)
+    scenario.clutter.count = 2
+    station = build_station(scenario)
+    return scenario, station
+
+
+def _make(rig, *, task: TaskConfig | None = None):
+    scenario, station = rig
+    plant = station.plant()
+    handles = station.handles
+    supervisor = PickAndPlaceSupervisor(
+        plant, planning_context=plant.GetMyMutableContextFromRoot(station.CreateDefaultContext()),
+        robot=handles.robot, tip_frame=plant.GetFrameByName(TIP_FRAME, handles.robot),
+        object_bodies=handles.cylinder_bodies, tote=bin_region(scenario.bin),
+        drop_bin=bin_region(scenario.drop_bin), home_q=scenario.robot.home_positions,
+        start_time_s=START, config=scenario.planner, task=task or scenario.task)
+    context = supervisor.CreateDefaultContext()
+    supervisor.robot_state_input_port().FixValue(context, np.zeros(12))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    supervisor.candidates_input_port().FixValue(context, [])
+    return supervisor, context
+
+
+def _poses(rig, object_positions: list[list[float]]) -> list[RigidTransform]:
+    """Body poses with each cylinder standing at the given centre."""
+    _, station = rig
+    plant = station.plant()
+    context = plant.CreateDefaultContext()
+    for body, p in zip(station.handles.cylinder_bodies, object_positions, strict=True):
+        plant.SetFreeBodyPose(context, body, RigidTransform(p))
+    return plant.get_body_poses_output_port().Eval(context)
+
+
+def _standing_scene(rig):
+    """Cylinder 0 standing in the tote centre, cylinder 1 far away; and its top candidate."""
+    _, station = rig
+    spec = station.handles.cylinders[0]
+    centre = [0.30, 0.0, FLOOR_Z + spec.length / 2]
+    poses = _poses(rig, [centre, [2.0, 2.0, 0.5]])
+    top = SuctionCandidate(p_W=[0.30, 0.0, FLOOR_Z + spec.length], n_W=[0, 0, 1], score=1.0)
+    return poses, top
+
+
+def _step_until(supervisor, context, modes: set[str], *, limit_s: float = 10.0) -> float:
+    """Runs the supervisor's update every period until it reaches one of the modes."""
+    t = context.get_time()
+    end = t + limit_s
+    while t < end:
+        t = round(t + 0.01, 6)
+        context.SetTime(t)
+        supervisor.ExecuteForcedEvents(context)
+        if supervisor.status(context)[0] in modes:
+            return t
+    raise AssertionError(f"never reached {modes}; stuck in {supervisor.status(context)}")
+
+
+def _tip(rig, q: np.ndarray) -> np.ndarray:
+    _, station = rig
+    plant = station.plant()
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, station.handles.robot, q)
+    return plant.GetFrameByName(TIP_FRAME).CalcPoseInWorld(context).translation()
+
+
+def test_waits_for_the_start_then_approaches_the_candidate(rig):
+    supervisor, context = _make(rig)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, [top])
+    context.SetTime(0.5)
+    supervisor.ExecuteForcedEvents(context)
+    assert supervisor.status(context)[0] == "wait"
+    _step_until(supervisor, context, {"approach"})
+    # At the end of the approach the tip is at the pre-grasp, straight above the point.
+    t_descend = _step_until(supervisor, context, {"descend"})
+    context.SetTime(t_descend)
+    desired = supervisor.desired_state_output_port().Eval(context)
+    standoff = supervisor._config.pregrasp_standoff_m
+    np.testing.assert_allclose(_tip(rig, desired[:6]), top.p_W + [0, 0, standoff], atol=2e-3)
+    assert supervisor.vacuum_command_output_port().Eval(context)[0] == 1.0
+
+
+def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
+    scenario, station = rig
+    supervisor, context = _make(rig)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, [top])
+    context.SetTime(START)
+    _step_until(supervisor, context, {"descend"})
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    for mode in ("seal_wait", "lift", "carry", "release"):
+        _step_until(supervisor, context, {mode})
+    assert supervisor.vacuum_command_output_port().Eval(context)[0] == 0.0
+    # The object is now in the drop bin.
+    drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [drop, [2, 2, 0.5]]))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    _step_until(supervisor, context, {"done"})  # Tote empty after the delivery.
+    (attempt,) = supervisor.attempts(context)
+    assert attempt["outcome"] == "success"
+    assert attempt["object"] == station.handles.cylinders[0].name
+    assert attempt["end_s"] > attempt["start_s"]
+    assert supervisor.status(context) == ("done", "tote_empty")
+
+
+def test_object_lost_on_the_way_is_dropped(rig):
+    _, station = rig
+    supervisor, context = _make(rig)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, [top])
+    context.SetTime(START)
+    _step_until(supervisor, context, {"descend"})
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    _step_until(supervisor, context, {"lift"})
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())  # Seal lost.
+    _step_until(supervisor, context, {"capture", "approach"})
+    assert supervisor.attempts(context)[0]["outcome"] == "dropped"
+
+
+def test_no_seal_retreats_and_suppresses_the_point(rig):
+    supervisor, context = _make(rig)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, [top])
+    context.SetTime(START)
+    _step_until(supervisor, context, {"retreat"})
+    assert supervisor.attempts(context)[0]["outcome"] == "no_seal"
+    assert supervisor.vacuum_command_output_port().Eval(context)[0] == 0.0
+    _step_until(supervisor, context, {"capture"})
+    _step_until(supervisor, context, {"capture", "approach"}, limit_s=0.05)
+    # The same point again is suppressed: nothing left to try.
+    assert supervisor.attempts(context)[-1]["outcome"] == "no_candidate"
+
+
+def test_unreachable_candidate_is_reported(rig):
+    supervisor, context = _make(rig)
+    poses, _ = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    inside_floor = SuctionCandidate(p_W=[0.25, 0.1, FLOOR_Z - 0.008], n_W=[0, 0, 1], score=1)
+    supervisor.candidates_input_port().FixValue(context, [inside_floor])
+    context.SetTime(START)
+    supervisor.ExecuteForcedEvents(context)  # wait -> capture
+    supervisor.ExecuteForcedEvents(context)
+    (attempt,) = supervisor.attempts(context)
+    assert attempt["outcome"] == "unreachable"
+
+
+def test_stops_when_nothing_is_pickable(rig):
+    supervisor, context = _make(rig, task=TaskConfig(max_consecutive_failures=3))
+    poses, _ = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    context.SetTime(START)
+    t = _step_until(supervisor, context, {"done"})
+    assert supervisor.status(context) == ("done", "nothing_pickable")
+    outcomes = [a["outcome"] for a in supervisor.attempts(context)]
+    assert outcomes == ["no_candidate"] * 3
+    # It waited between captures instead of spinning.
+    assert t - START >= 2 * supervisor._config.recapture_wait_s
+
+
+def test_stops_at_max_attempts(rig):
+    supervisor, context = _make(rig, task=TaskConfig(max_attempts=2,
+                                                     max_consecutive_failures=10))
+    poses, _ = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    context.SetTime(START)
+    _step_until(supervisor, context, {"done"})
+    assert supervisor.status(context) == ("done", "max_attempts")
+    assert len(supervisor.attempts(context)) == 2

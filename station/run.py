@@ -52,7 +52,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = True) -> dict:
+def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = True,
+        progress: bool = True) -> dict:
     """Simulates the scenario: clutter settles, then the task phase; writes the outputs."""
     builder = DiagramBuilder()
     station: StationDiagram = builder.AddSystem(build_station(scenario))
@@ -73,14 +74,16 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     settle = scenario.clutter.settle_time
     end = settle + scenario.simulation_duration
     wall_start = time.perf_counter()
-    _advance_with_progress(simulator, settle, label="settling clutter", wall_start=wall_start)
+    _advance_with_progress(simulator, settle, label="settling", wall_start=wall_start,
+                           show=progress)
     station_context = station.GetMyContextFromRoot(simulator.get_context())
     rgb = station.GetOutputPort("camera.rgb_image").Eval(station_context).data
     depth = station.GetOutputPort("camera.depth_image").Eval(station_context).data
     supervisor_context = supervisor.GetMyContextFromRoot(simulator.get_context())
     _advance_with_progress(simulator, end, label="task", wall_start=wall_start,
                            stop=lambda: supervisor.status(supervisor_context)[0] == "done",
-                           describe=lambda: _describe_progress(supervisor, supervisor_context))
+                           describe=lambda: _describe_progress(supervisor, supervisor_context),
+                           show=progress)
     wall = time.perf_counter() - wall_start
 
     out.mkdir(parents=True, exist_ok=True)
@@ -127,7 +130,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
 
 def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
                            wall_start: float, step: float = 0.1,
-                           stop=lambda: False, describe=lambda: "") -> None:
+                           stop=lambda: False, describe=lambda: "", show: bool = True) -> None:
     """Advances the simulator in small steps, printing one updating progress line.
 
     Stops early, half a second after ``stop()`` turns true.
@@ -140,12 +143,15 @@ def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
         if stop_at is not None and context.get_time() >= stop_at - 1e-9:
             break
         simulator.AdvanceTo(min(until, context.get_time() + step))
+        if not show:
+            continue
         wall = time.perf_counter() - wall_start
         rate = context.get_time() / wall if wall > 0 else 0.0
         print(f"\r{label:<10} sim {context.get_time():6.2f} / {until:6.2f} s  "
               f"realtime factor {rate:5.2f}  {describe():<40}", end="", file=sys.stderr,
               flush=True)
-    print(file=sys.stderr)
+    if show:
+        print(file=sys.stderr)
 
 
 def _describe_progress(supervisor, context) -> str:

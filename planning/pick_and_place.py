@@ -24,7 +24,12 @@ from pydrake.trajectories import PiecewisePolynomial, Trajectory
 from perception.candidates import SuctionCandidate
 from planning.ik import IkOptions, SuctionIk
 from planning.regions import BinRegion
-from planning.trajectory import JointLimits, plan_joint_move, plan_straight_line
+from planning.trajectory import (
+    JointLimits,
+    first_collision,
+    plan_joint_move,
+    plan_straight_line,
+)
 
 _DOWN = np.array([0.0, 0.0, -1.0])
 
@@ -356,21 +361,52 @@ class PickAndPlaceSupervisor(LeafSystem):
             q_start=pre.q, limits=self._limits, ignore_bodies=ignore)
         if descend is None:
             return None
-        approach = plan_joint_move(q_now, pre.q, limits=self._limits)
+        approach = self._free_joint_move(q_now, pre.q, ignore=ignore,
+                                         over_W=candidate.p_W)
+        if approach is None:
+            return None
         return approach, descend, body
 
+    def _free_joint_move(self, q_start: np.ndarray, q_goal: np.ndarray, *,
+                         ignore: tuple = (), over_W: np.ndarray) -> Trajectory | None:
+        """A joint move checked for collisions at samples; through a high waypoint over
+        ``over_W`` when the direct move would hit something; None if both do."""
+        direct = plan_joint_move(q_start, q_goal, limits=self._limits)
+        if self._collides(direct, ignore):
+            high = self._ik.solve(self._planning_context,
+                                  p_WS=np.array([over_W[0], over_W[1], self._tote.X_WB.
+                                                 translation()[2] + self._tote.rim_z + 0.15]),
+                                  z_W=_DOWN, q_seed=q_goal, check_collisions=True)
+            if not high.success:
+                return None
+            direct = plan_joint_move(q_start, q_goal, limits=self._limits, via=[high.q])
+            if self._collides(direct, ignore):
+                return None
+        return direct
+
+    def _collides(self, trajectory: Trajectory, ignore: tuple) -> bool:
+        samples = max(10, int(trajectory.end_time() / 0.02))
+        return first_collision(self._plant, self._planning_context, trajectory,
+                               robot=self._robot, samples=samples,
+                               ignore_bodies=ignore) is not None
+
     def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
+        """Straight back out along the cup axis; if that fails, straight up."""
         start = time.perf_counter()
         self._sync_planning_context(context, self._poses.Eval(context))
         q_now = self._hold_q(plan, t)
         X_WT = self._tip_pose(q_now)
         z_W = X_WT.rotation().matrix()[:, 2]
         p_start = X_WT.translation()
-        p_end = p_start - self._config.lift_height_m * z_W
         ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
-        lift = plan_straight_line(self._ik, self._planning_context, p_start_W=p_start,
-                                  p_end_W=p_end, z_W=z_W, q_start=q_now, limits=self._limits,
-                                  ignore_bodies=ignore)
+        lift = None
+        for direction in (-z_W, -_DOWN):
+            lift = plan_straight_line(
+                self._ik, self._planning_context, p_start_W=p_start,
+                p_end_W=p_start + self._config.lift_height_m * direction, z_W=z_W,
+                q_start=q_now, limits=self._limits, ignore_bodies=ignore)
+            if lift is not None:
+                break
         self.planning_times_s.append(time.perf_counter() - start)
         return lift
 

@@ -23,9 +23,9 @@ bin:                              # the tote the objects are picked from
 
 drop_bin:
   pose:
-    translation: [0.02, 0.33, 0.0]
-  inner_size: [0.18, 0.16]
-  wall_height: 0.08
+    translation: [0.0, 0.34, 0.0]
+  inner_size: [0.24, 0.22]
+  wall_height: 0.10
 
 clutter:
   count: 10

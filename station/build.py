@@ -45,12 +45,16 @@ ROBOT_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wr
 TIP_FRAME = "suction_tip"
 
 _TABLE_SDF = """<?xml version="1.0"?>
-<sdf version="1.9"><model name="table"><static>true</static><link name="table">
+<sdf version="1.9" xmlns:drake="http://drake.mit.edu">
+<model name="table"><static>true</static><link name="table">
   <visual name="visual"><pose>0.15 0.1 -0.025 0 0 0</pose>
     <geometry><box><size>1.2 1.0 0.05</size></box></geometry>
     <material><diffuse>0.55 0.45 0.35 1</diffuse></material></visual>
-  <collision name="collision"><pose>0.15 0.1 -0.025 0 0 0</pose>
-    <geometry><box><size>1.2 1.0 0.05</size></box></geometry></collision>
+  <collision name="collision"><pose>0.15 0.1 -0.05 0 0 0</pose>
+    <geometry><box><size>1.2 1.0 0.1</size></box></geometry>
+    <drake:proximity_properties><drake:rigid_hydroelastic/>
+      <drake:mu_dynamic>0.5</drake:mu_dynamic><drake:mu_static>0.5</drake:mu_static>
+    </drake:proximity_properties></collision>
 </link></model></sdf>"""
 
 

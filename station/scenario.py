@@ -177,7 +177,7 @@ class Scenario:
     robot: RobotConfig = field(default_factory=RobotConfig)
     bin: BinConfig = field(default_factory=BinConfig)
     drop_bin: BinConfig = field(default_factory=lambda: BinConfig(
-        pose=_transform([0.02, 0.33, 0.0]), inner_size=[0.18, 0.16], wall_height=0.08,
+        pose=_transform([0.0, 0.34, 0.0]), inner_size=[0.24, 0.22], wall_height=0.10,
         color=[0.55, 0.55, 0.55, 1.0]))
     clutter: ClutterConfig = field(default_factory=ClutterConfig)
     camera: CameraSection = field(default_factory=CameraSection)

@@ -1,6 +1,6 @@
 """Planning speed on the station: IK over tote points and the planning of whole picks.
 
-    python -m planning.bench_ik [scenarios/cylinders.yaml] [--points 100]
+    python -m station.bench_planning [scenarios/cylinders.yaml] [--points 100]
 
 Prints Markdown: IK solve times over random tote points (vertical approach, the
 clutter parked out of the way), then the planning time of a full pick of every
@@ -25,6 +25,9 @@ from pydrake.systems.framework import Context
 
 from planning.ik import SuctionIk
 from planning.trajectory import JointLimits, first_collision, plan_joint_move, plan_straight_line
+from station.build import TIP_FRAME, build_station, home_desired_state
+from station.errors import ScenarioError
+from station.scenario import load_scenario
 
 DOWN = np.array([0.0, 0.0, -1.0])
 STANDOFF_M = 0.06
@@ -114,11 +117,8 @@ def _ms(values: list[float]) -> str:
 def main(argv: list[str] | None = None) -> int:
     from pydrake.systems.analysis import Simulator
 
-    from station.build import TIP_FRAME, build_station, home_desired_state
-    from station.errors import ScenarioError
-    from station.scenario import load_scenario
 
-    parser = argparse.ArgumentParser(prog="python -m planning.bench_ik", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m station.bench_planning", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scenario", nargs="?", default="scenarios/cylinders.yaml")
     parser.add_argument("--points", type=int, default=100)

@@ -1,0 +1,39 @@
+"""The closed loop with oracle candidates: the supervisor clears the tote in simulation."""
+
+import pytest
+
+from station.run import run
+from station.scenario import load_scenario
+from tests.conftest import CYLINDERS
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory):
+    scenario = load_scenario(CYLINDERS)
+    assert scenario.detector.source == "oracle"
+    return run(scenario, scenario_path=str(CYLINDERS), out=tmp_path_factory.mktemp("episode"),
+               replay=False, progress=False)
+
+
+def test_oracle_clears_at_least_nine_of_ten(episode):
+    assert episode["picked"] >= 9, episode["attempts"]
+    assert episode["stopped"] in ("tote_empty", "nothing_pickable")
+
+
+def test_attempts_are_logged_with_outcomes(episode):
+    attempts = episode["attempts"]
+    assert sum(a["outcome"] == "success" for a in attempts) == episode["picked"]
+    for a in attempts:
+        assert a["end_s"] >= a["start_s"]
+        assert a["outcome"] in {"success", "no_candidate", "unreachable", "no_seal", "dropped",
+                                "missed_drop_bin"}
+        if a["outcome"] == "success":
+            assert a["object"] and len(a["target_p_W"]) == 3
+    # Seals and releases are in the event log, one pair per successful pick at least.
+    seals = [e for e in episode["events"] if e["event"] == "seal"]
+    assert len(seals) >= episode["picked"]
+
+
+def test_cycle_time_is_within_the_target(episode):
+    cycles = [a["end_s"] - a["start_s"] for a in episode["attempts"] if a["outcome"] == "success"]
+    assert sum(cycles) / len(cycles) < 6.0  # 600 picks per hour.

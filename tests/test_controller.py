@@ -22,7 +22,9 @@ def test_oracle_clears_at_least_nine_of_ten(episode):
 
 def test_attempts_are_logged_with_outcomes(episode):
     attempts = episode["attempts"]
-    assert sum(a["outcome"] == "success" for a in attempts) == episode["picked"]
+    location = {o["name"]: o["location"] for o in episode["objects"]}
+    delivered = [a["object"] for a in attempts if a["outcome"] == "success"]
+    assert len(delivered) >= 8 and all(location[name] == "drop_bin" for name in delivered)
     for a in attempts:
         assert a["end_s"] >= a["start_s"]
         assert a["outcome"] in {"success", "no_candidate", "unreachable", "no_seal", "dropped",

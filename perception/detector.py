@@ -1,0 +1,173 @@
+"""The U-net suction point detector as a Drake LeafSystem."""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Context, LeafSystem, ValueProducer
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
+
+from perception.candidates import SuctionCandidate
+from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode
+from perception.postprocess import overlay_probability, select_candidates
+from perception.unet import load_weights
+
+
+@dataclass
+class DetectorResult:
+    """One inference: the 64x64 probabilities, their crop and the candidates."""
+
+    prob: np.ndarray = field(default_factory=lambda: np.zeros((OUTPUT_SIZE, OUTPUT_SIZE),
+                                                              dtype=np.float32))
+    crop: Crop | None = None
+    candidates: list[SuctionCandidate] = field(default_factory=list)
+
+
+class SuctionPointDetector(LeafSystem):
+    """Predicts suction points from an RGB-D frame with the Table 1 U-net.
+
+    .. pydrake_system::
+
+        name: SuctionPointDetector
+        input_ports:
+        - color_image
+        - depth_image
+        - X_WC
+        output_ports:
+        - candidates
+        - probability_map
+
+    ``color_image`` is an ImageRgba8U, ``depth_image`` an ImageDepth32F in
+    metres (0, NaN or inf mean no depth, both registered to the same
+    intrinsics), ``X_WC`` an abstract RigidTransform (the camera in the world,
+    Drake's camera frame). ``candidates`` is an abstract
+    list[SuctionCandidate] in the world frame, best first (possibly empty);
+    ``probability_map`` is the colour image with the map overlaid (for
+    replays).
+
+    Inference is a cache entry that depends only on the three input ports, so
+    it runs once per new frame when an output is evaluated, never on time or
+    state changes; both outputs share it.
+    """
+
+    def __init__(self, *, weights_path: str | Path, K: np.ndarray | None = None,
+                 intrinsics: CameraInfo | None = None, workspace_min_W: np.ndarray,
+                 workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
+                 nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
+                 min_score: float = 0.0):
+        super().__init__()
+        if (K is None) == (intrinsics is None):
+            raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
+        if intrinsics is not None:
+            K = intrinsics.intrinsic_matrix()
+            width, height = intrinsics.width(), intrinsics.height()
+        else:
+            K = np.asarray(K, dtype=float)
+            if K.shape != (3, 3):
+                raise ValueError(f"expected a 3x3 K, got shape {K.shape}")
+            width = int(round(2 * (K[0, 2] + 0.5)))
+            height = int(round(2 * (K[1, 2] + 0.5)))
+        self._K = np.asarray(K, dtype=float)
+        self._workspace = (np.asarray(workspace_min_W, dtype=float).reshape(3),
+                           np.asarray(workspace_max_W, dtype=float).reshape(3))
+        if not np.all(self._workspace[1] > self._workspace[0]):
+            raise ValueError("expected workspace_min_W < workspace_max_W")
+        if not cup_radius_m > 0 or top_k < 1 or not nms_radius_m >= 0:
+            raise ValueError("expected cup_radius_m > 0, top_k >= 1 and nms_radius_m >= 0")
+        self._cup_radius_m = float(cup_radius_m)
+        self._top_k = int(top_k)
+        self._nms_radius_m = float(nms_radius_m)
+        self._min_score = float(min_score)
+        self._device = torch.device(device)
+        self._model, self._mode, self._meta = load_weights(weights_path, mode=mode,
+                                                           device=device)
+        self._num_inferences = 0
+
+        self._color = self.DeclareAbstractInputPort(
+            "color_image", AbstractValue.Make(ImageRgba8U(width, height)))
+        self._depth = self.DeclareAbstractInputPort(
+            "depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
+        self._X_WC = self.DeclareAbstractInputPort("X_WC", AbstractValue.Make(RigidTransform()))
+        inputs = {self.input_port_ticket(port.get_index())
+                  for port in (self._color, self._depth, self._X_WC)}
+        self._inference = self.DeclareCacheEntry(
+            "inference", ValueProducer(allocate=lambda: AbstractValue.Make(DetectorResult()),
+                                       calc=self._calc_inference),
+            prerequisites_of_calc=inputs)
+        on_inference = {self._inference.ticket()}
+        self._candidates = self.DeclareAbstractOutputPort(
+            "candidates", lambda: AbstractValue.Make([]), self._calc_candidates,
+            prerequisites_of_calc=on_inference)
+        self._probability_map = self.DeclareAbstractOutputPort(
+            "probability_map", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
+            self._calc_probability_map, prerequisites_of_calc=on_inference)
+
+    # --- ports ---
+    def color_image_input_port(self):
+        return self._color
+
+    def depth_image_input_port(self):
+        return self._depth
+
+    def X_WC_input_port(self):
+        return self._X_WC
+
+    def candidates_output_port(self):
+        return self._candidates
+
+    def probability_map_output_port(self):
+        return self._probability_map
+
+    @property
+    def mode(self) -> str:
+        """The input encoding of the loaded weights."""
+        return self._mode
+
+    @property
+    def num_inferences(self) -> int:
+        """How many times the network has run (for tests and benchmarks)."""
+        return self._num_inferences
+
+    def eval_result(self, context: Context) -> DetectorResult:
+        """The cached inference for this context's frame."""
+        return self._inference.Eval(context)
+
+    # --- calculations ---
+    def _calc_inference(self, context: Context, value: AbstractValue) -> None:
+        rgb = self._color.Eval(context).data
+        depth = self._depth.Eval(context).data[:, :, 0]
+        X_WC = self._X_WC.Eval(context)
+        if rgb.shape[:2] != depth.shape:
+            raise ValueError(f"SuctionPointDetector: colour {rgb.shape[:2]} and depth "
+                             f"{depth.shape} image sizes differ")
+        crop = compute_crop(K=self._K, X_WC=X_WC, workspace_min_W=self._workspace[0],
+                            workspace_max_W=self._workspace[1], image_width=rgb.shape[1],
+                            image_height=rgb.shape[0])
+        x, _ = encode(rgb, depth, mode=self._mode, K=self._K, X_WC=X_WC,
+                      workspace_min_W=self._workspace[0], workspace_max_W=self._workspace[1],
+                      crop=crop)
+        with torch.inference_mode():
+            prob = self._model(torch.from_numpy(x)[None].to(self._device))
+        prob = prob[0, 0].cpu().numpy()
+        self._num_inferences += 1
+        candidates = select_candidates(
+            prob, crop=crop, depth=depth, K=self._K, X_WC=X_WC,
+            cup_radius_m=self._cup_radius_m, k=self._top_k, nms_radius_m=self._nms_radius_m,
+            workspace=self._workspace, min_score=self._min_score)
+        value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates))
+
+    def _calc_candidates(self, context: Context, output: AbstractValue) -> None:
+        output.set_value(list(self._inference.Eval(context).candidates))
+
+    def _calc_probability_map(self, context: Context, output: AbstractValue) -> None:
+        result = self._inference.Eval(context)
+        rgb = self._color.Eval(context).data
+        image = output.get_mutable_value()
+        h, w = rgb.shape[:2]
+        if (image.height(), image.width()) != (h, w):
+            image.resize(w, h)
+        image.mutable_data[:] = overlay_probability(rgb, result.prob, crop=result.crop,
+                                                    candidates=result.candidates)

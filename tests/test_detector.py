@@ -1,0 +1,198 @@
+"""Tests for perception.detector.SuctionPointDetector, alone: FixValue inputs, Eval outputs."""
+
+import numpy as np
+import pytest
+import torch
+from pydrake.math import RigidTransform
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
+
+from perception.bench_detector import (
+    WORKSPACE_MAX_W,
+    WORKSPACE_MIN_W,
+    make_red_threshold_model,
+    render_discs,
+    synthetic_camera,
+)
+from perception.candidates import SuctionCandidate
+from perception.detector import SuctionPointDetector
+from perception.encoding import PerceptionError
+from perception.unet import SuctionUNet, save_weights
+
+DISC = (0.04, -0.03, 0.06, 0.035)  # x, y, top z, radius (m)
+CUP_RADIUS = 0.01
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """A hand-set rgbpoints network: sigmoid(8 (R - 0.55)), highest where reddest."""
+    path = tmp_path_factory.mktemp("weights") / "red.pt"
+    save_weights(make_red_threshold_model(6, gain=8.0), path, mode="rgbpoints")
+    return path
+
+
+def _frame(tilt_rad: float = 0.15):
+    """(rgb, depth, K, X_WC): one disc on a grey floor, camera tilted.
+
+    The disc is reddest (R = 255) at its centre, fading to R = 153 at its rim.
+    """
+    K, X_WC = synthetic_camera(tilt_rad=tilt_rad)
+    depth, label = render_discs([DISC], K=K, X_WC=X_WC, width=640, height=480)
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    p_C = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T * depth[..., None]
+    p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+    r = np.hypot(p_W[..., 0] - DISC[0], p_W[..., 1] - DISC[1]) / DISC[3]
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    on = label == 0
+    rgb[on, 0] = np.clip(255 * (1 - 0.4 * r[on]), 0, 255).astype(np.uint8)
+    rgb[on, 1:] = 40
+    return rgb, depth, K, X_WC
+
+
+def _detector(weights, K, **kwargs) -> SuctionPointDetector:
+    return SuctionPointDetector(weights_path=weights, K=K, workspace_min_W=WORKSPACE_MIN_W,
+                                workspace_max_W=WORKSPACE_MAX_W, cup_radius_m=CUP_RADIUS,
+                                **kwargs)
+
+
+def _fix(detector, context, rgb, depth, X_WC) -> None:
+    color = ImageRgba8U(rgb.shape[1], rgb.shape[0])
+    color.mutable_data[:, :, :3] = rgb
+    color.mutable_data[:, :, 3] = 255
+    image = ImageDepth32F(depth.shape[1], depth.shape[0])
+    image.mutable_data[:, :, 0] = depth
+    detector.color_image_input_port().FixValue(context, color)
+    detector.depth_image_input_port().FixValue(context, image)
+    detector.X_WC_input_port().FixValue(context, RigidTransform(X_WC))
+
+
+def _assert_on_disc(candidate: SuctionCandidate) -> None:
+    r = np.hypot(candidate.p_W[0] - DISC[0], candidate.p_W[1] - DISC[1])
+    assert r < DISC[3]
+    assert candidate.p_W[2] == pytest.approx(DISC[2], abs=2e-3)
+
+
+def test_ports_and_docstring(weights):
+    rgb, depth, K, X_WC = _frame()
+    detector = _detector(weights, K)
+    names_in = [detector.get_input_port(i).get_name() for i in range(detector.num_input_ports())]
+    names_out = [detector.get_output_port(i).get_name()
+                 for i in range(detector.num_output_ports())]
+    assert names_in == ["color_image", "depth_image", "X_WC"]
+    assert names_out == ["candidates", "probability_map"]
+    assert ".. pydrake_system::" in SuctionPointDetector.__doc__
+    for name in names_in + names_out:
+        assert f"- {name}" in SuctionPointDetector.__doc__
+    assert detector.mode == "rgbpoints"
+
+
+def test_candidates_are_on_the_disc_in_the_world_frame(weights):
+    rgb, depth, K, X_WC = _frame()
+    # min_score leaves out the disc's rim, where the network (max-pooled) also fires.
+    detector = _detector(weights, K, top_k=3, nms_radius_m=0.02, min_score=0.8)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    candidates = detector.candidates_output_port().Eval(context)
+    assert 1 <= len(candidates) <= 3
+    assert all(isinstance(c, SuctionCandidate) for c in candidates)
+    best = candidates[0]
+    _assert_on_disc(best)
+    # The reddest pixel is the centre: one 64x64 grid pixel is about 5 mm here.
+    assert np.hypot(best.p_W[0] - DISC[0], best.p_W[1] - DISC[1]) < 0.006
+    for c in candidates:
+        _assert_on_disc(c)
+        assert np.dot(c.n_W, [0, 0, 1]) > 0.999  # flat top, normal up (toward the camera)
+        u, v = c.pixel
+        assert rgb[v, u, 0] > 153 and rgb[v, u, 1] == 40  # the pixel it came from is on the disc
+        assert c.score >= 0.8
+    for i, a in enumerate(candidates):
+        for b in candidates[i + 1:]:
+            assert np.linalg.norm(a.p_W - b.p_W) >= 0.02
+    image = detector.probability_map_output_port().Eval(context)
+    assert image.data.shape == (480, 640, 4)
+    assert np.all(image.data[:5, :5, :3] == 90)  # outside the crop: the colour image
+    assert np.any(image.data[200:280, 280:360, :3] != rgb[200:280, 280:360])
+
+
+def test_inference_runs_once_per_frame(weights):
+    rgb, depth, K, X_WC = _frame()
+    detector = _detector(weights, K)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    assert detector.num_inferences == 0  # nothing runs until an output is evaluated
+    first = detector.candidates_output_port().Eval(context)
+    detector.probability_map_output_port().Eval(context)
+    detector.candidates_output_port().Eval(context)
+    assert detector.num_inferences == 1  # both outputs share one cached inference
+    context.SetTime(3.0)
+    detector.candidates_output_port().Eval(context)
+    detector.probability_map_output_port().Eval(context)
+    assert detector.num_inferences == 1  # time does not invalidate it
+    _fix(detector, context, rgb, depth + 0.001, X_WC)
+    second = detector.candidates_output_port().Eval(context)
+    assert detector.num_inferences == 2
+    assert second[0].p_W[2] == pytest.approx(first[0].p_W[2] - 0.001 * np.cos(0.15), abs=3e-4)
+
+
+def test_nan_inf_and_zero_depth(weights):
+    rgb, depth, K, X_WC = _frame()
+    depth = depth.copy()
+    rng = np.random.default_rng(0)
+    depth[rng.random(depth.shape) < 0.05] = 0.0
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    depth[rng.random(depth.shape) < 0.05] = np.inf
+    depth[:40] = np.nan
+    detector = _detector(weights, K, min_score=0.8)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    candidates = detector.candidates_output_port().Eval(context)
+    assert candidates
+    for c in candidates:
+        assert np.all(np.isfinite(c.p_W)) and np.all(np.isfinite(c.n_W))
+        _assert_on_disc(c)
+        assert np.dot(c.n_W, [0, 0, 1]) > 0.99
+    _fix(detector, context, rgb, np.zeros_like(depth), X_WC)
+    assert detector.candidates_output_port().Eval(context) == []
+    assert detector.probability_map_output_port().Eval(context).data.shape == (480, 640, 4)
+
+
+def test_intrinsics_from_camera_info(weights):
+    info = CameraInfo(640, 480, 500.0, 500.0, 319.5, 239.5)
+    rgb, depth, K, X_WC = _frame()
+    detector = SuctionPointDetector(weights_path=weights, intrinsics=info,
+                                    workspace_min_W=WORKSPACE_MIN_W,
+                                    workspace_max_W=WORKSPACE_MAX_W, cup_radius_m=CUP_RADIUS)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    _assert_on_disc(detector.candidates_output_port().Eval(context)[0])
+    with pytest.raises(ValueError, match="exactly one of K or intrinsics"):
+        SuctionPointDetector(weights_path=weights, K=K, intrinsics=info,
+                             workspace_min_W=WORKSPACE_MIN_W, workspace_max_W=WORKSPACE_MAX_W,
+                             cup_radius_m=CUP_RADIUS)
+
+
+def _raises_one_line(path, K, match, **kwargs) -> None:
+    with pytest.raises(PerceptionError, match=match) as error:
+        _detector(path, K, **kwargs)
+    assert isinstance(error.value, ValueError)
+    assert str(path) in str(error.value) and "\n" not in str(error.value)
+
+
+def test_bad_weights_files(weights, tmp_path):
+    _, _, K, _ = _frame()
+    _raises_one_line(tmp_path / "missing.pt", K, "not found")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(weights.read_bytes()[:1000])
+    _raises_one_line(corrupt, K, "cannot read weights")
+    wrong_shape = tmp_path / "shape.pt"
+    payload = torch.load(weights, weights_only=True)
+    torch.save({**payload, "width": 0.5}, wrong_shape)
+    _raises_one_line(wrong_shape, K, "shape")
+    wrong_keys = tmp_path / "keys.pt"
+    torch.save({**payload, "state_dict": {"fc.weight": torch.zeros(2)}}, wrong_keys)
+    _raises_one_line(wrong_keys, K, "missing")
+    wrong_mode = tmp_path / "mode.pt"
+    save_weights(SuctionUNet(3, width=0.25), wrong_mode, mode="rgb")
+    _raises_one_line(wrong_mode, K, "expected weights for mode 'rgbpoints'", mode="rgbpoints")
+    inconsistent = tmp_path / "channels.pt"
+    torch.save({**payload, "mode": "rgbd"}, inconsistent)
+    _raises_one_line(inconsistent, K, "needs 4 input channels")

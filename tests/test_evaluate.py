@@ -1,0 +1,100 @@
+"""Tests for perception.evaluate: the precision definitions and the reports."""
+
+import json
+
+import numpy as np
+import pytest
+
+from perception.bench_detector import make_red_threshold_model, write_synthetic_dataset
+from perception.evaluate import (
+    evaluate,
+    main,
+    pr_curve,
+    threshold_precision,
+    top1_precision,
+    top_fraction_precision,
+)
+from perception.unet import SuctionUNet, save_weights
+
+
+def test_threshold_precision_per_image_and_pooled():
+    maps = np.array([[[1.0, 0.99, 0.5, 0.0]],     # selects 2 at 0.98, 1 graspable
+                     [[1.0, 0.90, 0.90, 0.90]],   # selects 1 at 0.98, graspable
+                     [[0.0, 0.0, 0.0, 0.0]]])     # selects nothing at 0.98
+    masks = np.array([[[1, 0, 1, 1]], [[1, 0, 0, 0]], [[1, 1, 1, 1]]])
+    p = threshold_precision(maps, masks, 0.98)
+    assert p["per_image"] == pytest.approx((0.5 + 1.0) / 2)
+    assert p["pooled"] == pytest.approx(2 / 3)
+    assert p["images_with_selection"] == 2 and p["images"] == 3
+    q = threshold_precision(maps, masks, 0.85)
+    assert q["per_image"] == pytest.approx((0.5 + 0.25) / 2)
+    assert q["pooled"] == pytest.approx(2 / 6)
+
+
+def test_top1_and_top_percent():
+    maps = np.zeros((2, 10, 10))
+    masks = np.zeros((2, 10, 10), int)
+    maps[0, 2, 3], masks[0, 2, 3] = 1.0, 1  # best pixel graspable
+    maps[1, 5, 5], masks[1, 5, 6] = 1.0, 1  # best pixel next to graspable (no dilation)
+    assert top1_precision(maps, masks) == 0.5
+    maps = np.arange(200, dtype=float).reshape(2, 10, 10)
+    masks = np.zeros((2, 10, 10), int)
+    masks[0, 9, 9] = 1  # image 0's best 1% (1 pixel) is graspable; image 1's is not
+    assert top_fraction_precision(maps, masks, 0.01) == 0.5
+    masks[1, 9, 8:] = 1
+    assert top_fraction_precision(maps, masks, 0.02) == pytest.approx((0.5 + 1.0) / 2)
+
+
+def test_pr_curve_is_monotone_in_recall():
+    rng = np.random.default_rng(0)
+    masks = rng.random((3, 8, 8)) < 0.3
+    maps = np.clip(masks * 0.6 + rng.random((3, 8, 8)) * 0.5, 0, 1)
+    curve = pr_curve(maps, masks)
+    recall = curve["recall"]
+    assert recall[0] == 1.0 and all(a >= b for a, b in zip(recall, recall[1:], strict=False))
+    assert curve["precision"][0] == pytest.approx(masks.mean())
+
+
+def test_reports_for_two_models(tmp_path):
+    data = write_synthetic_dataset(tmp_path / "data", n_scenes=3, seed=2,
+                                   splits=["train", "test", "test"])
+    oracle = tmp_path / "red.pt"
+    save_weights(make_red_threshold_model(6), oracle, mode="rgbpoints")
+    inverted = tmp_path / "grey.pt"  # marks the floor instead: a known bad model
+    save_weights(make_red_threshold_model(3, gain=-20.0), inverted, mode="rgb")
+    out = tmp_path / "report"
+    assert main(["--data", str(data), "--weights", str(oracle), str(inverted),
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "metrics.json").read_text())
+    red, grey = report["models"]
+    assert red["mode"] == "rgbpoints" and grey["mode"] == "rgb" and red["images"] == 2
+    for key in ("raw", "gaussian"):
+        for t in ("0.98", "0.85"):
+            tp = red[key]["threshold_precision"][t]
+            assert 0.0 <= tp["per_image"] <= 1.0 and 0.0 <= tp["pooled"] <= 1.0
+    # The red-threshold model marks disc tops: its best pixel is graspable.
+    assert red["gaussian"]["top1"] == 1.0
+    assert red["gaussian"]["top1pct"] > 0.75  # whole disc tops; the mask leaves out rims
+    assert red["gaussian"]["threshold_precision"]["0.98"]["per_image"] > 0.5
+    assert grey["gaussian"]["top1"] == 0.0 and grey["gaussian"]["top1pct"] < 0.05
+    assert grey["raw"]["threshold_precision"]["0.98"]["per_image"] < 0.05
+    md = (out / "metrics.md").read_text()
+    assert "Table 2" in md and "Table 3" in md and "0.9574" in md
+    assert "RGB-Points (red.pt)" in md and "RGB (grey.pt)" in md
+    png = (out / "pr_curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_errors_are_one_line(tmp_path, capsys):
+    data = write_synthetic_dataset(tmp_path / "data", n_scenes=1, width=160, height=120,
+                                   splits=["train"])
+    weights = tmp_path / "w.pt"
+    save_weights(SuctionUNet(3, width=0.25), weights, mode="rgb")
+    assert main(["--data", str(data), "--weights", str(weights), "--out", str(tmp_path)]) == 2
+    assert "split 'test'" in capsys.readouterr().err
+    assert main(["--data", str(data), "--weights", str(tmp_path / "none.pt"),
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "none.pt" in err and "\n" not in err
+    with pytest.raises(ValueError):
+        evaluate(data=str(data), weights=[str(tmp_path / "none.pt")], out=str(tmp_path))

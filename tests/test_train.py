@@ -1,0 +1,115 @@
+"""Tests for perception.train: eq. 2, augmentation, the loop, checkpoints and resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perception.bench_detector import write_synthetic_dataset
+from perception.encoding import PerceptionError
+from perception.train import (
+    ALPHA,
+    TrainConfig,
+    augment,
+    load_split,
+    main,
+    train,
+    weighted_bce,
+)
+from perception.unet import load_weights
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """6 synthetic 640x480 scenes of discs: 4 train, 1 val, 1 test."""
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data"), n_scenes=6, seed=1)
+
+
+def _config(dataset, out, **kwargs) -> TrainConfig:
+    defaults = {"mode": "rgbpoints", "epochs": 2, "batch_size": 2, "width": 0.25,
+                "quiet": True}
+    return TrainConfig(data=str(dataset), out=str(out), **{**defaults, **kwargs})
+
+
+def test_weighted_bce_is_eq_2():
+    logits = torch.tensor([[-2.0, 0.5], [3.0, -0.1]])
+    y = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    p = torch.sigmoid(logits)
+    expected = (-4.0 * y * torch.log(p) - (1 - y) * torch.log(1 - p)).mean()
+    torch.testing.assert_close(weighted_bce(logits, y, 4.0), expected)
+    big = torch.tensor([100.0, -100.0])  # stable where log(sigmoid) would underflow
+    assert torch.isfinite(weighted_bce(big, torch.tensor([0.0, 1.0]), 2.0))
+    assert ALPHA == {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
+
+
+def test_augment_transforms_input_and_target_alike():
+    gen = torch.Generator().manual_seed(0)
+    y = torch.rand(16, 1, 64, 64)
+    x = torch.cat([y.repeat_interleave(2, -1).repeat_interleave(2, -2),
+                   torch.rand(16, 2, 128, 128)], dim=1)
+    xa, ya = augment(x, y, gen)
+    torch.testing.assert_close(xa[:, :1, ::2, ::2], ya)
+    changed = [not torch.equal(ya[i], y[i]) for i in range(16)]
+    assert 8 <= sum(changed) < 16  # most, but not all (identity has chance 1/16 each)
+
+
+def test_load_split_encodes_scenes(dataset):
+    x, y = load_split(dataset, "train", "rgbd")
+    assert x.shape == (4, 4, 128, 128) and y.shape == (4, 1, 64, 64)
+    assert set(torch.unique(y).tolist()) == {0.0, 1.0}
+    x2, _ = load_split(dataset, "train", "rgbd", workers=2)
+    torch.testing.assert_close(x, x2)
+
+
+def test_train_writes_weights_log_and_checkpoint(dataset, tmp_path):
+    out = tmp_path / "w.pt"
+    log = train(_config(dataset, out))
+    model, mode, meta = load_weights(out, mode="rgbpoints")
+    assert mode == "rgbpoints" and model.width == 0.25 and meta["alpha"] == 2.0
+    assert meta["n_train"] == 4 and meta["n_val"] == 1
+    on_disk = json.loads((tmp_path / "w.pt.log.json").read_text())
+    assert [h["epoch"] for h in on_disk["history"]] == [1, 2] == [h["epoch"]
+                                                                   for h in log["history"]]
+    assert all(h["val_loss"] is not None and np.isfinite(h["val_loss"])
+               for h in on_disk["history"])
+    assert on_disk["history"][1]["lr"] == pytest.approx(0.8e-3)  # ExponentialLR 0.8
+    ckpt = torch.load(tmp_path / "w.pt.ckpt", weights_only=True)
+    assert {"model", "optimizer", "scheduler", "epoch", "rng", "history"} <= set(ckpt)
+    assert ckpt["epoch"] == 1
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_resume_continues_exactly(dataset, tmp_path):
+    straight = tmp_path / "straight.pt"
+    resumed = tmp_path / "resumed.pt"
+    train(_config(dataset, straight, epochs=2, mode="rgb"))
+    train(_config(dataset, resumed, epochs=1, mode="rgb"))
+    log = train(_config(dataset, resumed, epochs=2, mode="rgb", resume=True))
+    assert [h["epoch"] for h in log["history"]] == [1, 2]
+    a = torch.load(straight, weights_only=True)["state_dict"]
+    b = torch.load(resumed, weights_only=True)["state_dict"]
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=1e-6)
+    with pytest.raises(PerceptionError, match="width"):
+        train(_config(dataset, resumed, epochs=3, mode="rgb", width=0.5, resume=True))
+
+
+def test_loss_decreases_when_overfitting(dataset, tmp_path):
+    log = train(_config(dataset, tmp_path / "o.pt", epochs=12, batch_size=2, lr_decay=0.9,
+                        seed=3))
+    losses = [h["train_loss"] for h in log["history"]]
+    assert losses[-1] < 0.6 * losses[0]
+
+
+def test_cli(dataset, tmp_path, capsys):
+    out = tmp_path / "cli.pt"
+    assert main(["--data", str(dataset), "--mode", "rgb", "--out", str(out), "--epochs", "1",
+                 "--width", "0.25", "--batch-size", "4"]) == 0
+    captured = capsys.readouterr()
+    assert out.is_file() and "wrote" in captured.out
+    assert "epoch 1/1" in captured.err and "\r" in captured.err  # the progress line
+    assert main(["--data", str(tmp_path / "nowhere"), "--mode", "rgb", "--out",
+                 str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "index.json" in err and "\n" not in err

@@ -46,7 +46,10 @@ class PlannerConfig:
     pregrasp_standoff_m: float = 0.06  # pre-grasp distance back along the approach axis
     descend_overshoot_m: float = 0.008  # depth limit: how far past the surface to push
     lift_height_m: float = 0.10  # straight lift along the approach axis before carrying
-    drop_height_m: float = 0.12  # tip height above the drop bin's rim at release
+    # The lift goes on until the tip is this high above the tote's rim, so that a
+    # long object hanging from the cup clears the wall when carried.
+    carry_clearance_m: float = 0.16
+    drop_height_m: float = 0.15  # tip height above the drop bin's rim at release
     suppress_radius_m: float = 0.03  # candidates this close to a failed point are skipped
     seal_wait_s: float = 0.08  # after the seal, before lifting (vacuum builds)
     no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
@@ -399,11 +402,15 @@ class PickAndPlaceSupervisor(LeafSystem):
         z_W = X_WT.rotation().matrix()[:, 2]
         p_start = X_WT.translation()
         ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
+        rim_z_W = self._tote.point_above_centre(0.0)[2]
         lift = None
         for direction in (-z_W, -_DOWN):
+            rise = max(float(direction[2]), 0.3)
+            length = max(self._config.lift_height_m,
+                         (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise)
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
-                p_end_W=p_start + self._config.lift_height_m * direction, z_W=z_W,
+                p_end_W=p_start + length * direction, z_W=z_W,
                 q_start=q_now, limits=self._limits, ignore_bodies=ignore)
             if lift is not None:
                 break

@@ -70,7 +70,8 @@ planner:
   approach: auto                  # vertical (the paper), normal, or auto: vertical unless the face tilts
   pregrasp_standoff_m: 0.06
   lift_height_m: 0.10
-  drop_height_m: 0.12
+  carry_clearance_m: 0.16         # tip height above the tote rim before carrying
+  drop_height_m: 0.15
 
 task:                             # stop after this many attempts or this long
   max_attempts: 30

@@ -144,15 +144,23 @@ class ReplayConfig:
     frames_per_second: float = 30.0
 
 
-DETECTOR_SOURCES = ("oracle",)
+DETECTOR_SOURCES = ("oracle", "unet")
+DETECTOR_MODES = ("rgb", "rgbd", "rgbpoints")
 
 
 @dataclass
 class DetectorConfig:
     """Where the supervisor's suction candidates come from."""
 
-    # "oracle": ground truth (the upward, sealable, exposed faces of the objects).
+    # "oracle": ground truth (the upward, sealable, exposed faces of the objects);
+    # "unet": the paper's U-net on the camera's colour and depth.
     source: str = "oracle"
+    mode: str = "rgbpoints"  # U-net input: rgb, rgbd or rgbpoints
+    # U-net weights; empty means the shipped perception/weights/<mode>.pt.
+    weights: str = ""
+    top_k: int = 5
+    nms_radius_m: float = 0.03
+    min_score: float = 0.05  # on the Gaussian-smoothed, normalised map
 
 
 def _default_plant_config() -> MultibodyPlantConfig:
@@ -230,6 +238,8 @@ def load_scenario(path: str | Path, *, overrides: dict | None = None) -> Scenari
         if value is not None:
             setattr(scenario, key, value)
     validate_scenario(scenario, path=name)
+    if scenario.detector.weights:  # Resolved once, relative to the scenario file if there.
+        scenario.detector.weights = str(detector_weights_path(scenario.detector, name))
     return scenario
 
 
@@ -421,14 +431,41 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
     if problem is not None:
         fail(f"suction.{problem[0]}", problem[1])
 
-    if scenario.detector.source not in DETECTOR_SOURCES:
+    detector = scenario.detector
+    if detector.source not in DETECTOR_SOURCES:
         fail("detector.source", f"expected one of: {', '.join(DETECTOR_SOURCES)}, got "
-             f"{scenario.detector.source!r}")
+             f"{detector.source!r}")
+    if detector.mode not in DETECTOR_MODES:
+        fail("detector.mode", f"expected one of: {', '.join(DETECTOR_MODES)}, got "
+             f"{detector.mode!r}")
+    if detector.top_k < 1:
+        fail("detector.top_k", f"expected at least 1, got {detector.top_k}")
+    if detector.nms_radius_m < 0 or not 0 <= detector.min_score <= 1:
+        fail("detector.min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
+    if detector.source == "unet" and not detector_weights_path(detector, path).is_file():
+        fail("detector.weights", f"weights file not found: {detector_weights_path(detector, path)}"
+             " (expected a file written by python -m perception.train)")
     _validate_planner(scenario, fail)
 
     positive("replay.frames_per_second", scenario.replay.frames_per_second)
     if not scenario.replay.path:
         fail("replay.path", "expected a file name such as replay.html")
+
+
+SHIPPED_WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "perception" / "weights"
+
+
+def detector_weights_path(detector: DetectorConfig, scenario_path: str = "") -> Path:
+    """The U-net weights file: the configured one (relative to the scenario file, then to
+    the working directory), or the shipped one for the mode."""
+    if not detector.weights:
+        return SHIPPED_WEIGHTS_DIR / f"{detector.mode}.pt"
+    weights = Path(detector.weights)
+    if not weights.is_absolute() and scenario_path and not weights.is_file():
+        beside = Path(scenario_path).parent / weights
+        if beside.is_file():
+            return beside
+    return weights
 
 
 def _validate_planner(scenario: Scenario, fail) -> None:
@@ -437,7 +474,8 @@ def _validate_planner(scenario: Scenario, fail) -> None:
         fail("planner.approach", f"expected vertical, normal or auto, got {planner.approach!r}")
     if not 0 <= planner.vertical_cone_deg <= planner.max_tilt_deg < 90:
         fail("planner.max_tilt_deg", "expected 0 <= vertical_cone_deg <= max_tilt_deg < 90")
-    for key in ("pregrasp_standoff_m", "lift_height_m", "drop_height_m", "update_period_s",
+    for key in ("pregrasp_standoff_m", "lift_height_m", "carry_clearance_m", "drop_height_m",
+                "update_period_s",
                 "velocity_limit", "acceleration_limit"):
         value = getattr(planner, key)
         if not (math.isfinite(value) and value > 0):

@@ -124,6 +124,8 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
     scores = gaussian_smooth(prob) if gaussian else np.nan_to_num(prob)
     order = np.argsort(-scores.ravel(), kind="stable")
     order = order[scores.ravel()[order] >= min_score]
+    if order.size == 0:
+        return []
     rows, cols = np.unravel_index(order, scores.shape)
     u, v = crop.grid_to_image(rows, cols, size=size)
     half = max(1, int(round(crop.pixel_scale(size=size) / 2)))

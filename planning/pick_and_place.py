@@ -404,10 +404,15 @@ class PickAndPlaceSupervisor(LeafSystem):
         ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
         rim_z_W = self._tote.point_above_centre(0.0)[2]
         lift = None
+        # Prefer a lift that clears the wall; settle for the shorter one if it is all
+        # the arm can do (the carry then starts lower).
+        options = []
         for direction in (-z_W, -_DOWN):
             rise = max(float(direction[2]), 0.3)
-            length = max(self._config.lift_height_m,
-                         (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise)
+            clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
+            options.append((direction, max(self._config.lift_height_m, clear)))
+        options += [(direction, self._config.lift_height_m) for direction, _ in options]
+        for direction, length in options:
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W,

@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--source", choices=["oracle"], default=None,
+    parser.add_argument("--source", choices=["oracle", "unet", "heuristic"], default=None,
                         help="override the scenario's detector.source")
     parser.add_argument("--out", default=None, help="default: runs/benchmark_<scenario>")
     args = parser.parse_args(argv)

@@ -144,7 +144,7 @@ class ReplayConfig:
     frames_per_second: float = 30.0
 
 
-DETECTOR_SOURCES = ("oracle", "unet")
+DETECTOR_SOURCES = ("oracle", "unet", "heuristic")
 DETECTOR_MODES = ("rgb", "rgbd", "rgbpoints")
 
 
@@ -153,7 +153,8 @@ class DetectorConfig:
     """Where the supervisor's suction candidates come from."""
 
     # "oracle": ground truth (the upward, sealable, exposed faces of the objects);
-    # "unet": the paper's U-net on the camera's colour and depth.
+    # "unet": the paper's U-net on the camera's colour and depth; "heuristic": depth
+    # only, flat upward-facing high surfaces (the normal-variance baseline).
     source: str = "oracle"
     mode: str = "rgbpoints"  # U-net input: rgb, rgbd or rgbpoints
     # U-net weights; empty means the shipped perception/weights/<mode>.pt.

@@ -2,11 +2,14 @@
 
 from pydrake.systems.framework import DiagramBuilder
 
+from perception.dataset import workspace_box
+from perception.detector import SuctionPointDetector
+from perception.heuristic import HeuristicDetector
 from planning.pick_and_place import PickAndPlaceSupervisor
 from station.build import TIP_FRAME, StationDiagram
 from station.errors import ScenarioError
 from station.oracle import OracleCandidates
-from station.scenario import Scenario
+from station.scenario import Scenario, detector_weights_path
 from station.summary import bin_region
 
 
@@ -56,5 +59,44 @@ def _add_candidate_source(builder: DiagramBuilder, station: StationDiagram,
         builder.Connect(station.GetOutputPort("plant.body_poses"),
                         oracle.body_poses_input_port())
         return oracle.candidates_output_port()
-    raise ScenarioError(f"unknown source {source!r} (expected one of: oracle)",
+    if source == "unet":
+        return _add_unet(builder, station, scenario).candidates_output_port()
+    if source == "heuristic":
+        return _add_heuristic(builder, station, scenario).candidates_output_port()
+    raise ScenarioError(f"unknown source {source!r} (expected one of: oracle, unet, heuristic)",
                         key="detector.source")
+
+
+def _add_heuristic(builder: DiagramBuilder, station: StationDiagram,
+                   scenario: Scenario) -> HeuristicDetector:
+    """The depth-only baseline on the station's camera."""
+    config = scenario.detector
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    workspace_min, workspace_max = workspace_box(scenario.bin)
+    detector = builder.AddSystem(HeuristicDetector(
+        K=color_camera.core().intrinsics().intrinsic_matrix(), workspace_min_W=workspace_min,
+        workspace_max_W=workspace_max, cup_radius_m=scenario.suction.cup_diameter / 2,
+        max_angle_deg=scenario.suction.max_seal_angle_deg, top_k=config.top_k,
+        nms_radius_m=config.nms_radius_m, min_score=config.min_score))
+    detector.set_name("heuristic_detector")
+    builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.X_WC"), detector.X_WC_input_port())
+    return detector
+
+
+def _add_unet(builder: DiagramBuilder, station: StationDiagram,
+              scenario: Scenario) -> SuctionPointDetector:
+    """The U-net detector on the station's camera, over the same workspace box as its data."""
+    config = scenario.detector
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    workspace_min, workspace_max = workspace_box(scenario.bin)
+    detector = builder.AddSystem(SuctionPointDetector(
+        weights_path=detector_weights_path(config), intrinsics=color_camera.core().intrinsics(),
+        workspace_min_W=workspace_min, workspace_max_W=workspace_max,
+        cup_radius_m=scenario.suction.cup_diameter / 2, top_k=config.top_k,
+        nms_radius_m=config.nms_radius_m, mode=config.mode, min_score=config.min_score))
+    detector.set_name("suction_point_detector")
+    builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.X_WC"), detector.X_WC_input_port())
+    return detector

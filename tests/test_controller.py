@@ -10,7 +10,7 @@ from tests.conftest import CYLINDERS
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory):
     scenario = load_scenario(CYLINDERS)
-    assert scenario.detector.source == "oracle"
+    scenario.detector.source = "oracle"
     return run(scenario, scenario_path=str(CYLINDERS), out=tmp_path_factory.mktemp("episode"),
                replay=False, progress=False)
 

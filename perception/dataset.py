@@ -1,0 +1,556 @@
+"""Synthetic RGB-D dataset with graspable-region labels from the station itself.
+
+    python -m perception.dataset --scenario scenarios/cylinders.yaml --out DIR
+        --scenes N [--seed S] [--workers W]
+
+Each scene is the scenario's clutter, sampled afresh and dropped and settled by
+physics, seen by the station's camera with its pose jittered, the light and
+the object colours varied, and the station's SR300-like depth noise (holes are
+0, as in the paper). Labels come from :mod:`perception.labels` on the
+ground truth, with the scenario's suction parameters.
+
+Output (the format a detector trains on):
+
+- ``DIR/scenario.yaml``: the scenario the scenes were made from.
+- ``DIR/index.json``: ``{"version": 1, "scenario": ..., "seed": S, "scenes":
+  [{"id": "scene_00000", "file": "scene_00000.npz", "split": "train"}, ...]}``;
+  the split (80/10/10) is a seeded draw per scene.
+- ``DIR/scene_NNNNN.npz`` (``np.savez_compressed``): ``rgb`` uint8 (H, W, 3);
+  ``depth`` float32 (H, W) metres, 0 = no depth (noisy); ``depth_ground_truth``
+  float32 (H, W); ``label`` int32 (H, W) body index of the cylinder per pixel,
+  -1 elsewhere; ``mask`` uint8 (H, W) 1 = graspable; ``K`` float64 (3, 3);
+  ``X_WC`` float64 (4, 4) (Drake's camera frame: z forward, x right, y down);
+  ``workspace_min_W``, ``workspace_max_W`` float64 (3,): a box from the tote's
+  inner floor to 15 cm above its rim; ``seed`` int (the scene's
+  ``random_seed``); ``object_poses`` float64 (N, 4, 4) X_WO and
+  ``object_specs`` float64 (N, 4) (radius, length, mass, body index).
+
+Scene i depends only on (S, i): runs are deterministic per seed, whatever the
+number of workers, and resumable: files already there are kept, missing ones
+made, and the index lists the scenes present. Files are written through a
+temporary file and ``os.replace``, so an interruption leaves no half-written
+scene.
+
+Dataset generation is the one part of perception that imports the station
+(scenario, build) to make its data; the rest of perception does not.
+"""
+
+import argparse
+import colorsys
+import copy
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydrake.common.schema import Transform
+from pydrake.geometry import LightParameter, MakeRenderEngineVtk, RenderEngineVtkParams, Rgba
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.systems.analysis import Simulator
+
+from perception.encoding import PerceptionError
+from perception.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
+from station.build import StationDiagram, build_station, home_desired_state
+from station.errors import ScenarioError
+from station.scenario import BinConfig, Scenario, load_scenario, validate_scenario
+
+FORMAT_VERSION = 1
+SPLITS = (("train", 0.8), ("val", 0.1), ("test", 0.1))
+WORKSPACE_ABOVE_RIM_M = 0.15
+SCENARIO_SNAPSHOT = "scenario.yaml"  # the copy of the scenario a dataset is made from
+_SCENES_PER_WORKER = 40
+_ATTEMPTS = 3  # draws per scene before giving up on a failing simulation
+SCENE_KEYS = ("rgb", "depth", "depth_ground_truth", "label", "mask", "K", "X_WC",
+              "workspace_min_W", "workspace_max_W", "seed", "object_poses", "object_specs")
+
+
+@dataclass(frozen=True)
+class Variation:
+    """How much each scene departs from the scenario's camera, light and colours."""
+
+    camera_xy_m: float = 0.015  # standard deviation of the camera's x, y offset
+    camera_z_m: float = 0.04  # half range of its height offset
+    camera_tilt_deg: float = 3.0  # standard deviation of roll and pitch
+    camera_yaw_deg: float = 5.0  # half range of yaw about the optical axis
+    light_tilt_deg: float = 35.0  # largest angle of the key light from straight down
+    light_intensity: tuple[float, float] = (0.55, 1.25)
+    fill_intensity: tuple[float, float] = (0.0, 0.45)
+    tote_color_jitter: float = 0.08
+
+
+def scene_id(index: int) -> str:
+    return f"scene_{index:05d}"
+
+
+def scene_split(seed: int, index: int) -> str:
+    """The split of scene ``index``: a draw seeded by (seed, index) alone."""
+    u = np.random.default_rng([seed, index, 1]).random()
+    total = 0.0
+    for name, fraction in SPLITS:
+        total += fraction
+        if u < total:
+            return name
+    return SPLITS[-1][0]
+
+
+def workspace_box(tote: BinConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) corners in the world of the tote's inner floor to 15 cm above its rim."""
+    X_WT = tote.pose.GetDeterministicValue()
+    hx, hy = (s / 2 for s in tote.inner_size)
+    z0 = tote.floor_thickness
+    z1 = tote.floor_thickness + tote.wall_height + WORKSPACE_ABOVE_RIM_M
+    corners = np.array([X_WT @ np.array([sx * hx, sy * hy, z])
+                        for sx in (-1, 1) for sy in (-1, 1) for z in (z0, z1)])
+    return corners.min(axis=0), corners.max(axis=0)
+
+
+def label_params(scenario: Scenario) -> LabelParams:
+    """Label parameters from the scenario's suction section (labels follow the gripper)."""
+    return LabelParams.from_suction(scenario.suction)
+
+
+# ---------------------------------------------------------------------------
+# One scene.
+
+
+def vary_scenario(base: Scenario, rng: np.random.Generator, *,
+                  variation: Variation = Variation()) -> tuple[Scenario, list[LightParameter]]:
+    """A copy of the scenario with a new clutter seed, colours and camera pose, and lights."""
+    scenario = copy.deepcopy(base)
+    scenario.random_seed = int(rng.integers(2**31 - 1))
+    scenario.clutter.colors = [_random_color(rng) for _ in range(max(scenario.clutter.count, 1))]
+    scenario.bin.color = [float(np.clip(c + rng.uniform(-1, 1) * variation.tote_color_jitter,
+                                        0.0, 1.0)) for c in base.bin.color[:3]] + [1.0]
+    X_WB = base.camera.config.X_PB.GetDeterministicValue()
+    for _ in range(20):
+        offset = np.array([*rng.normal(0.0, variation.camera_xy_m, 2),
+                           rng.uniform(-variation.camera_z_m, variation.camera_z_m)])
+        tilt = np.radians([*rng.normal(0.0, variation.camera_tilt_deg, 2),
+                           rng.uniform(-variation.camera_yaw_deg, variation.camera_yaw_deg)])
+        candidate = RigidTransform(X_WB.translation() + offset) @ RigidTransform(
+            X_WB.rotation() @ RollPitchYaw(tilt).ToRotationMatrix(), np.zeros(3))
+        scenario.camera.config.X_PB = Transform(candidate)
+        try:
+            validate_scenario(scenario)
+            break
+        except ScenarioError:
+            continue
+    else:
+        scenario.camera.config.X_PB = copy.deepcopy(base.camera.config.X_PB)
+    return scenario, _random_lights(rng, variation)
+
+
+def _random_color(rng: np.random.Generator) -> list[float]:
+    if rng.random() < 0.15:  # greys and whites
+        value = float(rng.uniform(0.35, 0.95))
+        return [value, value, value, 1.0]
+    r, g, b = colorsys.hsv_to_rgb(rng.random(), rng.uniform(0.35, 1.0), rng.uniform(0.45, 1.0))
+    return [float(r), float(g), float(b), 1.0]
+
+
+def _random_lights(rng: np.random.Generator, variation: Variation) -> list[LightParameter]:
+    """A key light from above (tilted, tinted) and a dim fill light at the camera."""
+    tilt = math.radians(variation.light_tilt_deg) * math.sqrt(rng.random())
+    heading = rng.uniform(0, 2 * math.pi)
+    direction = [math.sin(tilt) * math.cos(heading), math.sin(tilt) * math.sin(heading),
+                 -math.cos(tilt)]
+    warmth = rng.uniform(-0.12, 0.12)
+    tint = Rgba(min(1.0, 1.0 + warmth), 1.0, min(1.0, 1.0 - warmth), 1.0)
+    key = LightParameter(type="directional", frame="world", direction=direction,
+                         intensity=float(rng.uniform(*variation.light_intensity)), color=tint)
+    fill = LightParameter(type="directional", frame="camera", direction=[0.0, 0.0, 1.0],
+                          intensity=float(rng.uniform(*variation.fill_intensity)))
+    return [key, fill]
+
+
+def make_scene(base: Scenario, *, seed: int, index: int,
+               variation: Variation = Variation()) -> dict[str, np.ndarray]:
+    """Generates scene ``index`` of the dataset with this seed: all arrays of its file.
+
+    A clutter whose simulation fails (Drake's contact geometry rarely rejects a
+    degenerate configuration) is replaced by a fresh draw, seeded by the attempt.
+    """
+    for attempt in range(_ATTEMPTS):
+        rng = np.random.default_rng([seed, index] if attempt == 0 else [seed, index, attempt])
+        scenario, lights = vary_scenario(base, rng, variation=variation)
+        try:
+            return _settle_and_capture(scenario, lights=lights)
+        except RuntimeError as error:
+            failure = error
+            print(f"note: {scene_id(index)}: the simulation failed, drawing again "
+                  f"({str(error).splitlines()[0][:120]})", file=sys.stderr, flush=True)
+    raise RuntimeError(f"{scene_id(index)}: the simulation failed {_ATTEMPTS} times; last: "
+                       f"{failure}")
+
+
+def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter]
+                        ) -> dict[str, np.ndarray]:
+    station = build_station(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    station.GetInputPort("suction.vacuum_command").FixValue(context, [0.0])
+    _set_lights(station, context, renderer=scenario.camera.config.renderer_name, lights=lights)
+    simulator.Initialize()
+    simulator.AdvanceTo(scenario.clutter.settle_time)
+    return _capture(station, context, scenario=scenario)
+
+
+def _set_lights(station: StationDiagram, context, *, renderer: str,
+                lights: list[LightParameter]) -> None:
+    """Replaces the camera's render engine, in this context, by one with these lights."""
+    scene_graph = station.GetSubsystemByName("scene_graph")
+    scene_graph_context = scene_graph.GetMyMutableContextFromRoot(context)
+    scene_graph.RemoveRenderer(scene_graph_context, renderer)
+    scene_graph.AddRenderer(scene_graph_context, renderer,
+                            MakeRenderEngineVtk(RenderEngineVtkParams(lights=lights)))
+
+
+def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[str, np.ndarray]:
+    """Images, labels and ground truth of the station's current state."""
+    rgb = station.GetOutputPort("camera.rgb_image").Eval(context).data[:, :, :3].copy()
+    depth = station.GetOutputPort("camera.depth_image").Eval(context).data[:, :, 0].copy()
+    truth = station.GetOutputPort("camera.depth_image_ground_truth").Eval(context).data[:, :, 0]
+    truth = np.where(np.isfinite(truth) & (truth > 0), truth, 0.0).astype(np.float32)
+    render_label = station.GetOutputPort("camera.label_image").Eval(context).data[:, :, 0]
+    X_WC = station.GetOutputPort("camera.X_WC").Eval(context).GetAsMatrix4()
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    K = color_camera.core().intrinsics().intrinsic_matrix()
+
+    plant = station.plant()
+    plant_context = plant.GetMyContextFromRoot(context)
+    handles = station.handles
+    indices = [int(body.index()) for body in handles.cylinder_bodies]
+    poses = np.array([body.EvalPoseInWorld(plant_context).GetAsMatrix4()
+                      for body in handles.cylinder_bodies]).reshape(-1, 4, 4)
+    specs = np.array([[s.radius, s.length, s.mass, i]
+                      for s, i in zip(handles.cylinders, indices, strict=True)],
+                     dtype=float).reshape(-1, 4)
+    label = np.where(np.isin(render_label, indices), render_label, -1).astype(np.int32)
+    cylinders = [SceneCylinder(body_index=i, radius=s.radius, length=s.length, X_WO=X)
+                 for i, s, X in zip(indices, handles.cylinders, poses, strict=True)]
+    tote = scenario.bin
+    boxes = tote_boxes(X_WT=tote.pose.GetDeterministicValue().GetAsMatrix4(),
+                       inner_size=tote.inner_size, wall_height=tote.wall_height,
+                       wall_thickness=tote.wall_thickness, floor_thickness=tote.floor_thickness)
+    mask = graspable_mask(depth=truth, label=label, K=K, X_WC=X_WC, cylinders=cylinders,
+                          boxes=boxes, params=label_params(scenario))
+    workspace_min, workspace_max = workspace_box(tote)
+    return {"rgb": rgb.astype(np.uint8), "depth": depth.astype(np.float32),
+            "depth_ground_truth": truth, "label": label, "mask": mask.astype(np.uint8),
+            "K": np.asarray(K, dtype=np.float64), "X_WC": np.asarray(X_WC, dtype=np.float64),
+            "workspace_min_W": workspace_min.astype(np.float64),
+            "workspace_max_W": workspace_max.astype(np.float64),
+            "seed": np.array(scenario.random_seed, dtype=np.int64),
+            "object_poses": poses.astype(np.float64), "object_specs": specs}
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> int:
+    """Writes a compressed .npz atomically (temporary file + os.replace); returns its bytes."""
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.chmod(temporary, 0o666 & ~_umask())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path.stat().st_size
+
+
+def write_text(path: Path, text: str) -> None:
+    """Writes a text file atomically."""
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w") as f:
+            f.write(text)
+        os.chmod(temporary, 0o666 & ~_umask())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def read_scene(path: str | Path) -> dict[str, np.ndarray]:
+    """All arrays of one scene file."""
+    path = Path(path)
+    try:
+        with np.load(path) as npz:
+            return {key: npz[key] for key in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as error:
+        raise PerceptionError(f"cannot read the scene ({error})", path=str(path)) from None
+
+
+def _scene_complete(path: Path) -> bool:
+    """Whether a scene file is there with all its arrays (reads the zip directory only)."""
+    if not path.is_file():
+        return False
+    try:
+        with np.load(path) as npz:
+            return all(key in npz.files for key in SCENE_KEYS)
+    except (OSError, ValueError, zipfile.BadZipFile):
+        return False
+
+
+# ---------------------------------------------------------------------------
+# The dataset.
+
+
+@dataclass
+class SceneStats:
+    """What one generated scene cost and contains."""
+
+    index: int
+    bytes: int
+    seconds: float
+    positive_fraction: float  # of all pixels
+    positive_object_fraction: float  # of object pixels
+
+
+def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int, seed: int,
+                     workers: int = 1, progress: Callable[[int, int, float], None] | None = None,
+                     note: Callable[[str], None] | None = None) -> dict:
+    """Generates (or completes) a dataset; returns a summary of what this run made.
+
+    The scenario is copied to ``out/scenario.yaml`` when the dataset begins, and
+    every scene, resumed ones included, is made from that copy: later edits to
+    the scenario file do not mix into the dataset (``note`` is told of them).
+
+    Raises:
+        PerceptionError / ScenarioError: bad arguments, a bad scenario, or an
+            existing dataset in ``out`` made with another seed or scenario.
+    """
+    if scenes < 0:
+        raise PerceptionError(f"expected a number of scenes >= 0, got {scenes}", key="--scenes")
+    if workers < 1:
+        raise PerceptionError(f"expected at least 1 worker, got {workers}", key="--workers")
+    base = load_scenario(scenario_path)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise PerceptionError("expected a directory for the dataset", path=str(out))
+    out.mkdir(parents=True, exist_ok=True)
+    _check_existing_index(out, scenario=str(scenario_path), seed=seed)
+    snapshot = out / SCENARIO_SNAPSHOT
+    text = Path(scenario_path).read_text()
+    if snapshot.is_file():
+        base = load_scenario(snapshot)
+        if snapshot.read_text() != text and note:
+            note(f"{scenario_path} changed since this dataset began; resuming with {snapshot}")
+    else:
+        write_text(snapshot, text)
+    for leftover in out.glob(".*.tmp"):
+        leftover.unlink(missing_ok=True)
+
+    done = {i for i in range(scenes) if _scene_complete(out / f"{scene_id(i)}.npz")}
+    todo = [i for i in range(scenes) if i not in done]
+    _write_index(out, scenario=str(scenario_path), seed=seed, indices=done)
+    stats: list[SceneStats] = []
+    start = time.perf_counter()
+
+    def finished(result: SceneStats) -> None:
+        stats.append(result)
+        done.add(result.index)
+        _write_index(out, scenario=str(scenario_path), seed=seed, indices=done)
+        if progress:
+            progress(len(stats), len(todo), time.perf_counter() - start)
+
+    if len(todo) <= 1 or (workers == 1 and len(todo) <= _SCENES_PER_WORKER):
+        for index in todo:
+            finished(_make_and_write(base, out=out, seed=seed, index=index))
+    else:
+        # Each scene leaks ~15 MB of native memory (render engine and plant, not
+        # reclaimed by Python), so a fresh pool serves each chunk of scenes. (Python
+        # 3.11's max_tasks_per_child does not replace retired workers when all tasks
+        # are queued up front, and hangs.)
+        chunk = workers * _SCENES_PER_WORKER
+        for first in range(0, len(todo), chunk):
+            _run_pool(todo[first:first + chunk], workers=workers, snapshot=snapshot, out=out,
+                      seed=seed, finished=finished)
+    wall = time.perf_counter() - start
+    return _summary(stats, wall=wall, workers=workers, total=len(done), requested=scenes)
+
+
+def _run_pool(indices: list[int], *, workers: int, snapshot: Path, out: Path, seed: int,
+              finished: Callable[[SceneStats], None]) -> None:
+    """Makes these scenes in a pool of spawned processes, reporting each as it is done."""
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                             initializer=_init_worker, initargs=(str(snapshot),)) as pool:
+        pending: set[Future] = {pool.submit(_work, str(out), seed, i) for i in indices}
+        try:
+            while pending:
+                complete, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in complete:
+                    finished(future.result())
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+
+
+def _make_and_write(base: Scenario, *, out: Path, seed: int, index: int) -> SceneStats:
+    start = time.perf_counter()
+    arrays = make_scene(base, seed=seed, index=index)
+    size = write_npz(out / f"{scene_id(index)}.npz", arrays)
+    mask, label = arrays["mask"], arrays["label"]
+    objects = int((label >= 0).sum())
+    return SceneStats(index=index, bytes=size, seconds=time.perf_counter() - start,
+                      positive_fraction=float(mask.mean()),
+                      positive_object_fraction=float(mask.sum() / objects) if objects else 0.0)
+
+
+_WORKER_SCENARIO: Scenario | None = None
+
+
+def _init_worker(scenario_path: str) -> None:
+    global _WORKER_SCENARIO
+    _WORKER_SCENARIO = load_scenario(scenario_path)
+
+
+def _work(out: str, seed: int, index: int) -> SceneStats:
+    assert _WORKER_SCENARIO is not None
+    return _make_and_write(_WORKER_SCENARIO, out=Path(out), seed=seed, index=index)
+
+
+def _check_existing_index(out: Path, *, scenario: str, seed: int) -> None:
+    path = out / "index.json"
+    if not path.is_file():
+        return
+    try:
+        index = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise PerceptionError(f"not valid JSON ({error})", path=str(path)) from None
+    if not isinstance(index, dict) or index.get("version") != FORMAT_VERSION:
+        raise PerceptionError(f"expected version {FORMAT_VERSION}", path=str(path), key="version")
+    if index.get("seed") != seed:
+        raise PerceptionError(f"expected the same seed to resume, got {index.get('seed')} "
+                              f"there and --seed {seed} (use another --out)",
+                              path=str(path), key="seed")
+    if Path(str(index.get("scenario"))).resolve() != Path(scenario).resolve():
+        raise PerceptionError(f"expected the same scenario to resume, got "
+                              f"{index.get('scenario')!r} there and --scenario {scenario!r}",
+                              path=str(path), key="scenario")
+
+
+def _write_index(out: Path, *, scenario: str, seed: int, indices: set[int]) -> None:
+    entries = [{"id": scene_id(i), "file": f"{scene_id(i)}.npz", "split": scene_split(seed, i)}
+               for i in sorted(indices)]
+    index = {"version": FORMAT_VERSION, "scenario": scenario, "seed": seed, "scenes": entries}
+    write_text(out / "index.json", json.dumps(index, indent=1) + "\n")
+
+
+def _summary(stats: list[SceneStats], *, wall: float, workers: int, total: int,
+             requested: int) -> dict:
+    made = len(stats)
+    summary = {"requested": requested, "present": total, "made": made, "workers": workers,
+               "wall_s": round(wall, 2)}
+    if made:
+        summary.update({
+            "scenes_per_s": round(made / wall, 4) if wall > 0 else None,
+            "cpu_s_per_scene": round(float(np.mean([s.seconds for s in stats])), 3),
+            "bytes_per_scene": int(np.mean([s.bytes for s in stats])),
+            "positive_fraction": round(float(np.mean([s.positive_fraction for s in stats])), 5),
+            "positive_object_fraction": round(
+                float(np.mean([s.positive_object_fraction for s in stats])), 5),
+        })
+    return summary
+
+
+def example_image(scene: dict[str, np.ndarray]) -> np.ndarray:
+    """RGB, the graspable mask over the RGB, and the noisy depth (holes black), side by side.
+
+    In the middle panel everything but the graspable region is dimmed and the
+    region is outlined in yellow. Returns an RGB uint8 image (H, 3 W, 3).
+    """
+    rgb = scene["rgb"]
+    positive = scene["mask"] > 0
+    overlay = (0.3 * rgb).astype(np.uint8)
+    overlay[positive] = rgb[positive]
+    contours, _ = cv2.findContours(positive.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(overlay, contours, -1, (255, 230, 0), 1)
+    depth = scene["depth"]
+    valid = depth > 0
+    preview = np.zeros_like(rgb)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        scaled = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
+        preview = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
+        preview = cv2.cvtColor(preview, cv2.COLOR_BGR2RGB)
+        preview[~valid] = 0
+    return np.hstack([rgb, overlay, preview])
+
+
+class _ProgressBar:
+    """One updating line on a terminal; a line per scene otherwise (logs)."""
+
+    def __init__(self, stream=sys.stderr, width: int = 30):
+        self._stream = stream
+        self._width = width
+        self._tty = stream.isatty()
+
+    def __call__(self, done: int, total: int, elapsed: float) -> None:
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("inf")
+        filled = int(self._width * done / max(total, 1))
+        bar = "#" * filled + "-" * (self._width - filled)
+        eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
+        line = f"[{bar}] {done}/{total} scenes  {rate:.2f} scenes/s  ETA {eta_text}"
+        if self._tty:
+            self._stream.write("\r" + line + ("\n" if done == total else ""))
+        else:
+            self._stream.write(line + "\n")
+        self._stream.flush()
+
+
+def _interrupt(signum: int, frame) -> None:
+    """SIGTERM stops like Ctrl-C: finished scenes stay, the next run resumes."""
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m perception.dataset",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", required=True, help="scenario YAML file")
+    parser.add_argument("--out", required=True, help="dataset directory")
+    parser.add_argument("--scenes", type=int, required=True, help="number of scenes")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        summary = generate_dataset(scenario_path=args.scenario, out=args.out, scenes=args.scenes,
+                                   seed=args.seed, workers=args.workers, progress=_ProgressBar(),
+                                   note=lambda text: print(f"note: {text}", file=sys.stderr))
+    except ScenarioError as error:  # PerceptionError is one too
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: rerun the same command to resume into {args.out}",
+              file=sys.stderr)
+        return 130
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

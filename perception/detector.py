@@ -57,8 +57,11 @@ class SuctionPointDetector(LeafSystem):
                  intrinsics: CameraInfo | None = None, workspace_min_W: np.ndarray,
                  workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
-                 min_score: float = 0.0):
+                 min_score: float = 0.0, keep_captures: bool = False):
         super().__init__()
+        # With keep_captures, each inference's frame is kept (time, rgb, map, crop,
+        # candidates) for run reports; off by default to keep memory flat.
+        self.captures: list[dict] | None = [] if keep_captures else None
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
         if intrinsics is not None:
@@ -158,6 +161,9 @@ class SuctionPointDetector(LeafSystem):
             cup_radius_m=self._cup_radius_m, k=self._top_k, nms_radius_m=self._nms_radius_m,
             workspace=self._workspace, min_score=self._min_score)
         value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates))
+        if self.captures is not None:
+            self.captures.append({"t": context.get_time(), "rgb": np.array(rgb[:, :, :3]),
+                                  "prob": prob, "crop": crop, "candidates": candidates})
 
     def _calc_candidates(self, context: Context, output: AbstractValue) -> None:
         output.set_value(list(self._inference.Eval(context).candidates))

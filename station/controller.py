@@ -94,7 +94,8 @@ def _add_unet(builder: DiagramBuilder, station: StationDiagram,
         weights_path=detector_weights_path(config), intrinsics=color_camera.core().intrinsics(),
         workspace_min_W=workspace_min, workspace_max_W=workspace_max,
         cup_radius_m=scenario.suction.cup_diameter / 2, top_k=config.top_k,
-        nms_radius_m=config.nms_radius_m, mode=config.mode, min_score=config.min_score))
+        nms_radius_m=config.nms_radius_m, mode=config.mode, min_score=config.min_score,
+        keep_captures=True))
     detector.set_name("suction_point_detector")
     builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())

@@ -8,8 +8,11 @@ from pydrake.geometry import (
     MeshcatParams,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
+    Rgba,
     Role,
+    Sphere,
 )
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder, OutputPort
 from pydrake.visualization import VisualizationConfig
 
@@ -37,6 +40,22 @@ class ReplayRecorder:
     def start(self) -> None:
         """Starts recording; frames are kept in memory, not sent to a browser."""
         self.visualizer.StartRecording(set_transforms_while_recording=False)
+
+    def mark_targets(self, attempts: list[dict], *, radius: float = 0.008) -> None:
+        """Shows each attempt's chosen suction point as a sphere while the attempt lasts
+        (green if it succeeded, red if not)."""
+        animation = self.visualizer.get_mutable_recording()
+        for i, attempt in enumerate(attempts):
+            if "target_p_W" not in attempt:
+                continue
+            path = f"/targets/attempt_{i:02d}"
+            colour = Rgba(0.1, 0.9, 0.2, 1.0) if attempt["outcome"] == "success" else Rgba(
+                0.95, 0.1, 0.1, 1.0)
+            self.meshcat.SetObject(path, Sphere(radius), colour)
+            self.meshcat.SetTransform(path, RigidTransform(attempt["target_p_W"]))
+            animation.SetProperty(animation.frame(0.0), path, "visible", False)
+            animation.SetProperty(animation.frame(attempt["start_s"]), path, "visible", True)
+            animation.SetProperty(animation.frame(attempt["end_s"]), path, "visible", False)
 
     def save(self, path: Path) -> int:
         """Writes the recording as one offline HTML file; returns its size in bytes."""

@@ -20,6 +20,7 @@ from station.controller import add_pick_and_place
 from station.errors import ScenarioError
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
+from station.report import find_captures, write_attempt_images
 from station.scenario import Scenario, load_scenario
 from station.summary import object_report
 
@@ -93,9 +94,14 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     depth_m = depth[:, :, 0]
     _write_png(out / files["camera_depth"], np.round(depth_m * 1000).astype(np.uint16))
     _write_png(out / files["camera_depth_preview"], depth_preview(depth_m))
+    attempts = supervisor.attempts(supervisor_context)
+    attempt_images = write_attempt_images(find_captures(diagram), attempts, out / "attempts")
+    if attempt_images:
+        files["attempt_images"] = [f"attempts/{name}" for name in attempt_images]
     replay_bytes = None
     if recorder:
         files["replay"] = scenario.replay.path
+        recorder.mark_targets(attempts)
         replay_bytes = recorder.save(out / scenario.replay.path)
 
     plant = station.plant()
@@ -103,7 +109,6 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     sim_time = simulator.get_context().get_time()
     objects = object_report(station.handles, plant_context, tote=scenario.bin,
                             drop_bin=scenario.drop_bin)
-    attempts = supervisor.attempts(supervisor_context)
     mode, reason = supervisor.status(supervisor_context)
     summary = {
         "scenario": str(scenario_path),

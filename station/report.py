@@ -1,0 +1,47 @@
+"""Per-attempt camera images: the probability map overlaid and the chosen point marked."""
+
+from pathlib import Path
+
+import cv2
+
+from perception.postprocess import overlay_probability
+from station.replay import write_atomically
+
+
+def write_attempt_images(captures: list[dict], attempts: list[dict], out_dir: Path) -> list[str]:
+    """One PNG per attempt whose capture is known; returns the file names written.
+
+    ``captures`` are the detector's kept frames (time, rgb, prob, crop,
+    candidates); an attempt's frame is the last one taken at or before its start.
+    """
+    names = []
+    for i, attempt in enumerate(attempts):
+        frames = [c for c in captures if c["t"] <= attempt["start_s"] + 1e-6]
+        if not frames:
+            continue
+        frame = frames[-1]
+        image = overlay_probability(frame["rgb"], frame["prob"], crop=frame["crop"],
+                                    candidates=frame["candidates"])[:, :, :3].copy()
+        if "pixel" in attempt:
+            u, v = attempt["pixel"]
+            colour = (40, 220, 60) if attempt["outcome"] == "success" else (230, 30, 30)
+            cv2.drawMarker(image, (int(u), int(v)), colour, cv2.MARKER_CROSS, 22, 3)
+        label = f"attempt {i}: {attempt['outcome']} (t = {attempt['start_s']:.2f} s)"
+        cv2.putText(image, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+        name = f"attempt_{i:02d}_{attempt['outcome']}.png"
+        ok, encoded = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        if ok:
+            write_atomically(out_dir / name, encoded.tobytes())
+            names.append(name)
+    return names
+
+
+def find_captures(diagram) -> list[dict]:
+    """The kept frames of the diagram's U-net detector, or [] when it has none."""
+    for system in diagram.GetSystems():
+        captures = getattr(system, "captures", None)
+        if isinstance(captures, list):
+            return captures
+    return []
+
+

@@ -4,7 +4,8 @@
         --workers 2 [--source oracle] [--out DIR]
 
 Episode i runs the scenario with random seed ``seed + i`` (so results do not
-depend on the number of workers), without a replay, in a local process pool.
+depend on the number of workers), without a replay, in a local process pool or
+on a Ray cluster (``--ray ADDRESS``, with the ``ray`` extra).
 Writes ``DIR/benchmark.json`` and ``DIR/benchmark.md``.
 """
 
@@ -34,6 +35,31 @@ def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         return run(scenario, scenario_path=scenario_path, out=Path(tmp), replay=False,
                    progress=False)
+
+
+def map_episodes(scenario_path: str, seeds: list[int], *, source: str | None, workers: int,
+                 ray: str | None = None):
+    """Runs the episodes and yields their summaries in seed order.
+
+    Locally in a process pool of ``workers``, or on a Ray cluster at ``ray``
+    (an address such as ``auto`` or ``ray://host:10001``; needs the ``ray``
+    extra). The order, and so the result, does not depend on where they ran.
+    """
+    if ray is not None:
+        try:
+            import ray as ray_module
+        except ImportError:
+            raise ScenarioError("--ray needs Ray: pip install -e '.[ray]'") from None
+        ray_module.init(address=ray, ignore_reinit_error=True)
+        remote = ray_module.remote(run_episode)
+        refs = [remote.remote(scenario_path, seed, source) for seed in seeds]
+        for ref in refs:
+            yield ray_module.get(ref)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_episode, scenario_path, seed, source) for seed in seeds]
+        for future in futures:
+            yield future.result()
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -120,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--source", choices=["oracle", "unet", "heuristic"], default=None,
                         help="override the scenario's detector.source")
     parser.add_argument("--out", default=None, help="default: runs/benchmark_<scenario>")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run the episodes on a Ray cluster (e.g. auto) instead of locally")
     args = parser.parse_args(argv)
     try:
         load_scenario(args.scenario)
@@ -132,13 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out or f"runs/benchmark_{Path(args.scenario).stem}")
     seeds = [args.seed + i for i in range(args.episodes)]
     summaries = []
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_episode, args.scenario, seed, args.source) for seed in seeds]
-        for done, future in enumerate(futures, start=1):
-            summaries.append(future.result())
-            s = summaries[-1]
-            print(f"\repisodes {done}/{len(seeds)}  last: seed {s['seed']} picked "
-                  f"{s['picked']}/{len(s['objects'])}", end="", file=sys.stderr, flush=True)
+    try:
+        for done, summary in enumerate(map_episodes(args.scenario, seeds, source=args.source,
+                                                    workers=args.workers, ray=args.ray),
+                                       start=1):
+            summaries.append(summary)
+            print(f"\repisodes {done}/{len(seeds)}  last: seed {summary['seed']} picked "
+                  f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
+                  flush=True)
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(file=sys.stderr)
     result = aggregate(summaries)
     source = args.source or load_scenario(args.scenario).detector.source

@@ -67,17 +67,23 @@ def _add_candidate_source(builder: DiagramBuilder, station: StationDiagram,
                         key="detector.source")
 
 
+def _camera_settings(scenario: Scenario) -> dict:
+    """What every camera-based source shares: intrinsics, the workspace box, the cup,
+    and the detector section's selection settings."""
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    workspace_min, workspace_max = workspace_box(scenario.bin)
+    config = scenario.detector
+    return {"K": color_camera.core().intrinsics().intrinsic_matrix(),
+            "workspace_min_W": workspace_min, "workspace_max_W": workspace_max,
+            "cup_radius_m": scenario.suction.cup_diameter / 2, "top_k": config.top_k,
+            "nms_radius_m": config.nms_radius_m, "min_score": config.min_score}
+
+
 def _add_heuristic(builder: DiagramBuilder, station: StationDiagram,
                    scenario: Scenario) -> HeuristicDetector:
     """The depth-only baseline on the station's camera."""
-    config = scenario.detector
-    color_camera, _ = scenario.camera.config.MakeCameras()
-    workspace_min, workspace_max = workspace_box(scenario.bin)
     detector = builder.AddSystem(HeuristicDetector(
-        K=color_camera.core().intrinsics().intrinsic_matrix(), workspace_min_W=workspace_min,
-        workspace_max_W=workspace_max, cup_radius_m=scenario.suction.cup_diameter / 2,
-        max_angle_deg=scenario.suction.max_seal_angle_deg, top_k=config.top_k,
-        nms_radius_m=config.nms_radius_m, min_score=config.min_score))
+        **_camera_settings(scenario), max_angle_deg=scenario.suction.max_seal_angle_deg))
     detector.set_name("heuristic_detector")
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())
     builder.Connect(station.GetOutputPort("camera.X_WC"), detector.X_WC_input_port())
@@ -87,15 +93,9 @@ def _add_heuristic(builder: DiagramBuilder, station: StationDiagram,
 def _add_unet(builder: DiagramBuilder, station: StationDiagram,
               scenario: Scenario) -> SuctionPointDetector:
     """The U-net detector on the station's camera, over the same workspace box as its data."""
-    config = scenario.detector
-    color_camera, _ = scenario.camera.config.MakeCameras()
-    workspace_min, workspace_max = workspace_box(scenario.bin)
     detector = builder.AddSystem(SuctionPointDetector(
-        weights_path=detector_weights_path(config), intrinsics=color_camera.core().intrinsics(),
-        workspace_min_W=workspace_min, workspace_max_W=workspace_max,
-        cup_radius_m=scenario.suction.cup_diameter / 2, top_k=config.top_k,
-        nms_radius_m=config.nms_radius_m, mode=config.mode, min_score=config.min_score,
-        keep_captures=True))
+        **_camera_settings(scenario), weights_path=detector_weights_path(scenario.detector),
+        mode=scenario.detector.mode, keep_captures=True))
     detector.set_name("suction_point_detector")
     builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())

@@ -39,3 +39,40 @@ def test_attempts_are_logged_with_outcomes(episode):
 def test_cycle_time_is_within_the_target(episode):
     cycles = [a["end_s"] - a["start_s"] for a in episode["attempts"] if a["outcome"] == "success"]
     assert sum(cycles) / len(cycles) < 6.0  # 600 picks per hour.
+
+
+@pytest.fixture(scope="module")
+def short_scenario(tmp_path_factory):
+    """The cylinders scenario cut down to three cylinders and a few seconds of task."""
+    text = CYLINDERS.read_text()
+    for old, new in (("  count: 10\n", "  count: 3\n"), ("  max_time_s: 90.0", "  max_time_s: 7.0"),
+                     ("simulation_duration: 90.0", "simulation_duration: 8.0")):
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path_factory.mktemp("short") / "short.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("source", ["unet", "heuristic", "oracle"])
+def test_each_source_runs_the_loop(short_scenario, tmp_path, source):
+    scenario = load_scenario(short_scenario)
+    scenario.detector.source = source
+    summary = run(scenario, scenario_path=str(short_scenario), out=tmp_path, replay=False,
+                  progress=False)
+    assert summary["detector_source"] == source
+    real = [a for a in summary["attempts"] if a["outcome"] != "no_candidate"]
+    assert real, summary["attempts"]
+    assert all("target_p_W" in a for a in real)
+    assert summary["detection_time_s"]["count"] >= 1
+    if source == "unet":
+        images = summary["files"].get("attempt_images", [])
+        assert images and all((tmp_path / name).is_file() for name in images)
+
+
+def test_a_failed_attempt_does_not_stop_the_episode(episode):
+    outcomes = [a["outcome"] for a in episode["attempts"]]
+    failures = [i for i, o in enumerate(outcomes) if o not in ("success", "no_candidate")]
+    if not failures:
+        pytest.skip("this episode had no failed attempt")
+    assert any(o == "success" for o in outcomes[failures[0] + 1:])

@@ -42,21 +42,8 @@ def _strip(report: dict) -> dict:
     return report
 
 
-@pytest.fixture(scope="module")
-def small_scenario(tmp_path_factory):
-    """The cylinders scenario cut down: three cylinders, at most 8 s of task."""
-    text = CYLINDERS.read_text()
-    for old, new in (("  count: 10\n", "  count: 3\n"), ("  max_time_s: 90.0", "  max_time_s: 8.0"),
-                     ("simulation_duration: 90.0", "simulation_duration: 10.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path_factory.mktemp("bench") / "small.yaml"
-    path.write_text(text)
-    return path
-
-
-def test_same_json_whatever_the_number_of_workers(small_scenario, tmp_path):
-    common = [str(small_scenario), "--episodes", "2", "--seed", "3", "--source", "oracle"]
+def test_same_json_whatever_the_number_of_workers(short_scenario, tmp_path):
+    common = [str(short_scenario), "--episodes", "2", "--seed", "3", "--source", "oracle"]
     assert main(common + ["--workers", "1", "--out", str(tmp_path / "a")]) == 0
     assert main(common + ["--workers", "2", "--out", str(tmp_path / "b")]) == 0
     a = json.loads((tmp_path / "a" / "benchmark.json").read_text())

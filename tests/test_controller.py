@@ -41,19 +41,6 @@ def test_cycle_time_is_within_the_target(episode):
     assert sum(cycles) / len(cycles) < 6.0  # 600 picks per hour.
 
 
-@pytest.fixture(scope="module")
-def short_scenario(tmp_path_factory):
-    """The cylinders scenario cut down to three cylinders and a few seconds of task."""
-    text = CYLINDERS.read_text()
-    for old, new in (("  count: 10\n", "  count: 3\n"), ("  max_time_s: 90.0", "  max_time_s: 7.0"),
-                     ("simulation_duration: 90.0", "simulation_duration: 8.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path_factory.mktemp("short") / "short.yaml"
-    path.write_text(text)
-    return path
-
-
 @pytest.mark.parametrize("source", ["unet", "heuristic", "oracle"])
 def test_each_source_runs_the_loop(short_scenario, tmp_path, source):
     scenario = load_scenario(short_scenario)

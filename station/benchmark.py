@@ -21,7 +21,7 @@ from pathlib import Path
 
 from station.errors import ScenarioError
 from station.replay import write_atomically
-from station.scenario import load_scenario
+from station.scenario import load_scenario, validate_scenario
 
 
 def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
@@ -150,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the episodes on a Ray cluster (e.g. auto) instead of locally")
     args = parser.parse_args(argv)
     try:
-        load_scenario(args.scenario)
+        scenario = load_scenario(args.scenario)
+        if args.source is not None:  # The override is checked like the file's own value.
+            scenario.detector.source = args.source
+            validate_scenario(scenario, path=args.scenario)
         if args.episodes < 1 or args.workers < 1:
             raise ScenarioError("expected --episodes and --workers of at least 1",
                                 path=args.scenario)

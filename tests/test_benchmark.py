@@ -56,3 +56,7 @@ def test_same_json_whatever_the_number_of_workers(short_scenario, tmp_path):
 def test_bad_arguments_exit_2(tmp_path):
     assert main([str(tmp_path / "missing.yaml")]) == 2
     assert main([str(CYLINDERS), "--episodes", "0"]) == 2
+    weightless = tmp_path / "weightless.yaml"
+    weightless.write_text(CYLINDERS.read_text().replace("  source: unet", "  source: oracle\n"
+                                                        "  weights: missing.pt"))
+    assert main([str(weightless), "--source", "unet"]) == 2  # Checked before any episode.

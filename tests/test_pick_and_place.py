@@ -107,8 +107,9 @@ def test_waits_for_the_start_then_approaches_the_candidate(rig):
     assert supervisor.vacuum_command_output_port().Eval(context)[0] == 1.0
 
 
-def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
-    scenario, station = rig
+def _sealed_on_the_standing_cylinder(rig):
+    """A supervisor that approached the standing cylinder, descended, and got a seal."""
+    _, station = rig
     supervisor, context = _make(rig)
     poses, top = _standing_scene(rig)
     supervisor.body_poses_input_port().FixValue(context, poses)
@@ -117,6 +118,12 @@ def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
     _step_until(supervisor, context, {"descend"})
     body = int(station.handles.cylinder_bodies[0].index())
     supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    return supervisor, context
+
+
+def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
+    scenario, station = rig
+    supervisor, context = _sealed_on_the_standing_cylinder(rig)
     for mode in ("seal_wait", "lift", "carry", "release"):
         _step_until(supervisor, context, {mode})
     assert supervisor.vacuum_command_output_port().Eval(context)[0] == 0.0
@@ -133,15 +140,7 @@ def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
 
 
 def test_object_lost_on_the_way_is_dropped(rig):
-    _, station = rig
-    supervisor, context = _make(rig)
-    poses, top = _standing_scene(rig)
-    supervisor.body_poses_input_port().FixValue(context, poses)
-    supervisor.candidates_input_port().FixValue(context, [top])
-    context.SetTime(START)
-    _step_until(supervisor, context, {"descend"})
-    body = int(station.handles.cylinder_bodies[0].index())
-    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    supervisor, context = _sealed_on_the_standing_cylinder(rig)
     _step_until(supervisor, context, {"lift"})
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())  # Seal lost.
     _step_until(supervisor, context, {"capture", "approach"})

@@ -45,7 +45,14 @@ class PlannerConfig:
     max_tilt_deg: float = 50.0  # steepest approach off vertical ("normal" and "auto")
     pregrasp_standoff_m: float = 0.06  # pre-grasp distance back along the approach axis
     descend_overshoot_m: float = 0.008  # depth limit: how far past the surface to push
-    lift_height_m: float = 0.10  # straight lift along the approach axis before carrying
+    # After the seal, the descent goes on until the object rests this close to the cup
+    # face (the pull fades to nothing at the seal distance, so a seal at the edge of
+    # range would not hold the object).
+    seated_gap_m: float = 0.001
+    lift_height_m: float = 0.10  # straight lift before carrying
+    # "up" (straight up, then along the cup axis if that is blocked) or "axis"
+    # (back out along the cup axis first).
+    lift_direction: str = "up"
     # The lift goes on until the tip is this high above the tote's rim, so that a
     # long object hanging from the cup clears the wall when carried.
     carry_clearance_m: float = 0.16
@@ -59,6 +66,11 @@ class PlannerConfig:
     update_period_s: float = 0.01
     velocity_limit: float = math.pi  # rad/s, every joint
     acceleration_limit: float = 8.0  # rad/s^2, every joint
+    # Lift and carry with an object on the cup run at this fraction of the limits.
+    loaded_speed_scale: float = 1.0
+    # The carry first turns the cup to point down above the tote (so a held object
+    # hangs below the cup rather than peeling off its side), then moves to the drop bin.
+    upright_before_carry: bool = True
     ik: IkOptions = field(default_factory=IkOptions)
 
 
@@ -138,6 +150,9 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._limits = JointLimits(
             velocity=np.full(self._nq, self._config.velocity_limit),
             acceleration=np.full(self._nq, self._config.acceleration_limit))
+        scale = self._config.loaded_speed_scale
+        self._loaded_limits = JointLimits(velocity=scale * self._limits.velocity,
+                                          acceleration=scale * self._limits.acceleration)
         self._planning_context = planning_context
         self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
                              options=self._config.ik)
@@ -241,7 +256,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             return self._begin(plan, t, mode="descend", trajectory=plan.attempt["_descend"],
                                vacuum=1.0)
         if plan.mode == "descend":
-            if sealed_on is not None:
+            if sealed_on is not None and (finished or self._seated(context)):
                 hold = self._hold(plan, t)
                 return self._begin(plan, t, mode="seal_wait", trajectory=hold,
                                    target_body=sealed_on)
@@ -249,16 +264,23 @@ class PickAndPlaceSupervisor(LeafSystem):
                 return self._retreat(context, plan, t, outcome="no_seal")
             return plan
         if plan.mode == "seal_wait" and elapsed >= config.seal_wait_s:
+            if sealed_on is None or not self._seated(context):
+                # Sealed at the edge of range and the object has not come to the cup.
+                if elapsed < config.seal_wait_s + config.no_seal_wait_s:
+                    return plan
+                return self._retreat(context, plan, t, outcome="no_seal")
             lift = self._plan_lift(context, plan, t)
             if lift is None:
                 return self._retreat(context, plan, t, outcome="unreachable", keep_vacuum=True)
             return self._begin(plan, t, mode="lift", trajectory=lift)
         if plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost:
-            plan = dataclasses.replace(plan, lost=True)
+            # Where the seal was lost, for the attempt log.
+            attempt = dict(plan.attempt or {}, seal_lost_in=plan.mode,
+                           seal_lost_after_s=round(elapsed, 3))
+            plan = dataclasses.replace(plan, lost=True, attempt=attempt)
         if plan.mode == "lift" and finished:
-            q_now = self._hold_q(plan, t)
             start = time.perf_counter()
-            carry = plan_joint_move(q_now, self._drop_q, limits=self._limits)
+            carry = self._plan_carry(self._hold_q(plan, t))
             self.planning_times_s.append(time.perf_counter() - start)
             return self._begin(plan, t, mode="carry", trajectory=carry)
         if plan.mode == "carry" and finished:
@@ -407,7 +429,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         # Prefer a lift that clears the wall; settle for the shorter one if it is all
         # the arm can do (the carry then starts lower).
         options = []
-        for direction in (-z_W, -_DOWN):
+        directions = (-_DOWN, -z_W) if self._config.lift_direction == "up" else (-z_W, -_DOWN)
+        for direction in directions:
             rise = max(float(direction[2]), 0.3)
             clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
             options.append((direction, max(self._config.lift_height_m, clear)))
@@ -416,11 +439,29 @@ class PickAndPlaceSupervisor(LeafSystem):
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W,
-                q_start=q_now, limits=self._limits, ignore_bodies=ignore)
+                q_start=q_now, limits=self._loaded_limits, ignore_bodies=ignore)
             if lift is not None:
                 break
         self.planning_times_s.append(time.perf_counter() - start)
         return lift
+
+    def _plan_carry(self, q_lifted: np.ndarray) -> Trajectory:
+        """The joint move to the drop pose; through an upright cup first if it is tilted."""
+        via = []
+        X_WT = self._tip_pose(q_lifted)
+        tilt = math.degrees(math.acos(min(max(float(X_WT.rotation().matrix()[:, 2] @ _DOWN),
+                                              -1.0), 1.0)))
+        if self._config.upright_before_carry and tilt > self._config.vertical_cone_deg:
+            upright = self._ik.solve(self._planning_context, p_WS=X_WT.translation(),
+                                     z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
+            if upright.success:
+                via = [upright.q]
+        return plan_joint_move(q_lifted, self._drop_q, limits=self._loaded_limits, via=via)
+
+    def _seated(self, context: Context) -> bool:
+        """Whether the sealed object rests against the cup face (within seated_gap_m)."""
+        suction = self._suction.Eval(context)
+        return getattr(suction, "distance_m", 0.0) <= self._config.seated_gap_m
 
     def _tip_pose(self, q: np.ndarray) -> RigidTransform:
         self._plant.SetPositions(self._planning_context, self._robot, q)

@@ -475,13 +475,18 @@ def _validate_planner(scenario: Scenario, fail) -> None:
         fail("planner.approach", f"expected vertical, normal or auto, got {planner.approach!r}")
     if not 0 <= planner.vertical_cone_deg <= planner.max_tilt_deg < 90:
         fail("planner.max_tilt_deg", "expected 0 <= vertical_cone_deg <= max_tilt_deg < 90")
+    if planner.lift_direction not in ("up", "axis"):
+        fail("planner.lift_direction", f"expected up or axis, got {planner.lift_direction!r}")
+    if not (math.isfinite(planner.loaded_speed_scale) and 0 < planner.loaded_speed_scale <= 1):
+        fail("planner.loaded_speed_scale",
+             f"expected 0 < scale <= 1, got {planner.loaded_speed_scale}")
     for key in ("pregrasp_standoff_m", "lift_height_m", "carry_clearance_m", "drop_height_m",
                 "update_period_s",
                 "velocity_limit", "acceleration_limit"):
         value = getattr(planner, key)
         if not (math.isfinite(value) and value > 0):
             fail(f"planner.{key}", f"expected a positive number, got {value}")
-    for key in ("descend_overshoot_m", "suppress_radius_m", "seal_wait_s", "no_seal_wait_s",
+    for key in ("descend_overshoot_m", "seated_gap_m", "suppress_radius_m", "seal_wait_s", "no_seal_wait_s",
                 "release_wait_s"):
         value = getattr(planner, key)
         if not (math.isfinite(value) and value >= 0):

@@ -21,6 +21,7 @@ START = 1.0
 class FakeSuction:
     sealed: bool = False
     body_index: int | None = None
+    distance_m: float = 0.0  # gap between the cup face and the sealed surface
 
 
 @pytest.fixture(scope="module")
@@ -107,17 +108,20 @@ def test_waits_for_the_start_then_approaches_the_candidate(rig):
     assert supervisor.vacuum_command_output_port().Eval(context)[0] == 1.0
 
 
-def _sealed_on_the_standing_cylinder(rig):
-    """A supervisor that approached the standing cylinder, descended, and got a seal."""
+def _sealed_on_the_standing_cylinder(rig, *, top: SuctionCandidate | None = None,
+                                     gap_m: float = 0.0):
+    """A supervisor that approached the standing cylinder, descended, and got a seal
+    with the object ``gap_m`` from the cup face."""
     _, station = rig
     supervisor, context = _make(rig)
-    poses, top = _standing_scene(rig)
+    poses, standing_top = _standing_scene(rig)
+    top = top or standing_top
     supervisor.body_poses_input_port().FixValue(context, poses)
     supervisor.candidates_input_port().FixValue(context, [top])
     context.SetTime(START)
     _step_until(supervisor, context, {"descend"})
     body = int(station.handles.cylinder_bodies[0].index())
-    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, gap_m))
     return supervisor, context
 
 
@@ -144,7 +148,59 @@ def test_object_lost_on_the_way_is_dropped(rig):
     _step_until(supervisor, context, {"lift"})
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())  # Seal lost.
     _step_until(supervisor, context, {"capture", "approach"})
-    assert supervisor.attempts(context)[0]["outcome"] == "dropped"
+    (attempt,) = supervisor.attempts(context)
+    assert attempt["outcome"] == "dropped"
+    assert attempt["seal_lost_in"] == "lift"
+
+
+def test_a_seal_at_the_edge_of_range_descends_until_the_object_is_seated(rig):
+    scenario, station = rig
+    # Sealed 4 mm away, where the pull is nearly zero: the descent goes on.
+    supervisor, context = _sealed_on_the_standing_cylinder(rig, gap_m=0.004)
+    context.SetTime(context.get_time() + 0.02)
+    supervisor.ExecuteForcedEvents(context)
+    assert supervisor.status(context)[0] == "descend"
+    # Once the object is pulled onto the cup face it waits for the vacuum, then lifts.
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0005))
+    _step_until(supervisor, context, {"seal_wait"}, limit_s=0.02)
+    _step_until(supervisor, context, {"lift"})
+
+
+def test_a_seal_that_never_seats_the_object_is_no_seal(rig):
+    supervisor, context = _sealed_on_the_standing_cylinder(rig, gap_m=0.004)
+    _step_until(supervisor, context, {"seal_wait"})  # At the end of the descent line.
+    _step_until(supervisor, context, {"retreat"})
+    assert supervisor.attempts(context)[0]["outcome"] == "no_seal"
+
+
+def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
+    _, station = rig
+    spec = station.handles.cylinders[0]
+    tilt = np.radians(30.0)
+    n_W = np.array([-np.sin(tilt), 0.0, np.cos(tilt)])  # Past the vertical cone: tilted.
+    top = SuctionCandidate(p_W=[0.30, 0.0, FLOOR_Z + spec.length], n_W=n_W, score=1.0)
+    supervisor, context = _sealed_on_the_standing_cylinder(rig, top=top)
+    _step_until(supervisor, context, {"carry"})
+    carry = supervisor._plan(context).trajectory
+    plant = station.plant()
+    plant_context = plant.CreateDefaultContext()
+    tip_frame = plant.GetFrameByName(TIP_FRAME)
+
+    def tip_at(t: float) -> tuple[float, np.ndarray]:
+        """The cup's tilt off vertical (deg) and the tip position at time t."""
+        plant.SetPositions(plant_context, station.handles.robot, carry.value(t).ravel())
+        X_WT = tip_frame.CalcPoseInWorld(plant_context)
+        z_W = X_WT.rotation().matrix()[:, 2]
+        return float(np.degrees(np.arccos(np.clip(-z_W[2], -1.0, 1.0)))), X_WT.translation()
+
+    times = np.linspace(carry.start_time(), carry.end_time(), 80)
+    tilt_start, p_start = tip_at(times[0])
+    assert tilt_start > 20.0  # It starts tilted, as the grip was,
+    upright = next(t for t in times if tip_at(t)[0] < 2.0)
+    # is turned upright where it is, over the tote, before it swings to the drop bin,
+    np.testing.assert_allclose(tip_at(upright)[1][:2], p_start[:2], atol=0.02)
+    assert max(tip_at(t)[0] for t in times if t >= upright) < 10.0  # and stays upright.
 
 
 def test_no_seal_retreats_and_suppresses_the_point(rig):

@@ -69,6 +69,7 @@ detector:
 planner:
   approach: auto                  # vertical (the paper), normal, or auto: vertical unless the face tilts
   pregrasp_standoff_m: 0.06
+  lift_direction: up              # straight up out of the clutter (or axis: back along the cup)
   lift_height_m: 0.10
   carry_clearance_m: 0.16         # tip height above the tote rim before carrying
   drop_height_m: 0.15

@@ -270,8 +270,8 @@ class PickAndPlaceSupervisor(LeafSystem):
                     return plan
                 return self._retreat(context, plan, t, outcome="no_seal")
             lift = self._plan_lift(context, plan, t)
-            if lift is None:
-                return self._retreat(context, plan, t, outcome="unreachable", keep_vacuum=True)
+            if lift is None:  # Let go where it is, and back away.
+                return self._retreat(context, plan, t, outcome="unreachable")
             return self._begin(plan, t, mode="lift", trajectory=lift)
         if plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost:
             # Where the seal was lost, for the attempt log.
@@ -416,7 +416,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                                ignore_bodies=ignore) is not None
 
     def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
-        """Straight back out along the cup axis; if that fails, straight up."""
+        """A straight lift, up or along the cup axis (``lift_direction`` first); if the
+        arm cannot keep a tilted cup's angle that far, straight up while turning the cup
+        upright."""
         start = time.perf_counter()
         self._sync_planning_context(context, self._poses.Eval(context))
         q_now = self._hold_q(plan, t)
@@ -425,20 +427,24 @@ class PickAndPlaceSupervisor(LeafSystem):
         p_start = X_WT.translation()
         ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
         rim_z_W = self._tote.point_above_centre(0.0)[2]
-        lift = None
+        up = -_DOWN
+        directions = (up, -z_W) if self._config.lift_direction == "up" else (-z_W, up)
         # Prefer a lift that clears the wall; settle for the shorter one if it is all
         # the arm can do (the carry then starts lower).
         options = []
-        directions = (-_DOWN, -z_W) if self._config.lift_direction == "up" else (-z_W, -_DOWN)
-        for direction in directions:
-            rise = max(float(direction[2]), 0.3)
-            clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
-            options.append((direction, max(self._config.lift_height_m, clear)))
-        options += [(direction, self._config.lift_height_m) for direction, _ in options]
-        for direction, length in options:
+        for short in (False, True):
+            for direction, z_end in ((directions[0], None), (directions[1], None),
+                                     (up, _DOWN)):
+                rise = max(float(direction[2]), 0.3)
+                clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
+                length = self._config.lift_height_m if short else max(
+                    self._config.lift_height_m, clear)
+                options.append((direction, length, z_end))
+        lift = None
+        for direction, length, z_end in options:
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
-                p_end_W=p_start + length * direction, z_W=z_W,
+                p_end_W=p_start + length * direction, z_W=z_W, z_end_W=z_end,
                 q_start=q_now, limits=self._loaded_limits, ignore_bodies=ignore)
             if lift is not None:
                 break
@@ -500,8 +506,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             return "success"
         return "dropped" if plan.lost else "missed_drop_bin"
 
-    def _retreat(self, context: Context, plan: _Plan, t: float, *, outcome: str,
-                 keep_vacuum: bool = False) -> _Plan:
+    def _retreat(self, context: Context, plan: _Plan, t: float, *, outcome: str) -> _Plan:
         """Back away to the pose clear of the camera, logging a failed attempt."""
         q_now = self._hold_q(plan, t)
         X_WT = self._tip_pose(q_now)
@@ -517,7 +522,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         plan = dataclasses.replace(plan, failed_points=failed)
         plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
         return self._begin(plan, t, mode="retreat", trajectory=move,
-                           vacuum=plan.vacuum if keep_vacuum else 0.0)
+                           vacuum=0.0)
 
     def _fail_at_capture(self, plan: _Plan, t: float, attempt: dict, outcome: str, *,
                          points: list[np.ndarray]) -> _Plan:

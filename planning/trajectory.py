@@ -133,14 +133,16 @@ def _hermite(breaks: list[float], values: list[np.ndarray],
 def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.ndarray,
                        p_end_W: np.ndarray, z_W: np.ndarray, q_start: np.ndarray,
                        limits: JointLimits, samples: int = 10,
-                       ignore_bodies: Sequence[RigidBody] = ()) -> PiecewisePolynomial | None:
+                       ignore_bodies: Sequence[RigidBody] = (),
+                       z_end_W: np.ndarray | None = None) -> PiecewisePolynomial | None:
     """The tip along the straight line p_start_W -> p_end_W, cup along z_W, rest to rest.
 
     IK at ``samples`` evenly spaced points (both ends included; the first is
     q_start), each warm-started from the one before and kept clear of everything
-    but ignore_bodies. Returns None if any sample has no solution, or if the tip
-    strays from the line between samples. The trajectory starts at q_start as
-    given (it should put the tip at p_start_W).
+    but ignore_bodies. With ``z_end_W`` the cup turns evenly (slerp) from z_W at
+    the start to z_end_W at the end. Returns None if any sample has no solution,
+    or if the tip strays from the line between samples. The trajectory starts at
+    q_start as given (it should put the tip at p_start_W).
     """
     p_start = np.asarray(p_start_W, dtype=float).ravel()
     p_end = np.asarray(p_end_W, dtype=float).ravel()
@@ -150,7 +152,8 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     s_knots = np.linspace(0.0, 1.0, count)
     qs = [q_start]
     for s in s_knots[1:]:
-        solution = ik.solve(plant_context, p_WS=(1 - s) * p_start + s * p_end, z_W=z_W,
+        axis = z_W if z_end_W is None else slerp_axis(z_W, z_end_W, s)
+        solution = ik.solve(plant_context, p_WS=(1 - s) * p_start + s * p_end, z_W=axis,
                             q_seed=qs[-1], ignore_bodies=ignore_bodies)
         if not solution.success:
             return None
@@ -159,6 +162,16 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     if _line_deviation(ik, plant_context, path, p_start=p_start, p_end=p_end) > _LINE_TOLERANCE_M:
         return None
     return _time_parameterize(path, limits)
+
+
+def slerp_axis(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The unit vector a fraction s of the way from a to b along the great circle."""
+    a = np.asarray(a, dtype=float) / np.linalg.norm(a)
+    b = np.asarray(b, dtype=float) / np.linalg.norm(b)
+    angle = math.acos(min(max(float(a @ b), -1.0), 1.0))
+    if angle < 1e-9:
+        return a
+    return (math.sin((1 - s) * angle) * a + math.sin(s * angle) * b) / math.sin(angle)
 
 
 def _line_deviation(ik: SuctionIk, plant_context: Context, path: PiecewisePolynomial, *,

@@ -156,6 +156,28 @@ def test_straight_descent_keeps_the_tip_on_the_line(scene):
                                atol=1e-3)
 
 
+def test_a_rising_line_can_turn_the_cup_upright(scene):
+    tilted = np.array([0.5, 0.0, -math.sqrt(0.75)])  # 30 degrees off vertical
+    p_start, p_end = np.array([0.28, 0.0, 0.08]), np.array([0.28, 0.0, 0.20])
+    q_start = scene.ik.solve(scene.plant_context, p_WS=p_start, z_W=tilted).q
+    line = plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start,
+                              p_end_W=p_end, z_W=tilted, z_end_W=DOWN, q_start=q_start,
+                              limits=LIMITS)
+    assert line is not None
+
+    def axis_at(t: float) -> np.ndarray:
+        scene.plant.SetPositions(scene.plant_context, scene.robot, line.value(t).ravel())
+        return scene.tip.CalcPoseInWorld(scene.plant_context).rotation().matrix()[:, 2]
+
+    np.testing.assert_allclose(axis_at(0.0), tilted, atol=0.02)
+    np.testing.assert_allclose(axis_at(line.end_time()), DOWN, atol=0.02)
+    # Halfway up the line, the cup is about halfway round.
+    halfway = next(t for t in np.linspace(0, line.end_time(), 200)
+                   if scene.tip_position(line.value(t).ravel())[2] >= 0.14)
+    tilt = math.degrees(math.acos(-axis_at(halfway)[2]))
+    assert 10.0 < tilt < 20.0
+
+
 def test_straight_line_into_the_table_fails(scene):
     p_start = np.array([0.30, 0.0, 0.06])
     line = plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start,

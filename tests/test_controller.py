@@ -1,7 +1,11 @@
 """The closed loop with oracle candidates: the supervisor clears the tote in simulation."""
 
 import pytest
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
 
+from perception.candidates import SuctionCandidate
+from station import controller
 from station.run import run
 from station.scenario import load_scenario
 from tests.conftest import CYLINDERS
@@ -57,9 +61,36 @@ def test_each_source_runs_the_loop(short_scenario, tmp_path, source):
         assert images and all((tmp_path / name).is_file() for name in images)
 
 
-def test_a_failed_attempt_does_not_stop_the_episode(episode):
-    outcomes = [a["outcome"] for a in episode["attempts"]]
-    failures = [i for i, o in enumerate(outcomes) if o not in ("success", "no_candidate")]
-    if not failures:
-        pytest.skip("this episode had no failed attempt")
-    assert any(o == "success" for o in outcomes[failures[0] + 1:])
+class FirstCaptureUnreachable(LeafSystem):
+    """Passes candidates through, except the first capture's: one point inside the floor."""
+
+    def __init__(self):
+        super().__init__()
+        self.DeclareAbstractInputPort("candidates", AbstractValue.Make([]))
+        self.DeclareAbstractOutputPort("candidates", lambda: AbstractValue.Make([]), self._calc)
+        self.captures = 0
+
+    def _calc(self, context, output):
+        self.captures += 1
+        if self.captures == 1:
+            output.set_value([SuctionCandidate(p_W=[0.25, 0.1, 0.002], n_W=[0, 0, 1], score=1)])
+        else:
+            output.set_value(list(self.get_input_port().Eval(context)))
+
+
+def test_a_failed_attempt_does_not_stop_the_episode(short_scenario, tmp_path, monkeypatch):
+    real_source = controller._add_candidate_source
+
+    def failing_first(builder, station, scenario):
+        wrapper = builder.AddSystem(FirstCaptureUnreachable())
+        builder.Connect(real_source(builder, station, scenario), wrapper.get_input_port())
+        return wrapper.get_output_port()
+
+    monkeypatch.setattr(controller, "_add_candidate_source", failing_first)
+    scenario = load_scenario(short_scenario)
+    scenario.detector.source = "oracle"
+    summary = run(scenario, scenario_path=str(short_scenario), out=tmp_path, replay=False,
+                  progress=False)
+    outcomes = [a["outcome"] for a in summary["attempts"]]
+    assert outcomes[0] == "unreachable", outcomes
+    assert "success" in outcomes[1:], outcomes

@@ -29,6 +29,7 @@ from planning.trajectory import (
     first_collision,
     plan_joint_move,
     plan_straight_line,
+    slerp_axis,
 )
 
 _DOWN = np.array([0.0, 0.0, -1.0])
@@ -43,6 +44,9 @@ class PlannerConfig:
     approach: str = "vertical"
     vertical_cone_deg: float = 10.0
     max_tilt_deg: float = 50.0  # steepest approach off vertical ("normal" and "auto")
+    # When a tilted approach along the normal is out of reach, the cup may lean this
+    # much off the normal toward vertical (below the cup's max_seal_angle_deg); 0: never.
+    fallback_lean_deg: float = 15.0
     pregrasp_standoff_m: float = 0.06  # pre-grasp distance back along the approach axis
     descend_overshoot_m: float = 0.008  # depth limit: how far past the surface to push
     # After the seal, the descent goes on until the object rests this close to the cup
@@ -354,26 +358,38 @@ class PickAndPlaceSupervisor(LeafSystem):
         radius = self._config.suppress_radius_m
         return any(np.linalg.norm(p_W - q) < radius for q in plan.failed_points)
 
-    def _approach_axis(self, candidate: SuctionCandidate) -> np.ndarray | None:
-        """The direction the cup points (tip z): down, or into the surface; None if too steep."""
+    def _approach_axes(self, candidate: SuctionCandidate) -> list[np.ndarray]:
+        """The directions the cup may point (tip z), best first: down, or into the
+        surface and then leaning toward vertical; none if the face is too steep."""
         config = self._config
         if config.approach == "vertical":
-            return _DOWN
+            return [_DOWN]
         tilt = math.degrees(math.acos(min(max(-float(candidate.n_W @ _DOWN), -1.0), 1.0)))
         if tilt > config.max_tilt_deg:
-            return None
+            return []
         if config.approach == "auto" and tilt <= config.vertical_cone_deg:
-            return _DOWN
-        return -candidate.n_W
+            return [_DOWN]
+        axes = [-candidate.n_W]
+        if config.fallback_lean_deg > 0 and tilt > 0:
+            lean = min(1.0, config.fallback_lean_deg / tilt)
+            axes.append(slerp_axis(-candidate.n_W, _DOWN, lean))
+        return axes
 
     def _plan_pick(self, candidate: SuctionCandidate, q_now: np.ndarray):
-        """Pre-grasp and grasp IK, the joint move and the descend line, or None."""
-        config = self._config
-        z_W = self._approach_axis(candidate)
-        if z_W is None:
-            return None
+        """Pre-grasp and grasp IK, the joint move and the descend line for the first
+        approach axis that has them, or None."""
         body = self._body_at(candidate.p_W)
         ignore = () if body is None else (self._objects[body],)
+        for z_W in self._approach_axes(candidate):
+            picked = self._plan_pick_along(candidate, z_W, q_now, ignore)
+            if picked is not None:
+                return (*picked, body)
+        return None
+
+    def _plan_pick_along(self, candidate: SuctionCandidate, z_W: np.ndarray,
+                         q_now: np.ndarray, ignore: tuple):
+        """(approach, descend) with the cup along z_W, or None."""
+        config = self._config
         pre = self._ik.solve(self._planning_context, p_WS=candidate.p_W, z_W=z_W,
                              standoff_m=config.pregrasp_standoff_m, q_seed=q_now,
                              ignore_bodies=ignore)
@@ -390,7 +406,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                                          over_W=candidate.p_W)
         if approach is None:
             return None
-        return approach, descend, body
+        return approach, descend
 
     def _free_joint_move(self, q_start: np.ndarray, q_goal: np.ndarray, *,
                          ignore: tuple = (), over_W: np.ndarray) -> Trajectory | None:

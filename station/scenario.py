@@ -475,6 +475,10 @@ def _validate_planner(scenario: Scenario, fail) -> None:
         fail("planner.approach", f"expected vertical, normal or auto, got {planner.approach!r}")
     if not 0 <= planner.vertical_cone_deg <= planner.max_tilt_deg < 90:
         fail("planner.max_tilt_deg", "expected 0 <= vertical_cone_deg <= max_tilt_deg < 90")
+    if not 0 <= planner.fallback_lean_deg < scenario.suction.max_seal_angle_deg:
+        fail("planner.fallback_lean_deg",
+             f"expected 0 <= lean < suction.max_seal_angle_deg "
+             f"({scenario.suction.max_seal_angle_deg}), got {planner.fallback_lean_deg}")
     if planner.lift_direction not in ("up", "axis"):
         fail("planner.lift_direction", f"expected up or axis, got {planner.lift_direction!r}")
     if not (math.isfinite(planner.loaded_speed_scale) and 0 < planner.loaded_speed_scale <= 1):
@@ -486,8 +490,8 @@ def _validate_planner(scenario: Scenario, fail) -> None:
         value = getattr(planner, key)
         if not (math.isfinite(value) and value > 0):
             fail(f"planner.{key}", f"expected a positive number, got {value}")
-    for key in ("descend_overshoot_m", "seated_gap_m", "suppress_radius_m", "seal_wait_s", "no_seal_wait_s",
-                "release_wait_s"):
+    for key in ("descend_overshoot_m", "seated_gap_m", "suppress_radius_m", "seal_wait_s",
+                "no_seal_wait_s", "release_wait_s"):
         value = getattr(planner, key)
         if not (math.isfinite(value) and value >= 0):
             fail(f"planner.{key}", f"expected a number >= 0, got {value}")

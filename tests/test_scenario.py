@@ -97,6 +97,7 @@ def test_wrong_type(write_scenario):
     ("planner:\n  lift_direction: sideways\n", "planner.lift_direction", "up or axis"),
     ("planner:\n  loaded_speed_scale: 0\n", "planner.loaded_speed_scale", "0 < scale <= 1"),
     ("planner:\n  seated_gap_m: -0.001\n", "planner.seated_gap_m", ">= 0"),
+    ("planner:\n  fallback_lean_deg: 25\n", "planner.fallback_lean_deg", "max_seal_angle"),
 ])
 def test_impossible_values(write_scenario, text, key, words):
     message = _error(write_scenario(text))

@@ -103,6 +103,8 @@ def aggregate(summaries: list[dict]) -> dict:
         "median_detection_time_s": statistics.median(detection) if detection else None,
         "realtime_factor": statistics.median(s["realtime_factor"] for s in summaries),
         "outcomes": dict(Counter(a["outcome"] for a in attempts)),
+        "seal_lost_in": dict(Counter(a["seal_lost_in"] for a in attempts
+                                     if "seal_lost_in" in a)),
         "stopped": dict(Counter(s["stopped"] for s in summaries)),
     }
 
@@ -129,6 +131,8 @@ def markdown(result: dict, *, title: str) -> str:
         ("median detection time (s)", fmt(result["median_detection_time_s"], 4)),
         ("simulation real-time factor (median)", fmt(result["realtime_factor"], 2)),
         ("outcomes", ", ".join(f"{k}: {v}" for k, v in sorted(result["outcomes"].items()))),
+        ("seal lost during", ", ".join(f"{k}: {v}" for k, v in
+                                       sorted(result["seal_lost_in"].items())) or "-"),
         ("episode ended by", ", ".join(f"{k}: {v}" for k, v in sorted(result["stopped"].items()))),
     ]
     lines = [f"## {title}", "", "| measure | value |", "|---|---|"]

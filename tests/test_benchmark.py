@@ -26,13 +26,16 @@ def _summary(outcomes, picked, objects=3, sim=12.0):
 
 
 def test_aggregate_counts_attempts_and_clearance():
+    dropped = _summary(["success", "dropped"], 1)
+    dropped["attempts"][1]["seal_lost_in"] = "carry"
     result = aggregate([_summary(["success", "no_seal", "success", "no_candidate"], 2),
-                        _summary(["success"], 1)])
-    assert result["attempts"] == 4  # Empty captures are not attempts.
-    assert result["attempt_success_rate"] == 0.75
-    assert result["clearance_rate"] == 0.5
-    assert result["outcomes"] == {"success": 3, "no_seal": 1, "no_candidate": 1}
-    assert result["picks_per_hour_sim"] == pytest.approx(3600 * 3 / 20.0)
+                        _summary(["success"], 1), dropped])
+    assert result["attempts"] == 6  # Empty captures are not attempts.
+    assert result["attempt_success_rate"] == 4 / 6
+    assert result["clearance_rate"] == 4 / 9
+    assert result["outcomes"] == {"success": 4, "no_seal": 1, "no_candidate": 1, "dropped": 1}
+    assert result["seal_lost_in"] == {"carry": 1}
+    assert result["picks_per_hour_sim"] == pytest.approx(3600 * 4 / 30.0)
 
 
 def _strip(report: dict) -> dict:

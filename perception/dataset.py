@@ -58,10 +58,12 @@ from pydrake.common.schema import Transform
 from pydrake.geometry import LightParameter, MakeRenderEngineVtk, RenderEngineVtkParams, Rgba
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import CameraConfig
 
 from perception.encoding import PerceptionError
 from perception.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
 from station.build import StationDiagram, build_station, home_desired_state
+from station.camera import render_engine_params
 from station.errors import ScenarioError
 from station.scenario import BinConfig, Scenario, load_scenario, validate_scenario
 
@@ -201,20 +203,23 @@ def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter]
     context = simulator.get_mutable_context()
     station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
     station.GetInputPort("suction.vacuum_command").FixValue(context, [0.0])
-    _set_lights(station, context, renderer=scenario.camera.config.renderer_name, lights=lights)
+    _set_lights(station, context, camera=scenario.camera.config, lights=lights)
     simulator.Initialize()
     simulator.AdvanceTo(scenario.clutter.settle_time)
     return _capture(station, context, scenario=scenario)
 
 
-def _set_lights(station: StationDiagram, context, *, renderer: str,
+def _set_lights(station: StationDiagram, context, *, camera: CameraConfig,
                 lights: list[LightParameter]) -> None:
-    """Replaces the camera's render engine, in this context, by one with these lights."""
+    """Replaces the camera's render engine, in this context, by the scenario's with
+    these lights."""
     scene_graph = station.GetSubsystemByName("scene_graph")
     scene_graph_context = scene_graph.GetMyMutableContextFromRoot(context)
-    scene_graph.RemoveRenderer(scene_graph_context, renderer)
-    scene_graph.AddRenderer(scene_graph_context, renderer,
-                            MakeRenderEngineVtk(RenderEngineVtkParams(lights=lights)))
+    params = render_engine_params(camera)
+    params.lights = lights
+    scene_graph.RemoveRenderer(scene_graph_context, camera.renderer_name)
+    scene_graph.AddRenderer(scene_graph_context, camera.renderer_name,
+                            MakeRenderEngineVtk(params))
 
 
 def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[str, np.ndarray]:

@@ -1,5 +1,7 @@
 """The RGB-D camera: Drake's RgbdSensor plus an SR300-like depth noise model."""
 
+import copy
+
 import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -10,7 +12,7 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
-from pydrake.systems.sensors import ImageDepth32F, RgbdSensor
+from pydrake.systems.sensors import CameraConfig, ImageDepth32F, RgbdSensor
 
 from station.scenario import CameraSection, DepthNoiseConfig
 
@@ -86,6 +88,21 @@ def apply_depth_noise(depth: np.ndarray, config: DepthNoiseConfig,
     return np.maximum(noisy, 0.0).astype(np.float32)
 
 
+def render_engine_params(config: CameraConfig) -> RenderEngineVtkParams:
+    """The VTK render engine settings that ``config.renderer_class`` asks for: its
+    ``!RenderEngineVtkParams`` (lights, background, shadows, ...), or the defaults for
+    "" and "RenderEngineVtk". VTK is the engine that renders headless (EGL); others
+    raise ValueError."""
+    renderer_class = config.renderer_class
+    if isinstance(renderer_class, RenderEngineVtkParams):
+        return copy.copy(renderer_class)
+    if renderer_class in ("", "RenderEngineVtk"):
+        return RenderEngineVtkParams()
+    name = renderer_class if isinstance(renderer_class, str) else type(renderer_class).__name__
+    raise ValueError(f"expected RenderEngineVtk or !RenderEngineVtkParams (the engine that "
+                     f"renders headless), got {name}")
+
+
 def add_rgbd_camera(builder: DiagramBuilder, scene_graph: SceneGraph, *,
                     camera: CameraSection, seed: int) -> tuple[RgbdSensor, DepthNoise]:
     """Adds the RgbdSensor (depth registered to colour) and its depth noise.
@@ -95,7 +112,7 @@ def add_rgbd_camera(builder: DiagramBuilder, scene_graph: SceneGraph, *,
     config = camera.config
     renderer = config.renderer_name
     if not scene_graph.HasRenderer(renderer):
-        scene_graph.AddRenderer(renderer, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        scene_graph.AddRenderer(renderer, MakeRenderEngineVtk(render_engine_params(config)))
     color_camera, depth_camera = config.MakeCameras()
     X_WB: RigidTransform = config.X_PB.GetDeterministicValue()
     sensor = builder.AddSystem(RgbdSensor(

@@ -534,6 +534,11 @@ def _validate_camera(scenario: Scenario, fail) -> None:
              f"{camera.height}")
     if not camera.depth:
         fail(f"{key}.depth", "expected true: the station needs a depth image")
+    from station.camera import render_engine_params  # Here: station.camera imports us.
+    try:
+        render_engine_params(camera)
+    except ValueError as e:
+        fail(f"{key}.renderer_class", str(e))
     if not 0 < camera.clipping_near < camera.clipping_far:
         fail(f"{key}.clipping_near", "expected 0 < clipping_near < clipping_far, got "
              f"{camera.clipping_near}, {camera.clipping_far}")

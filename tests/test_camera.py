@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+from pydrake.geometry import RenderEngineVtkParams
 from pydrake.systems.sensors import ImageDepth32F
 
-from station.camera import DepthNoise, apply_depth_noise
-from station.scenario import DepthNoiseConfig
+from station.build import build_station
+from station.camera import DepthNoise, apply_depth_noise, render_engine_params
+from station.scenario import DepthNoiseConfig, load_scenario
 
 
 def _flat(depth: float = 0.6, shape=(240, 320)) -> np.ndarray:
@@ -65,3 +67,22 @@ def test_depth_noise_system_is_deterministic_in_seed_and_time():
     later = system.depth_image_output_port().Eval(context).data
     assert not np.array_equal(first, later)
     assert abs(float(np.median(first[first > 0])) - 0.65) < 0.005
+
+
+def _mean_rgb(scenario) -> float:
+    station = build_station(scenario)
+    context = station.CreateDefaultContext()
+    return float(station.GetOutputPort("camera.rgb_image").Eval(context).data[:, :, :3].mean())
+
+
+def test_the_camera_renders_with_the_scenarios_render_engine_settings(write_scenario):
+    text = ("clutter:\n  count: 0\ncamera:\n  config:\n    renderer_class: !RenderEngineVtkParams\n"
+            "      lights:\n        - type: directional\n          direction: [0, 0, 1]\n"
+            "          intensity: 0.15\n")
+    dim = load_scenario(write_scenario(text))
+    assert isinstance(dim.camera.config.renderer_class, RenderEngineVtkParams)
+    default = load_scenario(write_scenario("clutter:\n  count: 0\n", name="default.yaml"))
+    assert _mean_rgb(dim) < 0.6 * _mean_rgb(default)  # One dim light instead of the default.
+    with pytest.raises(ValueError, match="RenderEngineVtk"):
+        default.camera.config.renderer_class = "RenderEngineGl"
+        render_engine_params(default.camera.config)

@@ -94,6 +94,8 @@ def test_wrong_type(write_scenario):
     ("replay:\n  frames_per_second: 0\n", "replay.frames_per_second", "positive"),
     ("camera:\n  depth_noise:\n    dropout_fraction: 2\n", "camera.depth_noise.dropout_fraction",
      "0..1"),
+    ("camera:\n  config:\n    renderer_class: RenderEngineGl\n", "camera.config.renderer_class",
+     "RenderEngineVtk"),
     ("planner:\n  lift_direction: sideways\n", "planner.lift_direction", "up or axis"),
     ("planner:\n  loaded_speed_scale: 0\n", "planner.loaded_speed_scale", "0 < scale <= 1"),
     ("planner:\n  seated_gap_m: -0.001\n", "planner.seated_gap_m", ">= 0"),

@@ -55,7 +55,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pydrake.common.schema import Transform
-from pydrake.geometry import LightParameter, MakeRenderEngineVtk, RenderEngineVtkParams, Rgba
+from pydrake.geometry import LightParameter, MakeRenderEngineVtk, Rgba
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import CameraConfig

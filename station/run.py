@@ -1,7 +1,7 @@
 """Runs one scenario of the station and writes its replay, summary and camera images.
 
     python -m station.run scenarios/cylinders.yaml [--out DIR] [--seed N]
-        [--duration S] [--no-replay]
+        [--duration S] [--source unet|oracle|heuristic] [--no-replay]
 """
 
 import argparse
@@ -21,7 +21,7 @@ from station.errors import ScenarioError
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, write_attempt_images
-from station.scenario import Scenario, load_scenario
+from station.scenario import Scenario, load_scenario, validate_scenario
 from station.summary import object_report
 
 
@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(args.scenario, overrides={
             "random_seed": args.seed, "simulation_duration": args.duration})
+        if args.source is not None:  # The override is checked like the file's own value.
+            scenario.detector.source = args.source
+            validate_scenario(scenario, path=args.scenario)
         out = Path(args.out) if args.out else Path("runs") / Path(args.scenario).stem
         summary = run(scenario, scenario_path=args.scenario, out=out,
                       replay=scenario.replay.enabled and not args.no_replay)
@@ -49,6 +52,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, help="override the scenario's random_seed")
     parser.add_argument("--duration", type=float,
                         help="override simulation_duration (s after the clutter settled)")
+    parser.add_argument("--source", choices=["unet", "oracle", "heuristic"],
+                        help="override the scenario's detector.source")
     parser.add_argument("--no-replay", action="store_true", help="skip the HTML replay")
     return parser.parse_args(argv)
 

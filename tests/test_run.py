@@ -56,3 +56,10 @@ def test_bad_scenario_exits_2_with_one_line(tmp_path):
 
 def test_missing_scenario_exits_2(tmp_path):
     assert main([str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_source_override_is_validated_like_the_files_value(write_scenario, tmp_path, capsys):
+    oracle = write_scenario("detector:\n  source: oracle\n  weights: missing.pt\n")
+    assert main([str(oracle), "--source", "unet", "--out", str(tmp_path / "out")]) == 2
+    assert "detector.weights" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -56,6 +56,19 @@ def test_same_json_whatever_the_number_of_workers(short_scenario, tmp_path):
     assert (tmp_path / "a" / "benchmark.md").read_text().startswith("## ")
 
 
+def test_ray_runs_the_same_episodes_as_the_process_pool(short_scenario, tmp_path):
+    ray_module = pytest.importorskip("ray", reason="the ray extra is not installed")
+    common = [str(short_scenario), "--episodes", "1", "--seed", "3", "--source", "oracle"]
+    assert main(common + ["--workers", "1", "--out", str(tmp_path / "pool")]) == 0
+    try:
+        assert main(common + ["--ray", "local", "--out", str(tmp_path / "ray")]) == 0
+    finally:
+        ray_module.shutdown()
+    pool = json.loads((tmp_path / "pool" / "benchmark.json").read_text())
+    ray = json.loads((tmp_path / "ray" / "benchmark.json").read_text())
+    assert _strip(pool) == _strip(ray)
+
+
 def test_bad_arguments_exit_2(tmp_path):
     assert main([str(tmp_path / "missing.yaml")]) == 2
     assert main([str(CYLINDERS), "--episodes", "0"]) == 2

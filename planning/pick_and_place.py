@@ -35,6 +35,11 @@ from planning.trajectory import (
 _DOWN = np.array([0.0, 0.0, -1.0])
 
 
+def _tilt_deg(z_W: np.ndarray) -> float:
+    """The angle of a cup direction from straight down (deg)."""
+    return math.degrees(math.acos(min(max(float(np.asarray(z_W) @ _DOWN), -1.0), 1.0)))
+
+
 @dataclass
 class PlannerConfig:
     """How the supervisor plans each pick (lengths in m, times in s)."""
@@ -364,7 +369,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         config = self._config
         if config.approach == "vertical":
             return [_DOWN]
-        tilt = math.degrees(math.acos(min(max(-float(candidate.n_W @ _DOWN), -1.0), 1.0)))
+        tilt = _tilt_deg(-candidate.n_W)
         if tilt > config.max_tilt_deg:
             return []
         if config.approach == "auto" and tilt <= config.vertical_cone_deg:
@@ -444,13 +449,18 @@ class PickAndPlaceSupervisor(LeafSystem):
         ignore = () if plan.target_body is None else (self._objects[plan.target_body],)
         rim_z_W = self._tote.point_above_centre(0.0)[2]
         up = -_DOWN
-        directions = (up, -z_W) if self._config.lift_direction == "up" else (-z_W, up)
+        ways = [(up, None), (-z_W, None)]  # (direction, cup axis at the end)
+        if self._config.lift_direction == "axis":
+            ways.reverse()
+        if _tilt_deg(z_W) > 1.0:  # Tilted: the two differ, and the cup can turn upright.
+            ways.append((up, _DOWN))
+        else:
+            ways = ways[:1]
         # Prefer a lift that clears the wall; settle for the shorter one if it is all
         # the arm can do (the carry then starts lower).
         options = []
         for short in (False, True):
-            for direction, z_end in ((directions[0], None), (directions[1], None),
-                                     (up, _DOWN)):
+            for direction, z_end in ways:
                 rise = max(float(direction[2]), 0.3)
                 clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
                 length = self._config.lift_height_m if short else max(
@@ -471,8 +481,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         """The joint move to the drop pose; through an upright cup first if it is tilted."""
         via = []
         X_WT = self._tip_pose(q_lifted)
-        tilt = math.degrees(math.acos(min(max(float(X_WT.rotation().matrix()[:, 2] @ _DOWN),
-                                              -1.0), 1.0)))
+        tilt = _tilt_deg(X_WT.rotation().matrix()[:, 2])
         if self._config.upright_before_carry and tilt > self._config.vertical_cone_deg:
             upright = self._ik.solve(self._planning_context, p_WS=X_WT.translation(),
                                      z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
@@ -537,8 +546,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         failed = plan.failed_points + ((plan.target.p_W,) if plan.target is not None else ())
         plan = dataclasses.replace(plan, failed_points=failed)
         plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
-        return self._begin(plan, t, mode="retreat", trajectory=move,
-                           vacuum=0.0)
+        return self._begin(plan, t, mode="retreat", trajectory=move, vacuum=0.0)
 
     def _fail_at_capture(self, plan: _Plan, t: float, attempt: dict, outcome: str, *,
                          points: list[np.ndarray]) -> _Plan:

@@ -75,8 +75,6 @@ class PlannerConfig:
     update_period_s: float = 0.01
     velocity_limit: float = math.pi  # rad/s, every joint
     acceleration_limit: float = 8.0  # rad/s^2, every joint
-    # Lift and carry with an object on the cup run at this fraction of the limits.
-    loaded_speed_scale: float = 1.0
     # The carry first turns the cup to point down above the tote (so a held object
     # hangs below the cup rather than peeling off its side), then moves to the drop bin.
     upright_before_carry: bool = True
@@ -159,9 +157,6 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._limits = JointLimits(
             velocity=np.full(self._nq, self._config.velocity_limit),
             acceleration=np.full(self._nq, self._config.acceleration_limit))
-        scale = self._config.loaded_speed_scale
-        self._loaded_limits = JointLimits(velocity=scale * self._limits.velocity,
-                                          acceleration=scale * self._limits.acceleration)
         self._planning_context = planning_context
         self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
                              options=self._config.ik)
@@ -463,6 +458,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             for direction, z_end in ways:
                 rise = max(float(direction[2]), 0.3)
                 clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
+                if short and clear <= self._config.lift_height_m:
+                    continue  # The full lift was this one already.
                 length = self._config.lift_height_m if short else max(
                     self._config.lift_height_m, clear)
                 options.append((direction, length, z_end))
@@ -471,7 +468,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W, z_end_W=z_end,
-                q_start=q_now, limits=self._loaded_limits, ignore_bodies=ignore)
+                q_start=q_now, limits=self._limits, ignore_bodies=ignore)
             if lift is not None:
                 break
         self.planning_times_s.append(time.perf_counter() - start)
@@ -487,7 +484,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                                      z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
             if upright.success:
                 via = [upright.q]
-        return plan_joint_move(q_lifted, self._drop_q, limits=self._loaded_limits, via=via)
+        return plan_joint_move(q_lifted, self._drop_q, limits=self._limits, via=via)
 
     def _seated(self, context: Context) -> bool:
         """Whether the sealed object rests against the cup face (within seated_gap_m)."""

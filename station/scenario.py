@@ -481,9 +481,6 @@ def _validate_planner(scenario: Scenario, fail) -> None:
              f"({scenario.suction.max_seal_angle_deg}), got {planner.fallback_lean_deg}")
     if planner.lift_direction not in ("up", "axis"):
         fail("planner.lift_direction", f"expected up or axis, got {planner.lift_direction!r}")
-    if not (math.isfinite(planner.loaded_speed_scale) and 0 < planner.loaded_speed_scale <= 1):
-        fail("planner.loaded_speed_scale",
-             f"expected 0 < scale <= 1, got {planner.loaded_speed_scale}")
     for key in ("pregrasp_standoff_m", "lift_height_m", "carry_clearance_m", "drop_height_m",
                 "update_period_s",
                 "velocity_limit", "acceleration_limit"):

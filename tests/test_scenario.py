@@ -97,7 +97,6 @@ def test_wrong_type(write_scenario):
     ("camera:\n  config:\n    renderer_class: RenderEngineGl\n", "camera.config.renderer_class",
      "RenderEngineVtk"),
     ("planner:\n  lift_direction: sideways\n", "planner.lift_direction", "up or axis"),
-    ("planner:\n  loaded_speed_scale: 0\n", "planner.loaded_speed_scale", "0 < scale <= 1"),
     ("planner:\n  seated_gap_m: -0.001\n", "planner.seated_gap_m", ">= 0"),
     ("planner:\n  fallback_lean_deg: 25\n", "planner.fallback_lean_deg", "max_seal_angle"),
 ])

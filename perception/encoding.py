@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform
 
-from station.errors import ScenarioError
+from perception.errors import PerceptionError
 
 MODES: dict[str, int] = {"rgb": 3, "rgbd": 4, "rgbpoints": 6}
 INPUT_SIZE = 128
@@ -42,10 +42,6 @@ OUTPUT_SIZE = 64
 SPLITS = ("train", "val", "test")
 SCENE_KEYS = ("rgb", "depth", "label", "mask", "K", "X_WC", "workspace_min_W",
               "workspace_max_W")
-
-
-class PerceptionError(ScenarioError, ValueError):
-    """Bad user input to perception (a weights file, a dataset): one line naming the file."""
 
 
 @dataclass(frozen=True)

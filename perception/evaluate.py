@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from perception.encoding import PerceptionError, encode_scene, load_scene, split_entries
+from perception.errors import cli_entry
 from perception.postprocess import suction_map
 from perception.unet import SuctionUNet, load_weights
-from station.errors import ScenarioError
 
 THRESHOLDS = (0.98, 0.85)
 PR_THRESHOLDS = np.round(np.linspace(0.0, 1.0, 101), 4)
@@ -221,6 +221,7 @@ def plot_pr_curves(models: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; a user error prints one line and returns 2."""
     parser = argparse.ArgumentParser(prog="python -m perception.evaluate",
@@ -232,11 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    try:
-        evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size)
-    except ScenarioError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size)
     print((Path(args.out) / "metrics.md").read_text())
     return 0
 

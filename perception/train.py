@@ -37,8 +37,8 @@ import torch
 import torch.nn.functional as F
 
 from perception.encoding import MODES, PerceptionError, encode_scene, load_scene, split_entries
+from perception.errors import cli_entry
 from perception.unet import SuctionUNet, atomic_torch_save, count_parameters, save_weights
-from station.errors import ScenarioError
 
 ALPHA = {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
 OPTIMISER = "Adam lr {lr:g}, ExponentialLR gamma {decay:g} per epoch, weight decay {wd:g}"
@@ -273,15 +273,12 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; a user error prints one line and returns 2."""
     args = _parser().parse_args(argv)
     config = TrainConfig(**{k: v for k, v in vars(args).items()})
-    try:
-        log = train(config)
-    except ScenarioError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    log = train(config)
     last = log["history"][-1] if log["history"] else {}
     print(f"wrote {log['weights']} (train loss {last.get('train_loss')}, "
           f"val loss {last.get('val_loss')})")

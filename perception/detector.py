@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Context, LeafSystem, ValueProducer
+from pydrake.systems.framework import Context, LeafSystem, State, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from perception.candidates import SuctionCandidate
@@ -24,6 +24,15 @@ class DetectorResult:
                                                               dtype=np.float32))
     crop: Crop | None = None
     candidates: list[SuctionCandidate] = field(default_factory=list)
+    time_s: float = -np.inf  # the context time of the frame; -inf before the first one
+    rgb: np.ndarray | None = None  # the colour frame (H, W, 3) the network saw
+
+
+class _CaptureLog(tuple):
+    """An immutable tuple of DetectorResults; Drake copies state often, so copies share it."""
+
+    def __deepcopy__(self, memo: dict) -> "_CaptureLog":
+        return self
 
 
 class SuctionPointDetector(LeafSystem):
@@ -51,17 +60,19 @@ class SuctionPointDetector(LeafSystem):
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
     state changes; both outputs share it.
+
+    With ``capture_log_period_s``, the detector keeps every frame it ran on
+    (time, colour, map, crop, candidates) in its context's abstract state for
+    run reports (:meth:`captures`): a periodic update looks at the inference
+    cache without evaluating it, and logs a frame it has not logged yet.
     """
 
     def __init__(self, *, weights_path: str | Path, K: np.ndarray | None = None,
                  intrinsics: CameraInfo | None = None, workspace_min_W: np.ndarray,
                  workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
-                 min_score: float = 0.0, keep_captures: bool = False):
+                 min_score: float = 0.0, capture_log_period_s: float | None = None):
         super().__init__()
-        # With keep_captures, each inference's frame is kept (time, rgb, map, crop,
-        # candidates) for run reports; off by default to keep memory flat.
-        self.captures: list[dict] | None = [] if keep_captures else None
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
         if intrinsics is not None:
@@ -107,6 +118,14 @@ class SuctionPointDetector(LeafSystem):
         self._probability_map = self.DeclareAbstractOutputPort(
             "probability_map", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
             self._calc_probability_map, prerequisites_of_calc=on_inference)
+        self._log_index = None
+        if capture_log_period_s is not None:
+            if not capture_log_period_s > 0:
+                raise ValueError("expected capture_log_period_s > 0")
+            self._log_index = self.DeclareAbstractState(AbstractValue.Make(_CaptureLog()))
+            self.DeclarePeriodicUnrestrictedUpdateEvent(capture_log_period_s, 0.0,
+                                                        self._log_capture)
+            self.DeclareForcedUnrestrictedUpdateEvent(self._log_capture)  # For tests.
 
     # --- ports ---
     def color_image_input_port(self):
@@ -134,6 +153,12 @@ class SuctionPointDetector(LeafSystem):
         """How many times the network has run (for tests and benchmarks)."""
         return self._num_inferences
 
+    def captures(self, context: Context) -> list[DetectorResult]:
+        """The logged frames, oldest first ([] without ``capture_log_period_s``)."""
+        if self._log_index is None:
+            return []
+        return list(context.get_abstract_state(self._log_index).get_value())
+
     def eval_result(self, context: Context) -> DetectorResult:
         """The cached inference for this context's frame."""
         return self._inference.Eval(context)
@@ -160,10 +185,21 @@ class SuctionPointDetector(LeafSystem):
             prob, crop=crop, depth=depth, K=self._K, X_WC=X_WC,
             cup_radius_m=self._cup_radius_m, k=self._top_k, nms_radius_m=self._nms_radius_m,
             workspace=self._workspace, min_score=self._min_score)
-        value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates))
-        if self.captures is not None:
-            self.captures.append({"t": context.get_time(), "rgb": np.array(rgb[:, :, :3]),
-                                  "prob": prob, "crop": crop, "candidates": candidates})
+        value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates,
+                                       time_s=context.get_time(),
+                                       rgb=np.array(rgb[:, :, :3])))
+
+    def _log_capture(self, context: Context, state: State) -> None:
+        """Logs the last inference if it is new. It reads the cache entry's stored value
+        (up to date or not) rather than evaluating it, so logging never runs the network."""
+        if self._inference.is_out_of_date(context):
+            last = self._inference.get_cache_entry_value(context).GetMutableValueOrThrow()
+        else:
+            last = self._inference.Eval(context)
+        log = context.get_abstract_state(self._log_index).get_value()
+        if last.rgb is None or (log and log[-1].time_s >= last.time_s):
+            return
+        state.get_mutable_abstract_state(self._log_index).set_value(_CaptureLog((*log, last)))
 
     def _calc_candidates(self, context: Context, output: AbstractValue) -> None:
         output.set_value(list(self._inference.Eval(context).candidates))

@@ -25,6 +25,14 @@ class BinRegion:
         return bool(np.all(np.abs(p_B[:2]) <= half)
                     and self.floor_z - margin <= p_B[2] <= self.rim_z + PILE_ABOVE_RIM_M + margin)
 
+    def bounding_box_W(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) world corners of the region: floor to the pile height above the rim."""
+        hx, hy = (s / 2 for s in self.inner_size)
+        top = self.rim_z + PILE_ABOVE_RIM_M
+        corners = np.array([self.X_WB @ np.array([sx * hx, sy * hy, z])
+                            for sx in (-1, 1) for sy in (-1, 1) for z in (self.floor_z, top)])
+        return corners.min(axis=0), corners.max(axis=0)
+
     def point_above_centre(self, height_above_rim: float) -> np.ndarray:
         """A world point over the bin's centre, the given height above its rim."""
         return self.X_WB @ np.array([0.0, 0.0, self.rim_z + height_above_rim])

@@ -19,9 +19,10 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from station.errors import ScenarioError
+from station.errors import ScenarioError, cli_entry
 from station.replay import write_atomically
 from station.scenario import load_scenario, validate_scenario
+from station.sources import DETECTOR_SOURCES
 
 
 def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
@@ -140,6 +141,7 @@ def markdown(result: dict, *, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m station.benchmark",
                                      description=__doc__.split("\n")[0])
@@ -147,37 +149,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--source", choices=["oracle", "unet", "heuristic"], default=None,
+    parser.add_argument("--source", choices=DETECTOR_SOURCES, default=None,
                         help="override the scenario's detector.source")
     parser.add_argument("--out", default=None, help="default: runs/benchmark_<scenario>")
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="run the episodes on a Ray cluster (e.g. auto) instead of locally")
     args = parser.parse_args(argv)
-    try:
-        scenario = load_scenario(args.scenario)
-        if args.source is not None:  # The override is checked like the file's own value.
-            scenario.detector.source = args.source
-            validate_scenario(scenario, path=args.scenario)
-        if args.episodes < 1 or args.workers < 1:
-            raise ScenarioError("expected --episodes and --workers of at least 1",
-                                path=args.scenario)
-    except ScenarioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario)
+    if args.source is not None:  # The override is checked like the file's own value.
+        scenario.detector.source = args.source
+        validate_scenario(scenario, path=args.scenario)
+    if args.episodes < 1 or args.workers < 1:
+        raise ScenarioError("expected --episodes and --workers of at least 1",
+                            path=args.scenario)
     out = Path(args.out or f"runs/benchmark_{Path(args.scenario).stem}")
     seeds = [args.seed + i for i in range(args.episodes)]
     summaries = []
-    try:
-        for done, summary in enumerate(map_episodes(args.scenario, seeds, source=args.source,
-                                                    workers=args.workers, ray=args.ray),
-                                       start=1):
-            summaries.append(summary)
-            print(f"\repisodes {done}/{len(seeds)}  last: seed {summary['seed']} picked "
-                  f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
-                  flush=True)
-    except ScenarioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    for done, summary in enumerate(map_episodes(args.scenario, seeds, source=args.source,
+                                                workers=args.workers, ray=args.ray),
+                                   start=1):
+        summaries.append(summary)
+        print(f"\repisodes {done}/{len(seeds)}  last: seed {summary['seed']} picked "
+              f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
+              flush=True)
     print(file=sys.stderr)
     result = aggregate(summaries)
     source = args.source or load_scenario(args.scenario).detector.source

@@ -1,6 +1,7 @@
 """The RGB-D camera: Drake's RgbdSensor plus an SR300-like depth noise model."""
 
 import copy
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -14,7 +15,48 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import CameraConfig, ImageDepth32F, RgbdSensor
 
-from station.scenario import CameraSection, DepthNoiseConfig
+from station.bins import BinConfig, schema_transform
+from station.checks import ConfigProblem, fraction, non_negative
+
+
+@dataclass
+class DepthNoiseConfig:
+    """A RealSense SR300-like depth error model; 0 means no depth, as the camera reports.
+
+    Gaussian noise of standard deviation ``stddev_m + stddev_quadratic * z**2``,
+    dropout holes (discs of ``hole_radius_px``) covering about
+    ``dropout_fraction`` of the image, holes at depth discontinuities larger
+    than ``edge_threshold_m`` with probability ``edge_dropout``, and no depth
+    outside ``[min_range_m, max_range_m]``.
+    """
+
+    enabled: bool = True
+    stddev_m: float = 0.0005
+    stddev_quadratic: float = 0.002  # 1/m
+    dropout_fraction: float = 0.01
+    hole_radius_px: int = 2
+    edge_threshold_m: float = 0.01
+    edge_dropout: float = 0.5
+    min_range_m: float = 0.2
+    max_range_m: float = 1.5
+
+
+def _default_camera_config() -> CameraConfig:
+    return CameraConfig(
+        name="overhead", width=640, height=480, fps=10.0,
+        focal=CameraConfig.FovDegrees(y=45.0),
+        clipping_near=0.05, clipping_far=3.0, z_near=0.1, z_far=2.0,
+        # Straight down over the tote; image right = world +y, image down = world +x.
+        X_PB=schema_transform([0.30, 0.0, 0.65], [180.0, 0.0, 90.0]),
+        rgb=True, depth=True, label=True, background=CameraConfig().background)
+
+
+@dataclass
+class CameraSection:
+    """The RGB-D camera over the tote (depth registered to colour) and its noise."""
+
+    config: CameraConfig = field(default_factory=_default_camera_config)
+    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
 
 
 class DepthNoise(LeafSystem):
@@ -125,3 +167,66 @@ def add_rgbd_camera(builder: DiagramBuilder, scene_graph: SceneGraph, *,
     noise.set_name(f"depth_noise_{config.name}")
     builder.Connect(sensor.depth_image_32F_output_port(), noise.depth_image_input_port())
     return sensor, noise
+
+
+def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
+    """Raises ConfigProblem naming the first impossible camera value, including a camera
+    that does not see the tote."""
+    _check_depth_noise(section.depth_noise)
+    camera = section.config
+    if camera.width <= 0 or camera.height <= 0:
+        raise ConfigProblem("config.width", f"expected a positive image size, got "
+                            f"{camera.width}x{camera.height}")
+    if not camera.depth:
+        raise ConfigProblem("config.depth", "expected true: the station needs a depth image")
+    try:
+        render_engine_params(camera)
+    except ValueError as e:
+        raise ConfigProblem("config.renderer_class", str(e)) from None
+    if not 0 < camera.clipping_near < camera.clipping_far:
+        raise ConfigProblem("config.clipping_near", f"expected 0 < clipping_near < "
+                            f"clipping_far, got {camera.clipping_near}, {camera.clipping_far}")
+    if not 0 < camera.z_near < camera.z_far:
+        raise ConfigProblem("config.z_near", f"expected 0 < z_near < z_far, got "
+                            f"{camera.z_near}, {camera.z_far}")
+    if camera.X_PB.base_frame not in (None, "", "world"):
+        raise ConfigProblem("config.X_PB.base_frame",
+                            "expected the camera mounted in the world frame")
+    X_WC = camera.X_PB.GetDeterministicValue() @ camera.X_BC.GetDeterministicValue()
+    X_WT = tote.pose.GetDeterministicValue()
+    # The inner floor centre and the rim corners, in the camera frame.
+    points_T = [np.array([0.0, 0.0, tote.floor_thickness])] + [
+        np.array([sx * tote.inner_size[0] / 2, sy * tote.inner_size[1] / 2,
+                  tote.floor_thickness + tote.wall_height])
+        for sx in (-1, 1) for sy in (-1, 1)]
+    depths = [float((X_WC.inverse() @ (X_WT @ p))[2]) for p in points_T]
+    deepest, nearest = depths[0], min(depths)
+    near = max(camera.clipping_near, camera.z_near)
+    far = min(camera.clipping_far, camera.z_far)
+    if deepest <= 0:
+        raise ConfigProblem("config.X_PB", "expected the camera to look at the tote, but its "
+                            "floor is behind the camera")
+    if nearest < near or deepest > far:
+        raise ConfigProblem(
+            "config.clipping_far" if deepest > far else "config.clipping_near",
+            f"expected a clipping and depth range that sees the tote ({nearest:.3f}.."
+            f"{deepest:.3f} m from the camera), got {near:.3f}..{far:.3f} m")
+    p_C = X_WC.inverse() @ (X_WT @ points_T[0])
+    color, _ = camera.MakeCameras()
+    intrinsics = color.core().intrinsics()
+    u = intrinsics.focal_x() * p_C[0] / p_C[2] + intrinsics.center_x()
+    v = intrinsics.focal_y() * p_C[1] / p_C[2] + intrinsics.center_y()
+    if not (0 <= u < camera.width and 0 <= v < camera.height):
+        raise ConfigProblem("config.X_PB", f"expected the tote in view, but its centre "
+                            f"projects to pixel ({u:.0f}, {v:.0f}) outside the "
+                            f"{camera.width}x{camera.height} image")
+
+
+def _check_depth_noise(noise: DepthNoiseConfig) -> None:
+    for key in ("stddev_m", "stddev_quadratic", "dropout_fraction", "edge_dropout",
+                "edge_threshold_m", "min_range_m", "max_range_m"):
+        non_negative(f"depth_noise.{key}", getattr(noise, key))
+    for key in ("dropout_fraction", "edge_dropout"):
+        fraction(f"depth_noise.{key}", getattr(noise, key))
+    if noise.min_range_m >= noise.max_range_m:
+        raise ConfigProblem("depth_noise.min_range_m", "expected min_range_m < max_range_m")

@@ -4,18 +4,62 @@ Cylinders get the analytic mass properties of a solid cylinder; their initial
 poses are sampled in layers above the tote so that no two overlap at release.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from station.scenario import BinConfig, ClutterConfig
+from station.bins import BinConfig
+from station.checks import ConfigProblem, non_negative, positive, rgba, value_range
 
 # Compliant hydroelastic cylinders against rigid bins: stable stacks at 4 ms steps with SAP
 # (point contact between cylinders jitters and creeps; see the foundation's closing note).
 HYDRO_MODULUS = 5e6  # Pa
 HC_DISSIPATION = 5.0  # s/m
 MESH_HINT = 1.0  # mesh resolution as a multiple of the radius: coarse is fast
+
+
+@dataclass
+class ClutterConfig:
+    """Solid cylinders of random size, mass and colour dropped into the tote."""
+
+    count: int = 10
+    radius_range: list[float] = field(default_factory=lambda: [0.020, 0.035])  # m
+    length_range: list[float] = field(default_factory=lambda: [0.040, 0.120])  # m
+    mass_range: list[float] = field(default_factory=lambda: [0.020, 0.150])  # kg
+    colors: list[list[float]] = field(default_factory=lambda: [
+        [0.90, 0.20, 0.20, 1.0], [0.20, 0.75, 0.30, 1.0], [0.95, 0.80, 0.20, 1.0],
+        [0.95, 0.50, 0.10, 1.0], [0.60, 0.30, 0.80, 1.0], [0.20, 0.70, 0.85, 1.0],
+        [0.95, 0.95, 0.95, 1.0], [0.85, 0.40, 0.60, 1.0]])
+    # Release height of the lowest layer of objects above the tote floor (m); the
+    # other layers stack above it without overlap.
+    drop_height: float = 0.01
+    # Simulated time for the dropped clutter to come to rest (s).
+    settle_time: float = 2.0
+    # Terminal falling speed while settling (m/s): a drag pours the objects in
+    # gently and switches off at settle_time.
+    drop_speed_limit: float = 1.0
+    friction: float = 0.6  # Coulomb friction coefficient of the cylinders
+
+
+def check_clutter_config(config: ClutterConfig, *, tote: BinConfig) -> None:
+    """Raises ConfigProblem naming the first impossible ClutterConfig value."""
+    if config.count < 0:
+        raise ConfigProblem("count", f"expected a count >= 0, got {config.count}")
+    value_range("radius_range", config.radius_range, low=1e-3)
+    value_range("length_range", config.length_range, low=1e-3)
+    value_range("mass_range", config.mass_range, low=1e-4)
+    if not config.colors:
+        raise ConfigProblem("colors", "expected at least one RGBA colour")
+    for i, color in enumerate(config.colors):
+        rgba(f"colors[{i}]", color)
+    non_negative("drop_height", config.drop_height)
+    non_negative("settle_time", config.settle_time)
+    positive("drop_speed_limit", config.drop_speed_limit)
+    positive("friction", config.friction)
+    if 2 * config.radius_range[1] > min(tote.inner_size):
+        raise ConfigProblem("radius_range", f"expected cylinders narrower than the tote "
+                            f"{tote.inner_size}, got a radius up to {config.radius_range[1]}")
 
 
 @dataclass

@@ -17,7 +17,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from station.build import build_station, home_desired_state
-from station.errors import ScenarioError
+from station.errors import cli_entry
 from station.replay import ReplayRecorder
 from station.scenario import Scenario, load_scenario
 from station.suction import SuctionGripper
@@ -111,17 +111,14 @@ def replay_bytes_per_second(scenario: Scenario) -> float:
     return (sizes[1] - sizes[0]) / 2.0
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m station.perf", description=__doc__)
     parser.add_argument("scenario")
     parser.add_argument("--counts", type=int, nargs="+", default=[10, 20])
     parser.add_argument("--seeds", type=int, default=3)
     args = parser.parse_args(argv)
-    try:
-        base = load_scenario(args.scenario)
-    except ScenarioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    base = load_scenario(args.scenario)
     print(f"| figure | value ({args.scenario}, seeds 0..{args.seeds - 1}) |\n|---|---|")
     for count in args.counts:
         rates = []

@@ -1,6 +1,7 @@
 """Self-contained Meshcat HTML replays of a run."""
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from pydrake.geometry import (
@@ -16,7 +17,14 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder, OutputPort
 from pydrake.visualization import VisualizationConfig
 
-from station.scenario import ReplayConfig
+
+@dataclass
+class ReplayConfig:
+    """The self-contained Meshcat HTML replay of a run."""
+
+    enabled: bool = True
+    path: str = "replay.html"  # relative to the run's output directory
+    frames_per_second: float = 30.0
 
 
 class ReplayRecorder:

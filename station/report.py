@@ -3,25 +3,28 @@
 from pathlib import Path
 
 import cv2
+from pydrake.systems.framework import Context, Diagram
 
+from perception.detector import DetectorResult, SuctionPointDetector
 from perception.postprocess import overlay_probability
 from station.replay import write_atomically
 
 
-def write_attempt_images(captures: list[dict], attempts: list[dict], out_dir: Path) -> list[str]:
+def write_attempt_images(captures: list[DetectorResult], attempts: list[dict],
+                         out_dir: Path) -> list[str]:
     """One PNG per attempt whose capture is known; returns the file names written.
 
-    ``captures`` are the detector's kept frames (time, rgb, prob, crop,
-    candidates); an attempt's frame is the last one taken at or before its start.
+    ``captures`` are the detector's logged frames; an attempt's frame is the last
+    one taken at or before its start.
     """
     names = []
     for i, attempt in enumerate(attempts):
-        frames = [c for c in captures if c["t"] <= attempt["start_s"] + 1e-6]
+        frames = [c for c in captures if c.time_s <= attempt["start_s"] + 1e-6]
         if not frames:
             continue
         frame = frames[-1]
-        image = overlay_probability(frame["rgb"], frame["prob"], crop=frame["crop"],
-                                    candidates=frame["candidates"])[:, :, :3].copy()
+        image = overlay_probability(frame.rgb, frame.prob, crop=frame.crop,
+                                    candidates=frame.candidates)[:, :, :3].copy()
         if "pixel" in attempt:
             u, v = attempt["pixel"]
             colour = (40, 220, 60) if attempt["outcome"] == "success" else (230, 30, 30)
@@ -36,12 +39,9 @@ def write_attempt_images(captures: list[dict], attempts: list[dict], out_dir: Pa
     return names
 
 
-def find_captures(diagram) -> list[dict]:
-    """The kept frames of the diagram's U-net detector, or [] when it has none."""
+def find_captures(diagram: Diagram, root_context: Context) -> list[DetectorResult]:
+    """The logged frames of the diagram's U-net detector, or [] when it has none."""
     for system in diagram.GetSystems():
-        captures = getattr(system, "captures", None)
-        if isinstance(captures, list):
-            return captures
+        if isinstance(system, SuctionPointDetector):
+            return system.captures(system.GetMyContextFromRoot(root_context))
     return []
-
-

@@ -17,28 +17,26 @@ from pydrake.systems.framework import DiagramBuilder
 
 from station.build import StationDiagram, build_station
 from station.controller import add_pick_and_place
-from station.errors import ScenarioError
+from station.errors import cli_entry
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, write_attempt_images
 from station.scenario import Scenario, load_scenario, validate_scenario
+from station.sources import DETECTOR_SOURCES
 from station.summary import object_report
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
-    try:
-        scenario = load_scenario(args.scenario, overrides={
-            "random_seed": args.seed, "simulation_duration": args.duration})
-        if args.source is not None:  # The override is checked like the file's own value.
-            scenario.detector.source = args.source
-            validate_scenario(scenario, path=args.scenario)
-        out = Path(args.out) if args.out else Path("runs") / Path(args.scenario).stem
-        summary = run(scenario, scenario_path=args.scenario, out=out,
-                      replay=scenario.replay.enabled and not args.no_replay)
-    except ScenarioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario, overrides={
+        "random_seed": args.seed, "simulation_duration": args.duration})
+    if args.source is not None:  # The override is checked like the file's own value.
+        scenario.detector.source = args.source
+        validate_scenario(scenario, path=args.scenario)
+    out = Path(args.out) if args.out else Path("runs") / Path(args.scenario).stem
+    summary = run(scenario, scenario_path=args.scenario, out=out,
+                  replay=scenario.replay.enabled and not args.no_replay)
     print(f"wrote {out}/ (sim {summary['sim_time_s']:.2f} s in {summary['wall_time_s']:.1f} s, "
           f"realtime factor {summary['realtime_factor']:.2f})")
     return 0
@@ -52,7 +50,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, help="override the scenario's random_seed")
     parser.add_argument("--duration", type=float,
                         help="override simulation_duration (s after the clutter settled)")
-    parser.add_argument("--source", choices=["unet", "oracle", "heuristic"],
+    parser.add_argument("--source", choices=DETECTOR_SOURCES,
                         help="override the scenario's detector.source")
     parser.add_argument("--no-replay", action="store_true", help="skip the HTML replay")
     return parser.parse_args(argv)
@@ -100,7 +98,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     _write_png(out / files["camera_depth"], np.round(depth_m * 1000).astype(np.uint16))
     _write_png(out / files["camera_depth_preview"], depth_preview(depth_m))
     attempts = supervisor.attempts(supervisor_context)
-    attempt_images = write_attempt_images(find_captures(diagram), attempts, out / "attempts")
+    captures = find_captures(diagram, simulator.get_context())
+    attempt_images = write_attempt_images(captures, attempts, out / "attempts")
     if attempt_images:
         files["attempt_images"] = [f"attempts/{name}" for name in attempt_images]
     replay_bytes = None
@@ -129,8 +128,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "picked": sum(o["location"] == "drop_bin" for o in objects),
         "remaining": sum(o["location"] == "tote" for o in objects),
         "attempts": attempts,
-        "planning_time_s": _stats(supervisor.planning_times_s),
-        "detection_time_s": _stats(supervisor.detection_times_s),
+        "planning_time_s": _stats(supervisor.planning_times_s(supervisor_context)),
+        "detection_time_s": _stats(supervisor.detection_times_s(supervisor_context)),
         "events": event_log.events(event_log.GetMyContextFromRoot(simulator.get_context())),
         "objects": objects,
     }

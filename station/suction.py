@@ -36,6 +36,8 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlan
 from pydrake.multibody.tree import BodyIndex, Frame, RigidBody
 from pydrake.systems.framework import Context, InputPort, LeafSystem, OutputPort, State
 
+from station.checks import ConfigProblem, positive
+
 # Sphere-tracing ray cast: a ray has hit when |φ| is below this (m).
 _HIT_TOLERANCE = 1e-5
 # Sphere-tracing iteration cap; rays that have not converged by then count as misses
@@ -238,7 +240,7 @@ class SuctionGripper(LeafSystem):
             raise ValueError("SuctionGripper needs a finalized MultibodyPlant")
         if not plant.geometry_source_is_registered():
             raise ValueError("SuctionGripper needs a plant registered with a SceneGraph")
-        _check_config(config)
+        check_suction_config(config)
         self._config = config
         self._tool_body = tip_frame.body()
         self._X_BT = tip_frame.GetFixedPoseInBodyFrame()
@@ -581,27 +583,19 @@ def _free_bodies(plant: MultibodyPlant) -> list[RigidBody]:
     return [bodies[index] for index in sorted(bodies)]
 
 
-def config_problem(config: SuctionConfig) -> tuple[str, str] | None:
-    """The first SuctionConfig field outside its valid range, as (field, expected), or None."""
+def check_suction_config(config: SuctionConfig) -> None:
+    """Raises ConfigProblem naming the first SuctionConfig field outside its valid range."""
     for name in ("cup_diameter", "seal_distance", "rise_time_s", "decay_time_s",
                  "update_period_s", "max_rim_gap"):
-        value = getattr(config, name)
-        if not (math.isfinite(value) and value > 0.0):
-            return name, f"expected a positive number, got {value}"
+        positive(name, getattr(config, name))
     if not 0.0 < config.vacuum_kpa < 101.325:
-        return "vacuum_kpa", f"expected 0 < vacuum_kpa < 101.325 (kPa), got {config.vacuum_kpa}"
+        raise ConfigProblem("vacuum_kpa",
+                            f"expected 0 < vacuum_kpa < 101.325 (kPa), got {config.vacuum_kpa}")
     if not 0.0 <= config.max_seal_angle_deg < 90.0:
-        return "max_seal_angle_deg", f"expected 0 <= angle < 90, got {config.max_seal_angle_deg}"
+        raise ConfigProblem("max_seal_angle_deg",
+                            f"expected 0 <= angle < 90, got {config.max_seal_angle_deg}")
     if int(config.rim_samples) != config.rim_samples or config.rim_samples < 3:
-        return "rim_samples", f"expected an integer >= 3, got {config.rim_samples}"
+        raise ConfigProblem("rim_samples", f"expected an integer >= 3, got {config.rim_samples}")
     if config.min_radius_of_curvature_factor < 1.0:
-        return ("min_radius_of_curvature_factor",
-                f"expected >= 1, got {config.min_radius_of_curvature_factor}")
-    return None
-
-
-def _check_config(config: SuctionConfig) -> None:
-    """Raises ValueError when a SuctionConfig field is outside its valid range."""
-    problem = config_problem(config)
-    if problem is not None:
-        raise ValueError(f"SuctionConfig.{problem[0]}: {problem[1]}")
+        raise ConfigProblem("min_radius_of_curvature_factor",
+                            f"expected >= 1, got {config.min_radius_of_curvature_factor}")

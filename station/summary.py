@@ -4,17 +4,8 @@ import numpy as np
 from pydrake.math import RollPitchYaw
 from pydrake.systems.framework import Context
 
-from planning.regions import BinRegion
+from station.bins import BinConfig, bin_region
 from station.build import StationHandles
-from station.scenario import BinConfig
-
-
-def bin_region(config: BinConfig) -> BinRegion:
-    """The planning-side region of a bin of the scenario."""
-    return BinRegion(X_WB=config.pose.GetDeterministicValue(),
-                     inner_size=(config.inner_size[0], config.inner_size[1]),
-                     floor_z=config.floor_thickness,
-                     rim_z=config.floor_thickness + config.wall_height)
 
 
 def in_bin(p_WO: np.ndarray, config: BinConfig, *, margin: float = 0.0) -> bool:

@@ -6,8 +6,8 @@ from pydrake.geometry import RenderEngineVtkParams
 from pydrake.systems.sensors import ImageDepth32F
 
 from station.build import build_station
-from station.camera import DepthNoise, apply_depth_noise, render_engine_params
-from station.scenario import DepthNoiseConfig, load_scenario
+from station.camera import DepthNoise, DepthNoiseConfig, apply_depth_noise, render_engine_params
+from station.scenario import load_scenario
 
 
 def _flat(depth: float = 0.6, shape=(240, 320)) -> np.ndarray:

@@ -30,7 +30,7 @@ from perception.encoding import (
     read_index,
     workspace_corners,
 )
-from station.errors import ScenarioError
+from perception.errors import UserError
 
 
 def _scene(tilt_rad: float = 0.0, discs=((0.03, -0.02, 0.05, 0.035),)) -> dict:
@@ -194,7 +194,7 @@ def test_bad_inputs_raise():
 def test_dataset_reading_and_its_errors(tmp_path):
     with pytest.raises(PerceptionError, match="index.json") as error:
         read_index(tmp_path)
-    assert isinstance(error.value, ScenarioError) and "\n" not in str(error.value)
+    assert isinstance(error.value, UserError) and "\n" not in str(error.value)
     data = write_synthetic_dataset(tmp_path / "ds", n_scenes=2, width=160, height=120)
     entries = read_index(data)
     assert [e["split"] for e in entries] == ["train", "train"]

@@ -6,14 +6,15 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
 from pydrake.systems.framework import DiagramBuilder
 
+from station.bins import BinConfig
 from station.objects import (
+    ClutterConfig,
     CylinderSpec,
     bin_sdf,
     cylinder_sdf,
     sample_cylinders,
     sample_drop_poses,
 )
-from station.scenario import BinConfig, ClutterConfig
 
 
 def test_cylinder_inertia_matches_trimesh():

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from station.bins import bin_region
 from station.build import build_station
 from station.objects import CylinderSpec
 from station.oracle import OracleCandidates, face_candidates, side_seals
 from station.scenario import load_scenario
 from station.suction import SuctionConfig
-from station.summary import bin_region
 from tests.conftest import CYLINDERS
 
 FLOOR_Z = 0.01  # The tote's inner floor.

@@ -8,9 +8,9 @@ from pydrake.math import RigidTransform
 
 from perception.candidates import SuctionCandidate
 from planning.pick_and_place import PickAndPlaceSupervisor, TaskConfig
+from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
-from station.summary import bin_region
 from tests.conftest import CYLINDERS
 
 FLOOR_Z = 0.01

@@ -1,6 +1,6 @@
 """Checks that the graspable labels mean what they say, with the suction physics.
 
-    python -m perception.label_check --data DIR [--samples 200] [--seed 0]
+    python -m station.datagen.label_check --data DIR [--samples 200] [--seed 0]
         [--scenario FILE] [--workers 1] [--out report.json]
 
 For pixels sampled from a dataset's masks (half from the positive label, half
@@ -51,10 +51,9 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
-from perception.dataset import SCENARIO_SNAPSHOT, read_scene, write_text
-from perception.encoding import PerceptionError
-from perception.labels import back_project
-from station.errors import ScenarioError
+from perception.errors import PerceptionError, cli_entry
+from perception.scene_files import SCENARIO_SNAPSHOT, read_scene, write_text
+from station.datagen.labels import back_project
 from station.objects import CylinderSpec, bin_sdf, cylinder_sdf
 from station.scenario import Scenario, load_scenario
 from station.suction import SuctionGripper
@@ -341,8 +340,9 @@ def _check_job(job: tuple[str, list[tuple[int, int, bool]]]) -> list[TrialResult
     return check_scene(_WORKER_SCENARIO, read_scene(file), file=file, pixels=pixels)
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m perception.label_check",
+    parser = argparse.ArgumentParser(prog="python -m station.datagen.label_check",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--data", required=True, help="dataset directory (index.json)")
     parser.add_argument("--samples", type=int, default=200,
@@ -353,16 +353,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="parallel processes")
     parser.add_argument("--out", help="write the summary and every trial to this JSON file")
     args = parser.parse_args(argv)
-    try:
-        if args.workers < 1:
-            raise PerceptionError(f"expected at least 1 worker, got {args.workers}",
-                                  key="--workers")
-        summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
-                                         scenario_path=args.scenario, workers=args.workers,
-                                         progress=True)
-    except ScenarioError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    if args.workers < 1:
+        raise PerceptionError(f"expected at least 1 worker, got {args.workers}",
+                              key="--workers")
+    summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
+                                     scenario_path=args.scenario, workers=args.workers,
+                                     progress=True)
     if args.out:
         report = {"summary": summary, "trials": [asdict(r) for r in results]}
         write_text(Path(args.out), json.dumps(report, indent=1) + "\n")

@@ -9,16 +9,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-import perception.dataset as dataset_module
-from perception.dataset import (
-    SCENE_KEYS,
-    generate_dataset,
-    main,
-    read_scene,
-    scene_split,
-    write_npz,
-)
+import station.datagen.dataset as dataset_module
 from perception.encoding import PerceptionError, load_scene, read_index
+from perception.scene_files import SCENE_KEYS, read_scene, write_npz
+from station.datagen.dataset import generate_dataset, main, scene_split
 from tests.conftest import CYLINDERS, REPO
 
 SEED = 11
@@ -180,7 +174,7 @@ def test_bad_arguments_exit_2_with_one_line(args, words, tmp_path, capsys):
 
 def test_cli_runs_as_a_module(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "perception.dataset", "--scenario", "missing.yaml", "--out",
+        [sys.executable, "-m", "station.datagen.dataset", "--scenario", "missing.yaml", "--out",
          str(tmp_path / "out"), "--scenes", "1"], cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1

@@ -9,10 +9,11 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
-from perception.dataset import generate_dataset
-from perception.label_check import check_dataset
-from perception.label_check import main as label_check_main
-from perception.labels import (
+from station.camera import add_rgbd_camera
+from station.datagen.dataset import generate_dataset
+from station.datagen.label_check import check_dataset
+from station.datagen.label_check import main as label_check_main
+from station.datagen.labels import (
     LabelParams,
     SceneCylinder,
     back_project,
@@ -20,7 +21,6 @@ from perception.labels import (
     graspable_mask,
     tote_boxes,
 )
-from station.camera import add_rgbd_camera
 from station.objects import CylinderSpec, bin_sdf, cylinder_sdf
 from station.oracle import side_seals
 from station.scenario import load_scenario
@@ -221,7 +221,7 @@ def test_cast_down_meets_the_cylinder_surface():
 
 
 # Physics agreement on a small generated sample (about 30 s on 2 cores). The larger
-# sample for the closing note comes from `python -m perception.label_check`.
+# sample for the closing note comes from `python -m station.datagen.label_check`.
 def test_labels_agree_with_suction_physics(tmp_path, write_scenario):
     text = CYLINDERS.read_text().replace("count: 10", "count: 5").replace(
         "width: 640", "width: 320").replace("height: 480", "height: 240")

@@ -1,12 +1,12 @@
 """Synthetic RGB-D dataset with graspable-region labels from the station itself.
 
-    python -m perception.dataset --scenario scenarios/cylinders.yaml --out DIR
+    python -m station.datagen.dataset --scenario scenarios/cylinders.yaml --out DIR
         --scenes N [--seed S] [--workers W]
 
 Each scene is the scenario's clutter, sampled afresh and dropped and settled by
 physics, seen by the station's camera with its pose jittered, the light and
 the object colours varied, and the station's SR300-like depth noise (holes are
-0, as in the paper). Labels come from :mod:`perception.labels` on the
+0, as in the paper). Labels come from :mod:`station.datagen.labels` on the
 ground truth, with the scenario's suction parameters.
 
 Output (the format a detector trains on):
@@ -31,8 +31,8 @@ made, and the index lists the scenes present. Files are written through a
 temporary file and ``os.replace``, so an interruption leaves no half-written
 scene.
 
-Dataset generation is the one part of perception that imports the station
-(scenario, build) to make its data; the rest of perception does not.
+Dataset generation is a station-level application (it builds stations); the
+scene file format and its readers are perception's (:mod:`perception.scene_files`).
 """
 
 import argparse
@@ -40,19 +40,15 @@ import colorsys
 import copy
 import json
 import math
-import os
 import signal
 import sys
-import tempfile
 import time
-import zipfile
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-import cv2
 import numpy as np
 from pydrake.common.schema import Transform
 from pydrake.geometry import LightParameter, MakeRenderEngineVtk, Rgba
@@ -60,21 +56,25 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import CameraConfig
 
-from perception.encoding import PerceptionError
-from perception.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
+from perception.errors import PerceptionError, cli_entry
+from perception.scene_files import (
+    FORMAT_VERSION,
+    SCENARIO_SNAPSHOT,
+    scene_complete,
+    scene_id,
+    write_npz,
+    write_text,
+)
+from station.bins import workspace_box
 from station.build import StationDiagram, build_station, home_desired_state
 from station.camera import render_engine_params
+from station.datagen.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
 from station.errors import ScenarioError
-from station.scenario import BinConfig, Scenario, load_scenario, validate_scenario
+from station.scenario import Scenario, load_scenario, validate_scenario
 
-FORMAT_VERSION = 1
 SPLITS = (("train", 0.8), ("val", 0.1), ("test", 0.1))
-WORKSPACE_ABOVE_RIM_M = 0.15
-SCENARIO_SNAPSHOT = "scenario.yaml"  # the copy of the scenario a dataset is made from
 _SCENES_PER_WORKER = 40
 _ATTEMPTS = 3  # draws per scene before giving up on a failing simulation
-SCENE_KEYS = ("rgb", "depth", "depth_ground_truth", "label", "mask", "K", "X_WC",
-              "workspace_min_W", "workspace_max_W", "seed", "object_poses", "object_specs")
 
 
 @dataclass(frozen=True)
@@ -91,10 +91,6 @@ class Variation:
     tote_color_jitter: float = 0.08
 
 
-def scene_id(index: int) -> str:
-    return f"scene_{index:05d}"
-
-
 def scene_split(seed: int, index: int) -> str:
     """The split of scene ``index``: a draw seeded by (seed, index) alone."""
     u = np.random.default_rng([seed, index, 1]).random()
@@ -104,17 +100,6 @@ def scene_split(seed: int, index: int) -> str:
         if u < total:
             return name
     return SPLITS[-1][0]
-
-
-def workspace_box(tote: BinConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(min, max) corners in the world of the tote's inner floor to 15 cm above its rim."""
-    X_WT = tote.pose.GetDeterministicValue()
-    hx, hy = (s / 2 for s in tote.inner_size)
-    z0 = tote.floor_thickness
-    z1 = tote.floor_thickness + tote.wall_height + WORKSPACE_ABOVE_RIM_M
-    corners = np.array([X_WT @ np.array([sx * hx, sy * hy, z])
-                        for sx in (-1, 1) for sy in (-1, 1) for z in (z0, z1)])
-    return corners.min(axis=0), corners.max(axis=0)
 
 
 def label_params(scenario: Scenario) -> LabelParams:
@@ -261,62 +246,6 @@ def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[st
             "object_poses": poses.astype(np.float64), "object_specs": specs}
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> int:
-    """Writes a compressed .npz atomically (temporary file + os.replace); returns its bytes."""
-    path = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.chmod(temporary, 0o666 & ~_umask())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path.stat().st_size
-
-
-def write_text(path: Path, text: str) -> None:
-    """Writes a text file atomically."""
-    path = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}-", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as f:
-            f.write(text)
-        os.chmod(temporary, 0o666 & ~_umask())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
-def read_scene(path: str | Path) -> dict[str, np.ndarray]:
-    """All arrays of one scene file."""
-    path = Path(path)
-    try:
-        with np.load(path) as npz:
-            return {key: npz[key] for key in npz.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as error:
-        raise PerceptionError(f"cannot read the scene ({error})", path=str(path)) from None
-
-
-def _scene_complete(path: Path) -> bool:
-    """Whether a scene file is there with all its arrays (reads the zip directory only)."""
-    if not path.is_file():
-        return False
-    try:
-        with np.load(path) as npz:
-            return all(key in npz.files for key in SCENE_KEYS)
-    except (OSError, ValueError, zipfile.BadZipFile):
-        return False
-
-
 # ---------------------------------------------------------------------------
 # The dataset.
 
@@ -366,7 +295,7 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
     for leftover in out.glob(".*.tmp"):
         leftover.unlink(missing_ok=True)
 
-    done = {i for i in range(scenes) if _scene_complete(out / f"{scene_id(i)}.npz")}
+    done = {i for i in range(scenes) if scene_complete(out / f"{scene_id(i)}.npz")}
     todo = [i for i in range(scenes) if i not in done]
     _write_index(out, scenario=str(scenario_path), seed=seed, indices=done)
     stats: list[SceneStats] = []
@@ -480,31 +409,6 @@ def _summary(stats: list[SceneStats], *, wall: float, workers: int, total: int,
     return summary
 
 
-def example_image(scene: dict[str, np.ndarray]) -> np.ndarray:
-    """RGB, the graspable mask over the RGB, and the noisy depth (holes black), side by side.
-
-    In the middle panel everything but the graspable region is dimmed and the
-    region is outlined in yellow. Returns an RGB uint8 image (H, 3 W, 3).
-    """
-    rgb = scene["rgb"]
-    positive = scene["mask"] > 0
-    overlay = (0.3 * rgb).astype(np.uint8)
-    overlay[positive] = rgb[positive]
-    contours, _ = cv2.findContours(positive.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_NONE)
-    cv2.drawContours(overlay, contours, -1, (255, 230, 0), 1)
-    depth = scene["depth"]
-    valid = depth > 0
-    preview = np.zeros_like(rgb)
-    if valid.any():
-        lo, hi = np.percentile(depth[valid], [1, 99])
-        scaled = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
-        preview = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
-        preview = cv2.cvtColor(preview, cv2.COLOR_BGR2RGB)
-        preview[~valid] = 0
-    return np.hstack([rgb, overlay, preview])
-
-
 class _ProgressBar:
     """One updating line on a terminal; a line per scene otherwise (logs)."""
 
@@ -532,8 +436,9 @@ def _interrupt(signum: int, frame) -> None:
     raise KeyboardInterrupt
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m perception.dataset",
+    parser = argparse.ArgumentParser(prog="python -m station.datagen.dataset",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", required=True, help="scenario YAML file")
     parser.add_argument("--out", required=True, help="dataset directory")
@@ -546,9 +451,6 @@ def main(argv: list[str] | None = None) -> int:
         summary = generate_dataset(scenario_path=args.scenario, out=args.out, scenes=args.scenes,
                                    seed=args.seed, workers=args.workers, progress=_ProgressBar(),
                                    note=lambda text: print(f"note: {text}", file=sys.stderr))
-    except ScenarioError as error:  # PerceptionError is one too
-        print(f"error: {error}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"interrupted: rerun the same command to resume into {args.out}",
               file=sys.stderr)

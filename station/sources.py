@@ -1,0 +1,126 @@
+"""The suction candidate sources: their config section, its checks, and their wiring.
+
+``detector.source`` picks one of :data:`DETECTOR_SOURCES`: the ground-truth
+``oracle``, the paper's ``unet`` on the camera's colour and depth, or the
+depth-only ``heuristic`` baseline. This is the one list of sources that the
+scenario, the CLIs and the wiring share.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydrake.systems.framework import DiagramBuilder, OutputPort
+
+from perception.detector import SuctionPointDetector
+from perception.encoding import MODES
+from perception.heuristic import HeuristicDetector
+from perception.shipped import shipped_weights_path
+from station.bins import bin_region, workspace_box
+from station.checks import ConfigProblem, at_least_one, one_of
+from station.oracle import OracleCandidates
+
+DETECTOR_SOURCES = ("oracle", "unet", "heuristic")
+
+
+@dataclass
+class DetectorConfig:
+    """Where the supervisor's suction candidates come from."""
+
+    # "oracle": ground truth (the upward, sealable, exposed faces of the objects);
+    # "unet": the paper's U-net on the camera's colour and depth; "heuristic": depth
+    # only, flat upward-facing high surfaces (the normal-variance baseline).
+    source: str = "oracle"
+    mode: str = "rgbpoints"  # U-net input: rgb, rgbd or rgbpoints
+    # U-net weights; empty means the shipped perception/weights/<mode>.pt.
+    weights: str = ""
+    top_k: int = 5
+    nms_radius_m: float = 0.03
+    min_score: float = 0.05  # on the Gaussian-smoothed, normalised map
+
+
+def detector_weights_path(detector: DetectorConfig, scenario_path: str = "") -> Path:
+    """The U-net weights file: the configured one (relative to the scenario file, then to
+    the working directory), or the shipped one for the mode."""
+    if not detector.weights:
+        return shipped_weights_path(detector.mode)
+    weights = Path(detector.weights)
+    if not weights.is_absolute() and scenario_path and not weights.is_file():
+        beside = Path(scenario_path).parent / weights
+        if beside.is_file():
+            return beside
+    return weights
+
+
+def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") -> None:
+    """Raises ConfigProblem naming the first impossible detector value."""
+    one_of("source", detector.source, DETECTOR_SOURCES)
+    one_of("mode", detector.mode, tuple(MODES))
+    at_least_one("top_k", detector.top_k)
+    if detector.nms_radius_m < 0 or not 0 <= detector.min_score <= 1:
+        raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
+    weights = detector_weights_path(detector, scenario_path)
+    if detector.source == "unet" and not weights.is_file():
+        raise ConfigProblem("weights", f"weights file not found: {weights} (expected a file "
+                            "written by python -m perception.train)")
+
+
+def add_candidate_source(builder: DiagramBuilder, station, scenario) -> OutputPort:
+    """Adds the scenario's candidate source on the station; returns its candidates port."""
+    source = scenario.detector.source
+    if source == "oracle":
+        return _add_oracle(builder, station, scenario).candidates_output_port()
+    if source == "unet":
+        return _add_unet(builder, station, scenario).candidates_output_port()
+    if source == "heuristic":
+        return _add_heuristic(builder, station, scenario).candidates_output_port()
+    raise ConfigProblem("source", f"expected one of: {', '.join(DETECTOR_SOURCES)}, "
+                        f"got {source!r}")
+
+
+def _add_oracle(builder: DiagramBuilder, station, scenario) -> OracleCandidates:
+    """The ground-truth source: sealable, exposed faces of the objects."""
+    oracle = builder.AddSystem(OracleCandidates(
+        station.plant(), bodies=station.handles.cylinder_bodies,
+        specs=station.handles.cylinders, suction=scenario.suction,
+        region=bin_region(scenario.bin),
+        max_tilt_deg=(None if scenario.planner.approach == "vertical"
+                      else scenario.planner.max_tilt_deg)))
+    oracle.set_name("oracle_candidates")
+    builder.Connect(station.GetOutputPort("query_object"), oracle.query_object_input_port())
+    builder.Connect(station.GetOutputPort("plant.body_poses"), oracle.body_poses_input_port())
+    return oracle
+
+
+def _camera_settings(scenario) -> dict:
+    """What every camera-based source shares: intrinsics, the workspace box, the cup,
+    and the detector section's selection settings."""
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    workspace_min, workspace_max = workspace_box(scenario.bin)
+    config = scenario.detector
+    return {"K": color_camera.core().intrinsics().intrinsic_matrix(),
+            "workspace_min_W": workspace_min, "workspace_max_W": workspace_max,
+            "cup_radius_m": scenario.suction.cup_diameter / 2, "top_k": config.top_k,
+            "nms_radius_m": config.nms_radius_m, "min_score": config.min_score}
+
+
+def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:
+    """The depth-only baseline on the station's camera."""
+    detector = builder.AddSystem(HeuristicDetector(
+        **_camera_settings(scenario), max_angle_deg=scenario.suction.max_seal_angle_deg))
+    detector.set_name("heuristic_detector")
+    builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.X_WC"), detector.X_WC_input_port())
+    return detector
+
+
+def _add_unet(builder: DiagramBuilder, station, scenario) -> SuctionPointDetector:
+    """The U-net detector on the station's camera, over the same workspace box as its data."""
+    detector = builder.AddSystem(SuctionPointDetector(
+        **_camera_settings(scenario), weights_path=detector_weights_path(scenario.detector),
+        mode=scenario.detector.mode,
+        capture_log_period_s=scenario.planner.update_period_s))
+    detector.set_name("suction_point_detector")
+    builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())
+    builder.Connect(station.GetOutputPort("camera.X_WC"), detector.X_WC_input_port())
+    return detector

@@ -31,11 +31,11 @@ from station.camera import add_rgbd_camera
 from station.errors import ScenarioError
 from station.models import MODELS_DIR
 from station.objects import (
-    CylinderSpec,
+    ObjectSpec,
     bin_sdf,
-    cylinder_sdf,
-    sample_cylinders,
+    object_sdf,
     sample_drop_poses,
+    sample_objects,
 )
 from station.scenario import Scenario
 from station.settling import SettlingDrag
@@ -64,10 +64,20 @@ class StationHandles:
 
     plant: MultibodyPlant
     robot: ModelInstanceIndex
-    cylinders: list[CylinderSpec] = field(default_factory=list)
-    cylinder_bodies: list[RigidBody] = field(default_factory=list)
+    objects: list[ObjectSpec] = field(default_factory=list)
+    object_bodies: list[RigidBody] = field(default_factory=list)
     tote: ModelInstanceIndex | None = None
     drop_bin: ModelInstanceIndex | None = None
+
+    @property
+    def cylinders(self) -> list[ObjectSpec]:
+        """The clutter's specs (named for the station's first family)."""
+        return self.objects
+
+    @property
+    def cylinder_bodies(self) -> list[RigidBody]:
+        """The clutter's bodies, in the order of :attr:`objects`."""
+        return self.object_bodies
 
 
 class StationDiagram(Diagram):
@@ -112,11 +122,11 @@ def build_station(scenario: Scenario) -> StationDiagram:
         plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(f"{name}_body", instance),
                          config.pose.GetDeterministicValue())
 
-    specs = sample_cylinders(scenario.clutter, rng)
+    specs = sample_objects(scenario.clutter, rng)
     bodies = []
     for spec in specs:
         (instance,) = parser.AddModelsFromString(
-            cylinder_sdf(spec, friction=scenario.clutter.friction), "sdf")
+            object_sdf(spec, friction=scenario.clutter.friction), "sdf")
         bodies.append(plant.GetBodyByName(spec.name, instance))
     poses = sample_drop_poses(specs, tote=scenario.bin, drop_height=scenario.clutter.drop_height,
                               rng=rng)
@@ -158,7 +168,7 @@ def build_station(scenario: Scenario) -> StationDiagram:
     builder.ExportOutput(sensor.label_image_output_port(), "camera.label_image")
     builder.ExportOutput(sensor.body_pose_in_world_output_port(), "camera.X_WC")
 
-    handles = StationHandles(plant=plant, robot=robot, cylinders=specs, cylinder_bodies=bodies,
+    handles = StationHandles(plant=plant, robot=robot, objects=specs, object_bodies=bodies,
                              tote=tote, drop_bin=drop)
     return StationDiagram(builder, handles)
 

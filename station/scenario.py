@@ -12,7 +12,7 @@ naming the file, the key path and what was expected.
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import yaml
@@ -28,10 +28,16 @@ from station.bins import BinConfig, check_bin_config, schema_transform
 from station.camera import CameraSection, check_camera_section
 from station.checks import ConfigProblem, at_least_one, non_negative, positive
 from station.errors import ScenarioError
-from station.objects import ClutterConfig, check_clutter_config
+from station.objects import ClutterConfig, check_clutter_config, resolve_mesh_file
 from station.replay import ReplayConfig
 from station.sources import DetectorConfig, check_detector_config, detector_weights_path
 from station.suction import SuctionConfig, check_suction_config
+
+# Upper bounds no user needs to pass: past them a run would take hours or gigabytes.
+MAX_SIMULATION_DURATION_S = 3600.0
+MAX_REPLAY_FPS = 240.0
+MAX_TASK_ATTEMPTS = 1000
+MAX_CANDIDATES_TRIED = 100
 
 # Horizontal reach of the WidowX 250 (published working range 650 mm), less
 # the suction tool hanging down for a vertical approach.
@@ -103,11 +109,20 @@ def load_scenario(path: str | Path, *, overrides: dict | None = None) -> Scenari
     """
     path = Path(path)
     name = str(path)
+    if path.is_dir():
+        raise ScenarioError("is a directory (expected a YAML scenario file)", path=name)
     if not path.is_file():
         raise ScenarioError("file not found (expected a YAML scenario file)", path=name)
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"cannot read the file ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0] if str(e) else ''})", path=name) from None
     try:
         raw = yaml.load(text, Loader=_TaggedLoader)
+    except _DuplicateKey as e:
+        raise ScenarioError(f"duplicate key at line {e.line} (each key may appear once in "
+                            "a mapping)", path=name, key=e.key) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -122,7 +137,7 @@ def load_scenario(path: str | Path, *, overrides: dict | None = None) -> Scenari
     try:
         scenario = yaml_load_typed(schema=Scenario, data=text if raw else "{}")
     except Exception as e:  # Drake's loader reports type errors as RuntimeError/ValueError.
-        message = str(e).splitlines()[0]
+        message = (str(e).splitlines() or [type(e).__name__])[0]
         raise ScenarioError(f"cannot load the scenario: {message}", path=name) from None
     for key, value in (overrides or {}).items():
         if value is not None:
@@ -130,11 +145,33 @@ def load_scenario(path: str | Path, *, overrides: dict | None = None) -> Scenari
     validate_scenario(scenario, path=name)
     if scenario.detector.weights:  # Resolved once, relative to the scenario file if there.
         scenario.detector.weights = str(detector_weights_path(scenario.detector, name))
+    for family in scenario.clutter.families:  # Mesh files likewise.
+        if family.file:
+            family.file = str(resolve_mesh_file(family.file, name).resolve())
     return scenario
 
 
+class _DuplicateKey(yaml.YAMLError):
+    """A key given twice in one mapping (YAML's "last one wins" would hide a typo)."""
+
+    def __init__(self, key: str, line: int):
+        super().__init__(f"duplicate key {key!r} at line {line}")
+        self.key = key
+        self.line = line
+
+
 class _TaggedLoader(yaml.SafeLoader):
-    """A YAML loader that accepts Drake's type tags (``!Rpy``, ``!FovDegrees``)."""
+    """A YAML loader that accepts Drake's type tags (``!Rpy``, ``!FovDegrees``) and refuses
+    duplicate keys."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+            if key is not None and key in seen and key != "<<":
+                raise _DuplicateKey(str(key), key_node.start_mark.line + 1)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def _construct_tagged(loader: yaml.SafeLoader, tag_suffix: str, node: yaml.Node):
@@ -239,7 +276,7 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
         ("robot", check_robot_config),
         ("bin", check_bin_config),
         ("drop_bin", check_bin_config),
-        ("clutter", lambda c: check_clutter_config(c, tote=scenario.bin)),
+        ("clutter", lambda c: check_clutter_config(c, tote=scenario.bin, scenario_path=path)),
         ("camera", lambda c: check_camera_section(c, tote=scenario.bin)),
         ("suction", check_suction_config),
         ("detector", lambda c: check_detector_config(c, scenario_path=path)),
@@ -260,6 +297,8 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
 def _check_top_level(scenario: Scenario) -> None:
     non_negative("random_seed", scenario.random_seed)
     non_negative("simulation_duration", scenario.simulation_duration)
+    _at_most("simulation_duration", scenario.simulation_duration, MAX_SIMULATION_DURATION_S,
+            why="an hour of simulated time; run longer tasks as several runs")
     positive("plant_config.time_step", scenario.plant_config.time_step)
 
 
@@ -305,19 +344,44 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
                 "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
+    _at_most("max_candidates_tried", planner.max_candidates_tried, MAX_CANDIDATES_TRIED,
+            why="more candidates than a capture yields")
 
 
 def _check_task(task: TaskConfig) -> None:
     for key in ("max_attempts", "max_consecutive_failures"):
         at_least_one(key, getattr(task, key))
+        _at_most(key, getattr(task, key), MAX_TASK_ATTEMPTS,
+                why="far more attempts than a tote holds objects")
     if not task.max_time_s > 0:
         raise ConfigProblem("max_time_s", f"expected a positive time, got {task.max_time_s}")
 
 
 def _check_replay(replay: ReplayConfig) -> None:
     positive("frames_per_second", replay.frames_per_second)
-    if not replay.path:
-        raise ConfigProblem("path", "expected a file name such as replay.html")
+    _at_most("frames_per_second", replay.frames_per_second, MAX_REPLAY_FPS,
+            why="past what a browser shows, and the replay grows with it")
+    check_output_name("path", replay.path)
+
+
+def check_output_name(key: str, name: str) -> None:
+    """An output file name must stay inside the run's output directory: relative, with no
+    ``..``, so that a shared scenario cannot overwrite files elsewhere."""
+    if not name or not name.strip():
+        raise ConfigProblem(key, "expected a file name such as replay.html")
+    pure = PurePosixPath(name.replace("\\", "/"))
+    if pure.is_absolute() or Path(name).is_absolute() or ".." in pure.parts or (
+            len(name) > 1 and name[1] == ":"):
+        raise ConfigProblem(key, f"expected a relative file name inside --out (no absolute "
+                            f"path, no '..'), got {name!r}")
+    if pure.name in ("", ".") or name.endswith(("/", "\\")):
+        raise ConfigProblem(key, f"expected a file name, got the directory {name!r}")
+
+
+def _at_most(key: str, value: float, bound: float, *, why: str) -> None:
+    """An upper bound, explained: no run needs more, and past it a run hangs or eats memory."""
+    if value > bound:
+        raise ConfigProblem(key, f"expected at most {bound:g} ({why}), got {value}")
 
 
 def _deterministic_pose(transform: Transform, key: str) -> RigidTransform:

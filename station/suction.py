@@ -23,9 +23,11 @@ from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     Box,
     Capsule,
+    Convex,
     Cylinder,
     Ellipsoid,
     GeometryId,
+    Mesh,
     QueryObject,
     Shape,
     Sphere,
@@ -173,6 +175,112 @@ def _distance_factor(gap: float, seal_distance: float) -> float:
     return 1.0 - x * x * (3.0 - 2.0 * x)
 
 
+class SealTester:
+    """The gripper's seal rules for a cup at any pose, on the given bodies' geometry.
+
+    The gripper runs it on its own cup; the oracle and the dataset labels run it
+    on a virtual cup placed at a candidate point, so all three agree by
+    construction. See :class:`SuctionGripper` for the rules.
+    """
+
+    def __init__(self, config: SuctionConfig, *, geometry_to_body: dict[GeometryId, int]):
+        check_suction_config(config)
+        self._config = config
+        self._geometry_to_body = geometry_to_body
+        self._radius = 0.5 * config.cup_diameter
+        self._tan_max_angle = math.tan(math.radians(config.max_seal_angle_deg))
+        self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
+        # Ray origins in the tip frame T: the centre and the lip circle.
+        angles = 2.0 * math.pi * np.arange(config.rim_samples) / config.rim_samples
+        rim = np.stack(
+            [self._radius * np.cos(angles), self._radius * np.sin(angles), np.zeros_like(angles)],
+            axis=1,
+        )
+        self._p_TS = np.vstack([np.zeros((1, 3)), rim])
+        self.backoff = _RAY_BACKOFF + self._radius * self._tan_max_angle
+
+    def seal_at(self, query: QueryObject, X_WT: RigidTransform) -> _SealResult:
+        """Whether a cup with its face at X_WT (+z out of the cup) seals, and on what."""
+        cfg = self._config
+        centre_range = self.backoff + cfg.seal_distance
+        R_WT = X_WT.rotation().matrix()
+        z_W = R_WT[:, 2]
+        p_WS = X_WT.translation() + (self._p_TS - self.backoff * np.array([0, 0, 1])) @ R_WT.T
+
+        # Centre first: with nothing in range this is one query.
+        centre = self._cast(query, p_WS[0], z_W, centre_range)
+        if centre is None:
+            return _SealResult(sealed=False)
+        # Surface normal must point back at the cup within the allowed angle.
+        if -float(centre.n_W @ z_W) < self._cos_max_angle:
+            return _SealResult(sealed=False)
+
+        rim_range = centre_range + self._radius * self._tan_max_angle + cfg.max_rim_gap
+        hits = [centre]
+        for p_WSi in p_WS[1:]:
+            hit = self._cast(query, p_WSi, z_W, rim_range)
+            if hit is None or hit.body_index != centre.body_index:
+                return _SealResult(sealed=False)
+            hits.append(hit)
+
+        # Curvature: radius of the arc through the centre and each rim hit, from the
+        # turn of the normal over the chord. Rejects edges (normal jumps) and tight
+        # cylinders/spheres the lip cannot wrap.
+        min_radius = cfg.min_radius_of_curvature_factor * self._radius
+        for hit in hits[1:]:
+            cos_turn = min(max(float(hit.n_W @ centre.n_W), -1.0), 1.0)
+            half_turn = 0.5 * math.acos(cos_turn)
+            chord = float(np.linalg.norm(hit.p_WH - centre.p_WH))
+            if half_turn > 1e-9 and chord < 2.0 * min_radius * math.sin(half_turn):
+                return _SealResult(sealed=False)
+
+        # Leakage: deviation of the lip contact points from their best-fit plane.
+        points = np.array([hit.p_WH for hit in hits])
+        offsets = points - points.mean(axis=0)
+        plane_normal = np.linalg.svd(offsets)[2][2]
+        rim_gap = float(np.max(np.abs(offsets @ plane_normal)))
+        if rim_gap > cfg.max_rim_gap:
+            return _SealResult(sealed=False)
+
+        quality = min(max(1.0 - rim_gap / cfg.max_rim_gap, 0.0), 1.0)
+        return _SealResult(
+            sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
+        )
+
+    def _cast(
+        self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float
+    ) -> _Hit | None:
+        """Sphere-traces the ray p_WS + t z_W, t in [0, max_range], on candidate bodies.
+
+        Returns the first hit, or None if the ray leaves the range, the nearest
+        geometry is not a candidate body's, or it does not converge.
+        """
+        t = 0.0
+        for _ in range(_MAX_TRACE_STEPS):
+            p_WQ = p_WS + t * z_W
+            remaining = max_range - t
+            best = None
+            for result in query.ComputeSignedDistanceToPoint(p_WQ, remaining + _HIT_TOLERANCE):
+                if result.id_G in self._geometry_to_body and (
+                    best is None or result.distance < best.distance
+                ):
+                    best = result
+            if best is None:
+                return None
+            if abs(best.distance) <= _HIT_TOLERANCE:
+                n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
+                return _Hit(
+                    t=t,
+                    p_WH=p_WQ,
+                    n_W=n_W / max(np.linalg.norm(n_W), 1e-12),
+                    body_index=self._geometry_to_body[best.id_G],
+                )
+            t += best.distance
+            if t > max_range:
+                return None
+        return None
+
+
 class SuctionGripper(LeafSystem):
     """Suction cup force element for a MultibodyPlant.
 
@@ -264,15 +372,9 @@ class SuctionGripper(LeafSystem):
             for geometry_id in plant.GetCollisionGeometriesForBody(body):
                 self._geometry_to_body[geometry_id] = int(body.index())
 
-        # Ray origins in the tip frame T: the centre and the lip circle.
-        angles = 2.0 * math.pi * np.arange(config.rim_samples) / config.rim_samples
-        rim = np.stack(
-            [self._radius * np.cos(angles), self._radius * np.sin(angles), np.zeros_like(angles)],
-            axis=1,
-        )
-        self._p_TS = np.vstack([np.zeros((1, 3)), rim])
+        self._tester = SealTester(config, geometry_to_body=self._geometry_to_body)
         self._bounds: dict[int, float] | None = None  # Filled from the first QueryObject.
-        self._backoff = _RAY_BACKOFF + self._radius * self._tan_max_angle
+        self._backoff = self._tester.backoff
 
         self._query_port = self.DeclareAbstractInputPort(
             "query_object", AbstractValue.Make(QueryObject())
@@ -420,82 +522,7 @@ class SuctionGripper(LeafSystem):
         reach = centre_range + self._radius * (1.0 + self._tan_max_angle) + cfg.max_rim_gap
         if not self._any_body_near(query, poses, X_WT.translation(), reach):
             return _SealResult(sealed=False)
-        R_WT = X_WT.rotation().matrix()
-        z_W = R_WT[:, 2]
-        p_WS = X_WT.translation() + (self._p_TS - self._backoff * np.array([0, 0, 1])) @ R_WT.T
-
-        # Centre first: with nothing in range this is one query.
-        centre = self._cast(query, p_WS[0], z_W, centre_range)
-        if centre is None:
-            return _SealResult(sealed=False)
-        # Surface normal must point back at the cup within the allowed angle.
-        if -float(centre.n_W @ z_W) < self._cos_max_angle:
-            return _SealResult(sealed=False)
-
-        rim_range = centre_range + self._radius * self._tan_max_angle + cfg.max_rim_gap
-        hits = [centre]
-        for p_WSi in p_WS[1:]:
-            hit = self._cast(query, p_WSi, z_W, rim_range)
-            if hit is None or hit.body_index != centre.body_index:
-                return _SealResult(sealed=False)
-            hits.append(hit)
-
-        # Curvature: radius of the arc through the centre and each rim hit, from the
-        # turn of the normal over the chord. Rejects edges (normal jumps) and tight
-        # cylinders/spheres the lip cannot wrap.
-        min_radius = cfg.min_radius_of_curvature_factor * self._radius
-        for hit in hits[1:]:
-            cos_turn = min(max(float(hit.n_W @ centre.n_W), -1.0), 1.0)
-            half_turn = 0.5 * math.acos(cos_turn)
-            chord = float(np.linalg.norm(hit.p_WH - centre.p_WH))
-            if half_turn > 1e-9 and chord < 2.0 * min_radius * math.sin(half_turn):
-                return _SealResult(sealed=False)
-
-        # Leakage: deviation of the lip contact points from their best-fit plane.
-        points = np.array([hit.p_WH for hit in hits])
-        offsets = points - points.mean(axis=0)
-        plane_normal = np.linalg.svd(offsets)[2][2]
-        rim_gap = float(np.max(np.abs(offsets @ plane_normal)))
-        if rim_gap > cfg.max_rim_gap:
-            return _SealResult(sealed=False)
-
-        quality = min(max(1.0 - rim_gap / cfg.max_rim_gap, 0.0), 1.0)
-        return _SealResult(
-            sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
-        )
-
-    def _cast(
-        self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float
-    ) -> _Hit | None:
-        """Sphere-traces the ray p_WS + t z_W, t in [0, max_range], on candidate bodies.
-
-        Returns the first hit, or None if the ray leaves the range, the nearest
-        geometry is not a candidate body's, or it does not converge.
-        """
-        t = 0.0
-        for _ in range(_MAX_TRACE_STEPS):
-            p_WQ = p_WS + t * z_W
-            remaining = max_range - t
-            best = None
-            for result in query.ComputeSignedDistanceToPoint(p_WQ, remaining + _HIT_TOLERANCE):
-                if result.id_G in self._geometry_to_body and (
-                    best is None or result.distance < best.distance
-                ):
-                    best = result
-            if best is None:
-                return None
-            if abs(best.distance) <= _HIT_TOLERANCE:
-                n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
-                return _Hit(
-                    t=t,
-                    p_WH=p_WQ,
-                    n_W=n_W / max(np.linalg.norm(n_W), 1e-12),
-                    body_index=self._geometry_to_body[best.id_G],
-                )
-            t += best.distance
-            if t > max_range:
-                return None
-        return None
+        return self._tester.seal_at(query, X_WT)
 
     # ---- Outputs (cheap) ------------------------------------------------------
 
@@ -567,6 +594,9 @@ def _shape_radius(shape: Shape) -> float:
         return shape.radius() + 0.5 * shape.length()
     if isinstance(shape, Ellipsoid):
         return max(shape.a(), shape.b(), shape.c())
+    if isinstance(shape, Convex | Mesh):
+        hull = shape.GetConvexHull()
+        return max(float(np.linalg.norm(hull.vertex(i))) for i in range(hull.num_vertices()))
     return math.inf
 
 

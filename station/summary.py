@@ -18,15 +18,15 @@ def object_report(handles: StationHandles, plant_context: Context, *, tote: BinC
     """Pose, speed and location (tote, drop_bin or elsewhere) of every cylinder."""
     plant = handles.plant
     report = []
-    for spec, body in zip(handles.cylinders, handles.cylinder_bodies, strict=True):
+    for spec, body in zip(handles.objects, handles.object_bodies, strict=True):
         X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
         V_WO = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
         p = X_WO.translation()
         where = "tote" if in_bin(p, tote) else "drop_bin" if in_bin(p, drop_bin) else "elsewhere"
         report.append({
             "name": spec.name,
-            "radius_m": round(spec.radius, 6),
-            "length_m": round(spec.length, 6),
+            "family": spec.family,
+            **{key: _rounded(value) for key, value in spec.size().items()},
             "mass_kg": round(spec.mass, 6),
             "p_WO": [round(float(v), 6) for v in p],
             "quaternion_wxyz": [round(float(v), 6) for v in X_WO.rotation().ToQuaternion().wxyz()],
@@ -36,3 +36,11 @@ def object_report(handles: StationHandles, plant_context: Context, *, tote: BinC
             "location": where,
         })
     return report
+
+
+def _rounded(value):
+    if isinstance(value, float):
+        return round(value, 6)
+    if isinstance(value, list):
+        return [round(float(v), 6) for v in value]
+    return value

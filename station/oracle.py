@@ -1,18 +1,20 @@
-"""Ground-truth suction candidates: the exposed, sealable upward faces of the cylinders.
+"""Ground-truth suction candidates: the exposed, sealable upward faces of the objects.
 
 The oracle tests planning without perception and is the benchmark's upper
-bound. It applies the suction model's own rules (tilt, flatness under the cup,
-curvature) to each cylinder's end faces and the top line of its side, and keeps
-only points whose vertical approach corridor is free of other geometry.
+bound. It works on any object shape: it samples each object's upper surface,
+runs the gripper's own seal test on the best samples and keeps the points whose
+approach corridor is free of other geometry. ``face_candidates`` and
+``side_seals`` are the analytic rules for cylinders (used by the cylinder labels).
 """
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import RigidBody
 from pydrake.systems.framework import Context, LeafSystem
@@ -20,7 +22,7 @@ from pydrake.systems.framework import Context, LeafSystem
 from perception.candidates import SuctionCandidate, sort_candidates
 from planning.regions import BinRegion
 from station.objects import CylinderSpec
-from station.suction import SuctionConfig
+from station.suction import SealTester, SuctionConfig, _shape_radius
 
 _UP = np.array([0.0, 0.0, 1.0])
 # The approach corridor must be this much wider than the cup (m).
@@ -89,8 +91,19 @@ def corridor_clear(query: QueryObject, p_W: np.ndarray, *, clearance: float,
     return True
 
 
+@dataclass(frozen=True)
+class OracleParams:
+    """How the oracle samples each object's surface."""
+
+    spacing_m: float = 0.007  # grid spacing of the surface samples, seen from above
+    max_seal_tests: int = 10  # seal tests per object, best-scored samples first
+    per_object: int = 2  # candidates kept per object
+    separation_m: float = 0.015  # between two candidates of one object
+    tilt_margin_deg: float = 5.0  # a vertical approach keeps this far inside the seal angle
+
+
 class OracleCandidates(LeafSystem):
-    """Suction candidates from ground truth, best (highest) first.
+    """Suction candidates from ground truth for objects of any shape, best first.
 
     .. pydrake_system::
 
@@ -101,24 +114,31 @@ class OracleCandidates(LeafSystem):
         output_ports:
         - candidates
 
-    Only points inside ``region`` (the tote), when given, are offered; with
-    ``max_tilt_deg`` faces up to that tilt are offered, their corridor checked
-    along the normal (for a planner that follows it), else only faces a vertical
-    approach seals on. Computed
-    only when the output is evaluated (the supervisor asks at capture).
+    For each object, points on its upward-facing surface are sampled (a grid
+    above it projected onto its geometry by signed distance), scored by height
+    and closeness to the object's centre, and the best ones are tried with the
+    gripper's own seal test (:class:`station.suction.SealTester`) on a virtual
+    cup, then for a clear approach corridor. Only points inside ``region`` (the
+    tote), when given, are offered. With ``max_tilt_deg`` the cup approaches
+    along the surface normal up to that tilt, else vertically. Computed only
+    when the output is evaluated (the supervisor asks at capture).
     """
 
     def __init__(self, plant: MultibodyPlant, *, bodies: Sequence[RigidBody],
-                 specs: Sequence[CylinderSpec], suction: SuctionConfig,
+                 specs: Sequence | None = None, suction: SuctionConfig,
                  region: BinRegion | None = None, max_tilt_deg: float | None = None,
-                 tool_clearance_m: float = 0.010):
+                 tool_clearance_m: float = 0.010, params: OracleParams = OracleParams()):
         super().__init__()
         self._region = region
         self._max_tilt_deg = max_tilt_deg
-        self._items = [(body.index(), spec, set(plant.GetCollisionGeometriesForBody(body)))
-                       for body, spec in zip(bodies, specs, strict=True)]
+        self._params = params
+        self._items = [(int(body.index()), set(plant.GetCollisionGeometriesForBody(body)))
+                       for body in bodies]
+        geometry_to_body = {g: index for index, geometries in self._items for g in geometries}
+        self._tester = SealTester(suction, geometry_to_body=geometry_to_body)
         self._suction = suction
         self._clearance = max(suction.cup_diameter / 2, tool_clearance_m) + _CORRIDOR_MARGIN
+        self._radii: dict[int, float] | None = None
         self._query = self.DeclareAbstractInputPort("query_object",
                                                     AbstractValue.Make(QueryObject()))
         self._poses = self.DeclareAbstractInputPort("body_poses",
@@ -139,17 +159,113 @@ class OracleCandidates(LeafSystem):
         query: QueryObject = self._query.Eval(context)
         poses = self._poses.Eval(context)
         candidates = []
-        for body_index, spec, geometries in self._items:
-            for p_W, n_W, face in face_candidates(spec, poses[int(body_index)],
-                                                  config=self._suction,
-                                                  max_tilt_deg=self._max_tilt_deg):
-                if self._region is not None and not self._region.contains(p_W):
-                    continue
-                approach_W = _UP if self._max_tilt_deg is None else n_W
-                if not corridor_clear(query, p_W, clearance=self._clearance,
-                                      own_geometries=geometries, direction_W=approach_W):
-                    continue
-                # Higher first; flat end faces are the surer seal.
-                score = float(p_W[2]) + (0.01 if face != "side" else 0.0)
-                candidates.append(SuctionCandidate(p_W=p_W, n_W=n_W, score=score))
+        for body_index, geometries in self._items:
+            candidates.extend(self._object_candidates(query, poses[body_index], body_index,
+                                                      geometries))
         output.set_value(sort_candidates(candidates))
+
+    def _bounding_radius(self, query: QueryObject, body_index: int, geometries: set) -> float:
+        if self._radii is None:
+            self._radii = {}
+        if body_index not in self._radii:
+            inspector = query.inspector()
+            self._radii[body_index] = max(
+                float(np.linalg.norm(inspector.GetPoseInFrame(g).translation()))
+                + _shape_radius(inspector.GetShape(g)) for g in geometries)
+        return self._radii[body_index]
+
+    def _object_candidates(self, query: QueryObject, X_WO: RigidTransform, body_index: int,
+                           geometries: set) -> list[SuctionCandidate]:
+        params = self._params
+        p_WO = X_WO.translation()
+        if self._region is not None and not self._region.contains(p_WO, margin=0.02):
+            return []
+        radius = self._bounding_radius(query, body_index, geometries)
+        samples = self._surface_samples(query, p_WO, radius, geometries)
+        if self._max_tilt_deg is None:
+            max_tilt = self._suction.max_seal_angle_deg - params.tilt_margin_deg
+        else:
+            max_tilt = self._max_tilt_deg
+        cos_max = math.cos(math.radians(max_tilt))
+        scored = []
+        for p_W, n_W in samples:
+            if float(n_W @ _UP) < cos_max:
+                continue
+            if self._region is not None and not self._region.contains(p_W):
+                continue
+            centrality = float(np.hypot(*(p_W[:2] - p_WO[:2])))
+            scored.append((float(p_W[2]) - 0.05 * centrality, p_W, n_W))
+        scored.sort(key=lambda item: -item[0])
+        found: list[SuctionCandidate] = []
+        for score, p_W, n_W in scored[:params.max_seal_tests]:
+            if any(np.linalg.norm(p_W - c.p_W) < params.separation_m for c in found):
+                continue
+            approach_W = _UP if self._max_tilt_deg is None else n_W
+            X_WT = RigidTransform(_rotation_with_z(-approach_W), p_W + 0.001 * approach_W)
+            seal = self._tester.seal_at(query, X_WT)
+            if not seal.sealed or seal.body_index != body_index:
+                continue
+            if not corridor_clear(query, p_W, clearance=self._clearance,
+                                  own_geometries=geometries, direction_W=approach_W):
+                continue
+            found.append(SuctionCandidate(p_W=p_W, n_W=n_W,
+                                          score=score + 0.01 * seal.seal_quality))
+            if len(found) >= params.per_object:
+                break
+        return found
+
+    def _surface_samples(self, query: QueryObject, p_WO: np.ndarray, radius: float,
+                         geometries: set) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Points on the object's upper surface and their outward normals, where vertical
+        rays on a grid over the object first meet it (sphere tracing on its own signed
+        distance: a ray over a flat face converges in two queries)."""
+        spacing = self._params.spacing_m
+        half = np.arange(spacing, radius + 1e-9, spacing)
+        offsets = np.concatenate([-half[::-1], [0.0], half])  # through the object's origin
+        top = p_WO[2] + radius + 0.01
+        samples = []
+        for dx in offsets:
+            for dy in offsets:
+                if dx * dx + dy * dy > radius * radius:
+                    continue
+                hit = _trace_down(query, np.array([p_WO[0] + dx, p_WO[1] + dy, top]),
+                                  depth=2 * radius + 0.01, geometries=geometries)
+                if hit is not None:
+                    samples.append(hit)
+        return samples
+
+
+def _trace_down(query: QueryObject, p_WS: np.ndarray, *, depth: float, geometries: set,
+                steps: int = 8, tolerance: float = 1e-4
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(point, outward normal) where the ray from p_WS straight down meets the geometries,
+    or None when it misses within depth."""
+    travelled = 0.0
+    for _ in range(steps):
+        p_WQ = p_WS - np.array([0.0, 0.0, travelled])
+        nearest = None
+        for result in query.ComputeSignedDistanceToPoint(p_WQ, depth - travelled + tolerance):
+            if result.id_G in geometries and (nearest is None
+                                              or result.distance < nearest.distance):
+                nearest = result
+        if nearest is None:
+            return None
+        if nearest.distance <= tolerance:
+            n_W = np.asarray(nearest.grad_W, dtype=float).reshape(3)
+            norm = float(np.linalg.norm(n_W))
+            if not np.isfinite(norm) or norm < 1e-9:
+                return None
+            return p_WQ, n_W / norm
+        travelled += nearest.distance
+        if travelled > depth:
+            return None
+    return None
+
+
+def _rotation_with_z(z_W: np.ndarray) -> RotationMatrix:
+    """A rotation whose z axis is z_W (any x about it)."""
+    z = z_W / np.linalg.norm(z_W)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return RotationMatrix(np.column_stack([x, np.cross(z, x), z]))

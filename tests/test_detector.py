@@ -196,3 +196,52 @@ def test_bad_weights_files(weights, tmp_path):
     inconsistent = tmp_path / "channels.pt"
     torch.save({**payload, "mode": "rgbd"}, inconsistent)
     _raises_one_line(inconsistent, K, "needs 4 input channels")
+
+
+def _simulate_captures(detector, rgb, depth, X_WC, *, capture_times):
+    """Simulates a diagram of the detector alone, evaluating candidates at the given
+    times (as the supervisor does at capture); returns the logged frames' times."""
+    from pydrake.systems.analysis import Simulator
+
+    simulator = Simulator(detector)
+    context = simulator.get_mutable_context()
+    _fix(detector, context, rgb, depth, X_WC)
+    simulator.Initialize()
+    for t in capture_times:
+        simulator.AdvanceTo(t)
+        # A new frame: the camera would see the scene move; here the pose changes slightly.
+        X = X_WC.copy()
+        X[0, 3] += 1e-4 * t
+        detector.X_WC_input_port().FixValue(context, RigidTransform(X))
+        detector.candidates_output_port().Eval(context)
+    simulator.AdvanceTo(capture_times[-1] + 0.1)
+    return [c.time_s for c in detector.captures(context)], detector.captures(context)
+
+
+def test_captures_are_logged_in_the_context_once_each(weights):
+    rgb, depth, K, X_WC = _frame()
+    detector = _detector(weights, K, capture_log_period_s=0.01)
+    times, captures = _simulate_captures(detector, rgb, depth, X_WC,
+                                         capture_times=[0.2, 0.5, 0.9])
+    assert times == pytest.approx([0.2, 0.5, 0.9])
+    assert all(c.rgb.shape == (480, 640, 3) and c.prob.shape == (64, 64) for c in captures)
+    assert all(c.candidates for c in captures)
+    # Logging never ran the network: one inference per capture.
+    assert detector.num_inferences == 3
+
+
+def test_a_fresh_context_gives_the_same_captures_not_doubled(weights):
+    rgb, depth, K, X_WC = _frame()
+    detector = _detector(weights, K, capture_log_period_s=0.01)
+    first, _ = _simulate_captures(detector, rgb, depth, X_WC, capture_times=[0.2, 0.5])
+    second, _ = _simulate_captures(detector, rgb, depth, X_WC, capture_times=[0.2, 0.5])
+    assert first == second == pytest.approx([0.2, 0.5])
+
+
+def test_no_log_without_a_period(weights):
+    rgb, depth, K, X_WC = _frame()
+    detector = _detector(weights, K)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    detector.candidates_output_port().Eval(context)
+    assert detector.captures(context) == []

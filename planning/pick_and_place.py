@@ -5,6 +5,14 @@ seal_wait -> lift -> carry -> release -> capture ... until the tote is empty,
 nothing is pickable, or a task limit is hit. Each attempt is logged with its
 outcome: ``success``, ``no_candidate``, ``unreachable``, ``no_seal``,
 ``dropped`` or ``missed_drop_bin``.
+
+The capture of the next pick is hidden behind the carry: as soon as the arm
+and the held object are out of the camera's view (:class:`CameraView`), the
+next frame is taken and the next pick planned from the drop pose, so after the
+release the arm goes straight on to the next pre-grasp; the delivery is judged
+``release_wait_s`` after the release, while the arm is on its way. Moves
+through via points are one smooth Toppra-timed trajectory each
+(:func:`plan_smooth_move`), falling back to stopping at the via points.
 """
 
 import dataclasses
@@ -22,17 +30,22 @@ from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
 from perception.candidates import SuctionCandidate
+from planning.camera_view import CameraView, bounding_half_extents, box_corners
 from planning.ik import IkOptions, SuctionIk
 from planning.regions import BinRegion
 from planning.trajectory import (
     JointLimits,
+    SmoothMove,
     first_collision,
     plan_joint_move,
+    plan_smooth_move,
     plan_straight_line,
     slerp_axis,
 )
 
 _DOWN = np.array([0.0, 0.0, -1.0])
+# Where the planning model keeps the object being carried away while it plans the next pick.
+_PARKED = RigidTransform([5.0, 5.0, -5.0])
 
 
 def _tilt_deg(z_W: np.ndarray) -> float:
@@ -71,6 +84,18 @@ class PlannerConfig:
     no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
     recapture_wait_s: float = 0.5  # after a capture that found nothing to pick
     release_wait_s: float = 0.35  # after vacuum off, before judging the drop
+    # With the next pick planned during the carry, the arm leaves this long after
+    # vacuum off (once the seal is gone); the drop is still judged at release_wait_s.
+    let_go_s: float = 0.1
+    # Capture the next frame during the carry once the arm is out of the camera's view
+    # (needs the supervisor's camera); otherwise after the release, at the drop pose.
+    capture_during_carry: bool = True
+    view_margin_m: float = 0.01  # added to the arm's bounding boxes (tracking lag)
+    # Timing of the straight descend and lift lines: "toppra", "trapezoid" or "fastest"
+    # (both, the shorter kept; costs the trapezoid's time on top).
+    line_retime: str = "toppra"
+    # Moves through via points without stopping (Toppra); False: stop at each via.
+    smooth_moves: bool = True
     max_candidates_tried: int = 6  # per capture, best first
     update_period_s: float = 0.01
     velocity_limit: float = math.pi  # rad/s, every joint
@@ -106,6 +131,12 @@ class _Plan:
     failed_points: tuple = ()
     consecutive_failures: int = 0
     done_reason: str | None = None
+    prepared: dict | None = None  # the next pick, captured and planned during the carry
+    prepare_tried: bool = False  # this carry already tried to prepare one
+    pending: dict | None = None  # a delivery let go of, judged at pending["judge_s"]
+    planning_times: tuple = ()  # wall time of each plan (s)
+    detection_times: tuple = ()  # wall time of each candidates evaluation (s)
+    fallbacks: int = 0  # smooth moves whose optimisation failed (stopping moves instead)
 
     def __deepcopy__(self, memo: dict) -> "_Plan":
         return self  # Immutable; Drake copies state often.
@@ -136,14 +167,23 @@ class PickAndPlaceSupervisor(LeafSystem):
     simulator's) whose geometry query input is connected, e.g. from
     ``diagram.CreateDefaultContext()`` of a diagram holding the plant and its
     SceneGraph: the supervisor moves its robot and objects to plan.
+
+    ``camera`` (the view of the camera that feeds ``candidates``) lets the next
+    capture happen during the carry, once no moving link of the arm nor the
+    held object is in view; without it the capture waits for the release.
+
+    Records (attempts, planning and detection times, fallbacks) live in the
+    Context's abstract state; their accessors take this system's context or
+    the root context of a diagram holding it.
     """
 
     def __init__(self, plant: MultibodyPlant, *, planning_context: Context,
                  robot: ModelInstanceIndex, tip_frame: Frame,
                  object_bodies: Sequence[RigidBody], tote: BinRegion, drop_bin: BinRegion,
                  home_q: np.ndarray, start_time_s: float, config: PlannerConfig | None = None,
-                 task: TaskConfig | None = None):
+                 task: TaskConfig | None = None, camera: CameraView | None = None):
         super().__init__()
+        self._camera = camera
         self._plant = plant
         self._robot = robot
         self._tip_frame = tip_frame
@@ -161,6 +201,10 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
                              options=self._config.ik)
         self._drop_q = self._solve_drop_pose()
+        fixed = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+        self._arm_boxes = [
+            (body, boxes) for body in (plant.get_body(i) for i in plant.GetBodyIndices(robot))
+            if int(body.index()) not in fixed and (boxes := self._body_boxes(body))]
 
         self._robot_state = self.DeclareVectorInputPort("robot_state", 2 * self._nq)
         self._candidates = self.DeclareAbstractInputPort("candidates", AbstractValue.Make([]))
@@ -178,8 +222,6 @@ class PickAndPlaceSupervisor(LeafSystem):
                                                             self.time_ticket()})
         self.DeclareVectorOutputPort("vacuum_command", 1, self._calc_vacuum,
                                      prerequisites_of_calc={self.all_state_ticket()})
-        self.planning_times_s: list[float] = []  # Wall time of each plan, for benchmarks.
-        self.detection_times_s: list[float] = []  # Wall time of each candidates evaluation.
 
     # ---- Ports and results --------------------------------------------------
 
@@ -206,13 +248,44 @@ class PickAndPlaceSupervisor(LeafSystem):
         return self._drop_q.copy()
 
     def attempts(self, context: Context) -> list[dict]:
-        """Every attempt so far: start and end time, target, object, outcome."""
-        return [dict(a) for a in self._plan(context).attempts]
+        """Every attempt so far: start and end time, target, object, outcome.
+
+        ``end_s`` is when the arm was done with it (after a release planned
+        ahead, when it left for the next pick); the delivery is judged
+        ``release_wait_s`` after the release either way (``judged_s``).
+        """
+        return [dict(a) for a in self._plan(self._own(context)).attempts]
 
     def status(self, context: Context) -> tuple[str, str | None]:
         """The current mode and, once finished, why it stopped."""
-        plan = self._plan(context)
+        plan = self._plan(self._own(context))
         return plan.mode, plan.done_reason
+
+    def planning_times_s(self, context: Context) -> list[float]:
+        """Wall time of each plan so far (s): each capture's pick, each lift, each carry.
+
+        ``context``: this system's context, or the root context of its diagram.
+        """
+        return list(self._plan(self._own(context)).planning_times)
+
+    def detection_times_s(self, context: Context) -> list[float]:
+        """Wall time of each evaluation of the candidates input so far (s).
+
+        ``context``: this system's context, or the root context of its diagram.
+        """
+        return list(self._plan(self._own(context)).detection_times)
+
+    def planner_fallbacks(self, context: Context) -> int:
+        """How many smooth moves fell back to stopping at their via points."""
+        return self._plan(self._own(context)).fallbacks
+
+    def _own(self, context: Context) -> Context:
+        """This system's context, given its own or the root context of its diagram."""
+        try:
+            self.ValidateContext(context)
+            return context
+        except RuntimeError:
+            return self.GetMyContextFromRoot(context)
 
     # ---- Outputs -------------------------------------------------------------
 
@@ -243,6 +316,8 @@ class PickAndPlaceSupervisor(LeafSystem):
 
     def _step(self, context: Context, plan: _Plan, t: float) -> _Plan:
         config = self._config
+        if plan.pending is not None and t >= plan.pending["judge_s"] - 1e-9:
+            plan = self._judge_pending(context, plan, t)
         elapsed = t - plan.t0
         finished = plan.trajectory is not None and elapsed >= plan.trajectory.end_time()
         if plan.mode == "done":
@@ -273,7 +348,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                 if elapsed < config.seal_wait_s + config.no_seal_wait_s:
                     return plan
                 return self._retreat(context, plan, t, outcome="no_seal")
+            start = time.perf_counter()
             lift = self._plan_lift(context, plan, t)
+            plan = self._timed(plan, start)
             if lift is None:  # Let go where it is, and back away.
                 return self._retreat(context, plan, t, outcome="unreachable")
             return self._begin(plan, t, mode="lift", trajectory=lift)
@@ -284,18 +361,38 @@ class PickAndPlaceSupervisor(LeafSystem):
             plan = dataclasses.replace(plan, lost=True, attempt=attempt)
         if plan.mode == "lift" and finished:
             start = time.perf_counter()
-            carry = self._plan_carry(self._hold_q(plan, t))
-            self.planning_times_s.append(time.perf_counter() - start)
-            return self._begin(plan, t, mode="carry", trajectory=carry)
-        if plan.mode == "carry" and finished:
-            return self._begin(plan, t, mode="release", trajectory=self._hold(plan, t),
-                               vacuum=0.0)
-        if plan.mode == "release" and elapsed >= config.release_wait_s:
-            outcome = self._judge_delivery(context, plan)
-            return self._finish_attempt(plan, t, outcome=outcome, mode="capture")
+            carry = self._plan_carry(self._hold_q(plan, t), ignore=self._ignored(plan))
+            plan = self._timed(plan, start, move=carry)
+            return self._begin(plan, t, mode="carry", trajectory=carry.trajectory,
+                               prepared=None, prepare_tried=False)
+        if plan.mode == "carry":
+            if not plan.prepare_tried and self._may_capture_now(context, plan, finished):
+                plan = self._prepare_next(context, plan, t)
+            if finished:
+                return self._begin(plan, t, mode="release", trajectory=self._hold(plan, t),
+                                   vacuum=0.0)
+            return plan
+        if plan.mode == "release":
+            if (plan.prepared is not None and elapsed >= config.let_go_s and sealed_on is None
+                    and self._may_leave_early(plan, t)):
+                return self._leave_for_prepared(plan, t)
+            if elapsed >= config.release_wait_s:
+                outcome = self._judge_delivery(context, plan.target_body, lost=plan.lost)
+                return self._finish_attempt(plan, t, outcome=outcome, mode="capture")
+            return plan
         if plan.mode == "retreat" and finished:
             return dataclasses.replace(plan, mode="capture")
         return plan
+
+    def _timed(self, plan: _Plan, start: float, *, move: SmoothMove | None = None) -> _Plan:
+        """The plan with the wall time since ``start`` recorded (and a fallback counted)."""
+        fallback = int(move is not None and move.method == "fallback")
+        return dataclasses.replace(
+            plan, planning_times=plan.planning_times + (time.perf_counter() - start,),
+            fallbacks=plan.fallbacks + fallback)
+
+    def _ignored(self, plan: _Plan) -> tuple:
+        return () if plan.target_body is None else (self._objects[plan.target_body],)
 
     def _begin(self, plan: _Plan, t: float, *, mode: str, trajectory: Trajectory,
                **changes) -> _Plan:
@@ -323,36 +420,149 @@ class PickAndPlaceSupervisor(LeafSystem):
         if not any(self._tote.contains(poses[i].translation()) for i in self._objects):
             return self._done(plan, t, "tote_empty")
 
-        start = time.perf_counter()
-        candidates: list[SuctionCandidate] = list(self._candidates.Eval(context))
-        self.detection_times_s.append(time.perf_counter() - start)
+        plan, candidates, usable = self._detect(context, plan)
         attempt = {"start_s": round(t, 4), "candidates": len(candidates)}
-        usable = [c for c in candidates if self._tote.contains(c.p_W, margin=0.01)
-                  and not self._suppressed(plan, c.p_W)]
         if not usable:
             return self._fail_at_capture(plan, t, attempt, "no_candidate", points=[])
-
         start = time.perf_counter()
         self._sync_planning_context(context, poses)
-        q_now = self._hold_q(plan, t)
+        picked = self._select(usable, self._hold_q(plan, t))
+        plan = self._timed(plan, start, move=picked[1] if picked else None)
+        if picked is not None:
+            candidate, approach, descend, body = picked
+            attempt.update(self._target_record(candidate, descend, body))
+            return self._begin(plan, t, mode="approach", trajectory=approach.trajectory,
+                               vacuum=0.0, target=candidate, target_body=body, lost=False,
+                               attempt=attempt, prepared=None)
+        tried = [c.p_W for c in usable[:self._config.max_candidates_tried]]
+        return self._fail_at_capture(plan, t, attempt, "unreachable", points=tried)
+
+    def _detect(self, context: Context, plan: _Plan):
+        """(plan with the detection time recorded, all candidates, the usable ones)."""
+        start = time.perf_counter()
+        candidates: list[SuctionCandidate] = list(self._candidates.Eval(context))
+        plan = dataclasses.replace(
+            plan, detection_times=plan.detection_times + (time.perf_counter() - start,))
+        usable = [c for c in candidates if self._tote.contains(c.p_W, margin=0.01)
+                  and not self._suppressed(plan, c.p_W)]
+        return plan, candidates, usable
+
+    def _select(self, usable: list[SuctionCandidate], q_now: np.ndarray):
+        """(candidate, approach, descend, body) of the first usable candidate with a
+        plan from q_now, or None."""
         for candidate in usable[:self._config.max_candidates_tried]:
             picked = self._plan_pick(candidate, q_now)
             if picked is not None:
-                approach, descend, body = picked
-                self.planning_times_s.append(time.perf_counter() - start)
-                attempt.update(target_p_W=[round(float(x), 4) for x in candidate.p_W],
-                               target_n_W=[round(float(x), 4) for x in candidate.n_W],
-                               score=round(candidate.score, 4), _descend=descend,
-                               object=self._objects[body].name() if body in self._objects
-                               else None)
-                if candidate.pixel is not None:
-                    attempt["pixel"] = [int(candidate.pixel[0]), int(candidate.pixel[1])]
-                return self._begin(plan, t, mode="approach", trajectory=approach, vacuum=0.0,
-                                   target=candidate, target_body=body, lost=False,
-                                   attempt=attempt)
-        self.planning_times_s.append(time.perf_counter() - start)
-        tried = [c.p_W for c in usable[:self._config.max_candidates_tried]]
-        return self._fail_at_capture(plan, t, attempt, "unreachable", points=tried)
+                return (candidate, *picked)
+        return None
+
+    def _target_record(self, candidate: SuctionCandidate, descend: Trajectory,
+                       body: int | None) -> dict:
+        record = {"target_p_W": [round(float(x), 4) for x in candidate.p_W],
+                  "target_n_W": [round(float(x), 4) for x in candidate.n_W],
+                  "score": round(candidate.score, 4), "_descend": descend,
+                  "object": self._objects[body].name() if body in self._objects else None}
+        if candidate.pixel is not None:
+            record["pixel"] = [int(candidate.pixel[0]), int(candidate.pixel[1])]
+        return record
+
+    # ---- The next pick, planned during the carry ----------------------------------
+
+    def _may_capture_now(self, context: Context, plan: _Plan, finished: bool) -> bool:
+        """Whether the next frame may be taken now: during the carry, once the arm and
+        the held object are out of the camera's view (without a camera: at the drop
+        pose, where the capture after the release would have been taken)."""
+        if not self._config.capture_during_carry:
+            return False
+        if self._camera is None:
+            return finished
+        return not self._arm_in_view(context, plan)
+
+    def _arm_in_view(self, context: Context, plan: _Plan) -> bool:
+        """Whether a moving link of the arm (as measured) or the held object may be in
+        the camera's view; bounding boxes of their geometries grown by ``view_margin_m``."""
+        q = np.asarray(self._robot_state.Eval(context))[:self._nq]
+        self._plant.SetPositions(self._planning_context, self._robot, q)
+        corners = []
+        for body, boxes in self._arm_boxes:
+            X_WB = self._plant.EvalBodyPoseInWorld(self._planning_context, body)
+            corners.extend(box_corners(X_WB @ X_BG, half) for X_BG, half in boxes)
+        if plan.target_body in self._objects:
+            X_WO = self._poses.Eval(context)[plan.target_body]
+            corners.extend(box_corners(X_WO @ X_OG, half)
+                           for X_OG, half in self._body_boxes(self._objects[plan.target_body]))
+        return bool(np.any(self._camera.boxes_in_view(np.asarray(corners),
+                                                      margin=self._config.view_margin_m)))
+
+    def _body_boxes(self, body: RigidBody) -> list[tuple[RigidTransform, np.ndarray]]:
+        """Bounding boxes (pose in the body frame, half extents) of a body's geometries."""
+        inspector = self._plant.get_geometry_query_input_port().Eval(
+            self._planning_context).inspector()
+        ids = (set(self._plant.GetVisualGeometriesForBody(body))
+               | set(self._plant.GetCollisionGeometriesForBody(body)))
+        return [(inspector.GetPoseInFrame(g), bounding_half_extents(inspector.GetShape(g)))
+                for g in sorted(ids, key=lambda g: g.get_value())]
+
+    def _prepare_next(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        """Captures and plans the next pick from the drop pose, while carrying.
+
+        Nothing is logged for a capture that finds no plan: the capture after the
+        release tries again (and logs the failure) as it would have.
+        """
+        plan = dataclasses.replace(plan, prepare_tried=True)
+        task = self._task
+        if len(plan.attempts) + 1 >= task.max_attempts or t - self._start >= task.max_time_s:
+            return plan
+        poses = self._poses.Eval(context)
+        held = plan.target_body
+        if not any(self._tote.contains(poses[i].translation()) for i in self._objects
+                   if i != held):
+            return plan
+        plan, candidates, usable = self._detect(context, plan)
+        if not usable:
+            return plan
+        start = time.perf_counter()
+        self._sync_planning_context(context, poses)
+        if held in self._objects:  # On its way to the drop bin, out of every path.
+            self._plant.SetFreeBodyPose(self._planning_context, self._objects[held], _PARKED)
+        picked = self._select(usable, self._drop_q)
+        plan = self._timed(plan, start, move=picked[1] if picked else None)
+        if picked is None:
+            return plan
+        candidate, approach, descend, body = picked
+        attempt = {"capture_s": round(t, 4), "candidates": len(candidates),
+                   **self._target_record(candidate, descend, body)}
+        return dataclasses.replace(plan, prepared={
+            "attempt": attempt, "approach": approach.trajectory, "target": candidate,
+            "body": body})
+
+    def _may_leave_early(self, plan: _Plan, t: float) -> bool:
+        """Whether the capture after this release would plan anyway (no task limit can
+        stop it, whatever this attempt's outcome)."""
+        task = self._task
+        return (len(plan.attempts) + 2 <= task.max_attempts
+                and t - self._start < task.max_time_s
+                and plan.consecutive_failures + 1 < task.max_consecutive_failures)
+
+    def _leave_for_prepared(self, plan: _Plan, t: float) -> _Plan:
+        """Straight on to the prepared pick; this delivery is judged later."""
+        pending = {"attempt": plan.attempt, "target": plan.target,
+                   "target_body": plan.target_body, "lost": plan.lost, "end_s": t,
+                   "judge_s": plan.t0 + self._config.release_wait_s}
+        prepared = plan.prepared
+        attempt = {"start_s": round(t, 4), **prepared["attempt"]}
+        plan = dataclasses.replace(plan, pending=pending, prepared=None)
+        return self._begin(plan, t, mode="approach", trajectory=prepared["approach"],
+                           vacuum=0.0, target=prepared["target"], target_body=prepared["body"],
+                           lost=False, attempt=attempt)
+
+    def _judge_pending(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        pending = plan.pending
+        outcome = self._judge_delivery(context, pending["target_body"], lost=pending["lost"])
+        attempt = dict(pending["attempt"] or {}, judged_s=round(t, 4))
+        plan = dataclasses.replace(plan, pending=None)
+        return self._record(plan, attempt, target=pending["target"], outcome=outcome,
+                            end_s=pending["end_s"])
 
     def _suppressed(self, plan: _Plan, p_W: np.ndarray) -> bool:
         radius = self._config.suppress_radius_m
@@ -376,8 +586,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         return axes
 
     def _plan_pick(self, candidate: SuctionCandidate, q_now: np.ndarray):
-        """Pre-grasp and grasp IK, the joint move and the descend line for the first
-        approach axis that has them, or None."""
+        """(approach move, descend line, body): pre-grasp and grasp IK, the joint move
+        and the descend line for the first approach axis that has them, or None."""
         body = self._body_at(candidate.p_W)
         ignore = () if body is None else (self._objects[body],)
         for z_W in self._approach_axes(candidate):
@@ -399,7 +609,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         descend = plan_straight_line(
             self._ik, self._planning_context,
             p_start_W=candidate.p_W - config.pregrasp_standoff_m * z_W, p_end_W=end, z_W=z_W,
-            q_start=pre.q, limits=self._limits, ignore_bodies=ignore)
+            q_start=pre.q, limits=self._limits, ignore_bodies=ignore,
+            retime=config.line_retime)
         if descend is None:
             return None
         approach = self._free_joint_move(q_now, pre.q, ignore=ignore,
@@ -409,21 +620,36 @@ class PickAndPlaceSupervisor(LeafSystem):
         return approach, descend
 
     def _free_joint_move(self, q_start: np.ndarray, q_goal: np.ndarray, *,
-                         ignore: tuple = (), over_W: np.ndarray) -> Trajectory | None:
+                         ignore: tuple = (), over_W: np.ndarray) -> SmoothMove | None:
         """A joint move checked for collisions at samples; through a high waypoint over
         ``over_W`` when the direct move would hit something; None if both do."""
-        direct = plan_joint_move(q_start, q_goal, limits=self._limits)
-        if self._collides(direct, ignore):
-            high = self._ik.solve(self._planning_context,
-                                  p_WS=np.array([over_W[0], over_W[1], self._tote.X_WB.
-                                                 translation()[2] + self._tote.rim_z + 0.15]),
-                                  z_W=_DOWN, q_seed=q_goal, check_collisions=True)
-            if not high.success:
-                return None
-            direct = plan_joint_move(q_start, q_goal, limits=self._limits, via=[high.q])
-            if self._collides(direct, ignore):
-                return None
-        return direct
+        direct = self._move(q_start, q_goal, via=None, ignore=ignore)
+        if direct is not None:
+            return direct
+        high = self._ik.solve(self._planning_context,
+                              p_WS=np.array([over_W[0], over_W[1], self._tote.X_WB.
+                                             translation()[2] + self._tote.rim_z + 0.15]),
+                              z_W=_DOWN, q_seed=q_goal, check_collisions=True)
+        if not high.success:
+            return None
+        return self._move(q_start, q_goal, via=[high.q], ignore=ignore)
+
+    def _move(self, q_start: np.ndarray, q_goal: np.ndarray, *, via: list | None,
+              ignore: tuple | None) -> SmoothMove | None:
+        """One smooth move through the via points (``smooth_moves``), else or if that
+        collides the move that stops at them; None if that collides too. With
+        ``ignore`` None nothing is checked."""
+        if self._config.smooth_moves:
+            move = plan_smooth_move(q_start, q_goal, limits=self._limits, via=via)
+        else:
+            move = SmoothMove(plan_joint_move(q_start, q_goal, limits=self._limits, via=via),
+                              "stops")
+        if ignore is None or not self._collides(move.trajectory, ignore):
+            return move
+        if move.method != "toppra":
+            return None
+        stopping = plan_joint_move(q_start, q_goal, limits=self._limits, via=via)
+        return None if self._collides(stopping, ignore) else SmoothMove(stopping, "fallback")
 
     def _collides(self, trajectory: Trajectory, ignore: tuple) -> bool:
         samples = max(10, int(trajectory.end_time() / 0.02))
@@ -435,7 +661,6 @@ class PickAndPlaceSupervisor(LeafSystem):
         """A straight lift, up or along the cup axis (``lift_direction`` first); if the
         arm cannot keep a tilted cup's angle that far, straight up while turning the cup
         upright."""
-        start = time.perf_counter()
         self._sync_planning_context(context, self._poses.Eval(context))
         q_now = self._hold_q(plan, t)
         X_WT = self._tip_pose(q_now)
@@ -468,14 +693,19 @@ class PickAndPlaceSupervisor(LeafSystem):
             lift = plan_straight_line(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W, z_end_W=z_end,
-                q_start=q_now, limits=self._limits, ignore_bodies=ignore)
+                q_start=q_now, limits=self._limits, ignore_bodies=ignore,
+                retime=self._config.line_retime)
             if lift is not None:
                 break
-        self.planning_times_s.append(time.perf_counter() - start)
         return lift
 
-    def _plan_carry(self, q_lifted: np.ndarray) -> Trajectory:
-        """The joint move to the drop pose; through an upright cup first if it is tilted."""
+    def _plan_carry(self, q_lifted: np.ndarray, *, ignore: tuple) -> SmoothMove:
+        """The joint move to the drop pose; through an upright cup first if it is tilted.
+
+        A smooth move that would hit something (the held object ignored) gives way
+        to the move that stops at the upright pose, which is not checked (it is the
+        move of old, over the clutter and the walls).
+        """
         via = []
         X_WT = self._tip_pose(q_lifted)
         tilt = _tilt_deg(X_WT.rotation().matrix()[:, 2])
@@ -484,7 +714,11 @@ class PickAndPlaceSupervisor(LeafSystem):
                                      z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
             if upright.success:
                 via = [upright.q]
-        return plan_joint_move(q_lifted, self._drop_q, limits=self._limits, via=via)
+        move = self._move(q_lifted, self._drop_q, via=via, ignore=ignore if via else None)
+        if move is None:
+            move = SmoothMove(plan_joint_move(q_lifted, self._drop_q, limits=self._limits,
+                                              via=via), "fallback")
+        return move
 
     def _seated(self, context: Context) -> bool:
         """Whether the sealed object rests against the cup face (within seated_gap_m)."""
@@ -520,13 +754,13 @@ class PickAndPlaceSupervisor(LeafSystem):
 
     # ---- Endings ---------------------------------------------------------------
 
-    def _judge_delivery(self, context: Context, plan: _Plan) -> str:
-        if plan.target_body is None:
+    def _judge_delivery(self, context: Context, target_body: int | None, *, lost: bool) -> str:
+        if target_body is None:
             return "dropped"
-        p_W = self._poses.Eval(context)[plan.target_body].translation()
+        p_W = self._poses.Eval(context)[target_body].translation()
         if self._drop_bin.contains(p_W):
             return "success"
-        return "dropped" if plan.lost else "missed_drop_bin"
+        return "dropped" if lost else "missed_drop_bin"
 
     def _retreat(self, context: Context, plan: _Plan, t: float, *, outcome: str) -> _Plan:
         """Back away to the pose clear of the camera, logging a failed attempt."""
@@ -539,7 +773,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                               check_collisions=False)
         if lift.success:
             via = [lift.q]
-        move = plan_joint_move(q_now, self._drop_q, limits=self._limits, via=via)
+        move = self._move(q_now, self._drop_q, via=via, ignore=None).trajectory
         failed = plan.failed_points + ((plan.target.p_W,) if plan.target is not None else ())
         plan = dataclasses.replace(plan, failed_points=failed)
         plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
@@ -555,16 +789,21 @@ class PickAndPlaceSupervisor(LeafSystem):
                                    t0=t + self._config.recapture_wait_s)
 
     def _finish_attempt(self, plan: _Plan, t: float, *, outcome: str, mode: str) -> _Plan:
-        attempt = {k: v for k, v in (plan.attempt or {}).items() if not k.startswith("_")}
-        attempt.update(end_s=round(t, 4), outcome=outcome)
-        success = outcome == "success"
-        failures = 0 if success else plan.consecutive_failures + 1
+        plan = self._record(plan, plan.attempt, target=plan.target, outcome=outcome, end_s=t)
+        return dataclasses.replace(plan, mode=mode, attempt=None, lost=False, target=None,
+                                   prepared=None)
+
+    def _record(self, plan: _Plan, attempt: dict | None, *, target: SuctionCandidate | None,
+                outcome: str, end_s: float) -> _Plan:
+        """The plan with one more attempt logged, and its failure counted."""
+        attempt = {k: v for k, v in (attempt or {}).items() if not k.startswith("_")}
+        attempt.update(end_s=round(end_s, 4), outcome=outcome)
+        failures = 0 if outcome == "success" else plan.consecutive_failures + 1
         failed_points = plan.failed_points
-        if outcome in ("dropped", "missed_drop_bin") and plan.target is not None:
-            failed_points = failed_points + (plan.target.p_W,)
-        return dataclasses.replace(plan, mode=mode, attempts=plan.attempts + (attempt,),
-                                   attempt=None, consecutive_failures=failures, lost=False,
-                                   failed_points=failed_points, target=None)
+        if outcome in ("dropped", "missed_drop_bin") and target is not None:
+            failed_points = failed_points + (target.p_W,)
+        return dataclasses.replace(plan, attempts=plan.attempts + (attempt,),
+                                   consecutive_failures=failures, failed_points=failed_points)
 
     def _done(self, plan: _Plan, t: float, reason: str) -> _Plan:
         return dataclasses.replace(plan, mode="done", done_reason=reason,

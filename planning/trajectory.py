@@ -10,6 +10,12 @@
   a path parameter s, a trapezoidal profile s(t) sized from the path's
   derivatives, resampled as a cubic Hermite trajectory and, if need be,
   slowed down until it provably keeps the limits.
+- :func:`plan_smooth_move`: a rest-to-rest move through via points without
+  stopping at them: a C2 spline path through the points, retimed time-optimally
+  along the path by Drake's ``Toppra`` within the joint limits; the faster of
+  that and the stop-at-every-via move of :func:`plan_joint_move`.
+- :func:`retime_toppra`: Toppra retiming of any joint path q(s), resampled as
+  a cubic Hermite trajectory whose limits are then checked exactly.
 - :func:`first_collision`: the first sampled time at which the robot is in
   collision.
 
@@ -23,8 +29,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.multibody.optimization import Toppra
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex, RigidBody
+from pydrake.multibody.tree import (
+    ModelInstanceIndex,
+    RevoluteJoint,
+    RigidBody,
+    SpatialInertia,
+    UnitInertia,
+)
 from pydrake.systems.framework import Context
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
@@ -46,6 +59,8 @@ _LINE_TOLERANCE_M = 2e-3
 _MIN_CRUISE_S = 1e-6
 # Points per unit of the path parameter when sizing the straight-line profile.
 _PATH_GRID = 200
+# Toppra grid points along a path (its cost grows linearly: ~0.5 ms a point here).
+_TOPPRA_GRID = 40
 
 
 def _default_velocity() -> np.ndarray:
@@ -125,16 +140,127 @@ def _trapezoid(delta: np.ndarray, limits: JointLimits) -> list[tuple[float, floa
 
 def _hermite(breaks: list[float], values: list[np.ndarray],
              rates: list[np.ndarray]) -> PiecewisePolynomial:
-    """A cubic Hermite trajectory; exact for the quadratic pieces of trapezoidal profiles."""
+    """A cubic Hermite trajectory; exact for the quadratic pieces of trapezoidal profiles.
+
+    Its limits are then enforced by :func:`_enforce_limits` from the same data.
+    """
     return PiecewisePolynomial.CubicHermite(np.asarray(breaks), np.column_stack(values),
                                             np.column_stack(rates))
+
+
+def _hermite_peaks(trajectory: PiecewisePolynomial) -> tuple[np.ndarray, np.ndarray]:
+    """Exact per-row peaks of |q_dot| and |q_ddot| of a cubic Hermite trajectory, from
+    its knots alone (vectorized; the same numbers as :func:`max_rates`)."""
+    t = np.asarray(trajectory.get_segment_times())
+    p = trajectory.vector_values(t)
+    v = trajectory.derivative(1).vector_values(t)
+    h = np.diff(t)
+    dp = np.diff(p, axis=1)
+    c1 = v[:, :-1]
+    c2 = (3 * dp / h - 2 * v[:, :-1] - v[:, 1:]) / h
+    c3 = (-2 * dp / h + v[:, :-1] + v[:, 1:]) / (h * h)
+    peak_a = np.maximum(np.abs(2 * c2), np.abs(2 * c2 + 6 * c3 * h)).max(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau = np.where(c3 != 0.0, -c2 / (3 * c3), -1.0)
+    inner = (tau > 0) & (tau < h)
+    v_inner = np.where(inner, np.abs(c1 + 2 * c2 * tau + 3 * c3 * tau * tau), 0.0)
+    peak_v = np.maximum(np.abs(v).max(axis=1), v_inner.max(axis=1))
+    return peak_v, peak_a
+
+
+@dataclass(frozen=True)
+class SmoothMove:
+    """A move of :func:`plan_smooth_move` and how it was timed.
+
+    ``method``: "direct" (no via points: the synchronized trapezoid), "toppra"
+    (one smooth path), "stops" (stopping at the via points was faster) or
+    "fallback" (Toppra found no timing; the stopping move).
+    """
+
+    trajectory: PiecewisePolynomial
+    method: str
+
+
+def plan_smooth_move(q_start: np.ndarray, q_goal: np.ndarray, *, limits: JointLimits,
+                     via: Sequence[np.ndarray] | None = None) -> SmoothMove:
+    """A rest-to-rest move through via points that does not stop at them.
+
+    Without via points the synchronized trapezoid of :func:`plan_joint_move` is
+    already time-optimal (the straight joint line, timed by its slowest joint).
+    With them, a C2 spline through all the points (knots at chord lengths) is
+    retimed by Toppra; the faster of that and the stopping move is returned.
+    """
+    stopping = plan_joint_move(q_start, q_goal, limits=limits, via=via)
+    if not via:
+        return SmoothMove(stopping, "direct")
+    points = [np.asarray(q, dtype=float).ravel() for q in (q_start, *via, q_goal)]
+    chords = [float(np.max(np.abs(b - a))) for a, b in zip(points[:-1], points[1:],
+                                                            strict=True)]
+    if min(chords) <= _STILL_RAD:
+        return SmoothMove(stopping, "stops")
+    knots = np.concatenate([[0.0], np.cumsum(chords)]) / sum(chords)
+    smooth = retime_toppra(_spline(knots, points), limits)
+    if smooth is None:
+        return SmoothMove(stopping, "fallback")
+    if smooth.end_time() >= stopping.end_time():
+        return SmoothMove(stopping, "stops")
+    return SmoothMove(smooth, "toppra")
+
+
+def retime_toppra(path: PiecewisePolynomial, limits: JointLimits, *,
+                  grid: int = _TOPPRA_GRID) -> PiecewisePolynomial | None:
+    """q(t) = path(s(t)), rest to rest, with s(t) from Drake's Toppra under the limits.
+
+    Toppra keeps the limits at its grid points; the composition is resampled as
+    a cubic Hermite trajectory at the grid's times, whose exact peak rates are
+    then checked and time stretched if they exceed the limits. None if Toppra
+    finds no parameterization.
+    """
+    s0, s1 = path.start_time(), path.end_time()
+    gridpoints = np.union1d(np.linspace(s0, s1, grid + 1), path.get_segment_times())
+    toppra = Toppra(path, _toppra_plant(path.rows()), gridpoints)
+    toppra.AddJointVelocityLimit(-limits.velocity, limits.velocity)
+    toppra.AddJointAccelerationLimit(-limits.acceleration, limits.acceleration)
+    s_of_t = toppra.SolvePathParameterization()
+    if s_of_t is None:
+        return None
+    times = np.asarray(s_of_t.get_segment_times())
+    values, rates = [], []
+    for t in times:
+        s = min(max(float(s_of_t.value(t)[0, 0]), s0), s1)
+        values.append(path.value(s).ravel())
+        rates.append(path.EvalDerivative(s, 1).ravel() * float(s_of_t.EvalDerivative(t, 1)[0, 0]))
+    rates[0], rates[-1] = np.zeros_like(rates[0]), np.zeros_like(rates[-1])
+    values[0], values[-1] = path.value(s0).ravel(), path.value(s1).ravel()
+    return _enforce_limits(_hermite(list(times - times[0]), values, rates), limits)
+
+
+_TOPPRA_PLANTS: dict[int, MultibodyPlant] = {}
+
+
+def _toppra_plant(joints: int) -> MultibodyPlant:
+    """A chain of revolute joints for Toppra, which needs a plant without floating
+    bodies; joint velocity and acceleration limits use only its number of positions."""
+    if joints not in _TOPPRA_PLANTS:
+        plant = MultibodyPlant(0.0)
+        parent = plant.world_body()
+        inertia = SpatialInertia(1.0, np.zeros(3), UnitInertia(1.0, 1.0, 1.0))
+        for i in range(joints):
+            body = plant.AddRigidBody(f"link{i}", inertia)
+            plant.AddJoint(RevoluteJoint(f"joint{i}", parent.body_frame(), body.body_frame(),
+                                         [0.0, 0.0, 1.0]))
+            parent = body
+        plant.Finalize()
+        _TOPPRA_PLANTS[joints] = plant
+    return _TOPPRA_PLANTS[joints]
 
 
 def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.ndarray,
                        p_end_W: np.ndarray, z_W: np.ndarray, q_start: np.ndarray,
                        limits: JointLimits, samples: int = 10,
                        ignore_bodies: Sequence[RigidBody] = (),
-                       z_end_W: np.ndarray | None = None) -> PiecewisePolynomial | None:
+                       z_end_W: np.ndarray | None = None,
+                       retime: str = "toppra") -> PiecewisePolynomial | None:
     """The tip along the straight line p_start_W -> p_end_W, cup along z_W, rest to rest.
 
     IK at ``samples`` evenly spaced points (both ends included; the first is
@@ -143,7 +269,14 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     the start to z_end_W at the end. Returns None if any sample has no solution,
     or if the tip strays from the line between samples. The trajectory starts at
     q_start as given (it should put the tip at p_start_W).
+
+    ``retime``: "toppra" (:func:`retime_toppra`; the trapezoid if Toppra
+    fails), "trapezoid" (a trapezoidal s(t) sized from the path's derivatives),
+    or "fastest" (both, the shorter one kept). Toppra was the faster on every
+    descend and lift line measured (``python -m station.bench_planning``).
     """
+    if retime not in ("trapezoid", "toppra", "fastest"):
+        raise ValueError(f"retime: expected trapezoid, toppra or fastest, got {retime!r}")
     p_start = np.asarray(p_start_W, dtype=float).ravel()
     p_end = np.asarray(p_end_W, dtype=float).ravel()
     q_start = np.asarray(q_start, dtype=float).ravel()
@@ -161,7 +294,18 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     path = _spline(s_knots, qs)
     if _line_deviation(ik, plant_context, path, p_start=p_start, p_end=p_end) > _LINE_TOLERANCE_M:
         return None
-    return _time_parameterize(path, limits)
+    return retime_path(path, limits, method=retime)
+
+
+def retime_path(path: PiecewisePolynomial, limits: JointLimits, *,
+                method: str = "fastest") -> PiecewisePolynomial:
+    """A rest-to-rest timing of q(s) by the trapezoid, Toppra, or the faster of the two."""
+    timed = None if method == "toppra" else _time_parameterize(path, limits)
+    if method != "trapezoid":
+        toppra = retime_toppra(path, limits)
+        if toppra is not None and (timed is None or toppra.end_time() < timed.end_time()):
+            timed = toppra
+    return timed if timed is not None else _time_parameterize(path, limits)
 
 
 def slerp_axis(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
@@ -283,7 +427,7 @@ def _scalar_state(corners: list[tuple[float, float, float]], t: float) -> tuple[
 
 def _enforce_limits(trajectory: PiecewisePolynomial, limits: JointLimits) -> PiecewisePolynomial:
     """Stretches time (in place) just enough that the exact peak rates keep the limits."""
-    peak_v, peak_a = max_rates(trajectory)
+    peak_v, peak_a = _hermite_peaks(trajectory)
     ratio = max(float(np.max(peak_v / limits.velocity)),
                 math.sqrt(float(np.max(peak_a / limits.acceleration))))
     if ratio > 1.0 + 1e-9:

@@ -4,9 +4,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
 
 from perception.candidates import SuctionCandidate
+from planning.camera_view import CameraView
 from planning.pick_and_place import PickAndPlaceSupervisor, TaskConfig
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
@@ -32,21 +35,38 @@ def rig():
     return scenario, station
 
 
-def _make(rig, *, task: TaskConfig | None = None):
+def _make_supervisor(rig, *, task: TaskConfig | None = None,
+                     camera: CameraView | None = None) -> PickAndPlaceSupervisor:
     scenario, station = rig
     plant = station.plant()
     handles = station.handles
-    supervisor = PickAndPlaceSupervisor(
+    return PickAndPlaceSupervisor(
         plant, planning_context=plant.GetMyMutableContextFromRoot(station.CreateDefaultContext()),
         robot=handles.robot, tip_frame=plant.GetFrameByName(TIP_FRAME, handles.robot),
         object_bodies=handles.cylinder_bodies, tote=bin_region(scenario.bin),
         drop_bin=bin_region(scenario.drop_bin), home_q=scenario.robot.home_positions,
-        start_time_s=START, config=scenario.planner, task=task or scenario.task)
-    context = supervisor.CreateDefaultContext()
+        start_time_s=START, config=scenario.planner, task=task or scenario.task, camera=camera)
+
+
+def _fix_inputs(supervisor, context) -> None:
     supervisor.robot_state_input_port().FixValue(context, np.zeros(12))
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())
     supervisor.candidates_input_port().FixValue(context, [])
+
+
+def _make(rig, *, task: TaskConfig | None = None, camera: CameraView | None = None):
+    supervisor = _make_supervisor(rig, task=task, camera=camera)
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
     return supervisor, context
+
+
+def _station_camera(rig) -> CameraView:
+    """The view of the scenario's overhead camera."""
+    scenario, station = rig
+    color_camera, _ = scenario.camera.config.MakeCameras()
+    X_WC = station.GetOutputPort("camera.X_WC").Eval(station.CreateDefaultContext())
+    return CameraView.from_render_camera(color_camera, X_WC)
 
 
 def _poses(rig, object_positions: list[list[float]]) -> list[RigidTransform]:
@@ -69,13 +89,18 @@ def _standing_scene(rig):
     return poses, top
 
 
-def _step_until(supervisor, context, modes: set[str], *, limit_s: float = 10.0) -> float:
-    """Runs the supervisor's update every period until it reaches one of the modes."""
+def _step_until(supervisor, context, modes: set[str], *, limit_s: float = 10.0,
+                track: bool = False) -> float:
+    """Runs the supervisor's update every period until it reaches one of the modes;
+    with ``track`` the measured robot state follows the desired one exactly."""
     t = context.get_time()
     end = t + limit_s
     while t < end:
         t = round(t + 0.01, 6)
         context.SetTime(t)
+        if track:
+            supervisor.robot_state_input_port().FixValue(
+                context, supervisor.desired_state_output_port().Eval(context).copy())
         supervisor.ExecuteForcedEvents(context)
         if supervisor.status(context)[0] in modes:
             return t
@@ -278,3 +303,128 @@ def test_stops_at_max_attempts(rig):
     _step_until(supervisor, context, {"done"})
     assert supervisor.status(context) == ("done", "max_attempts")
     assert len(supervisor.attempts(context)) == 2
+
+
+def _two_standing(rig):
+    """Cylinders 0 and 1 standing in the tote; their top candidates, 0 the better."""
+    _, station = rig
+    spec0, spec1 = station.handles.cylinders
+    poses = _poses(rig, [[0.30, 0.0, FLOOR_Z + spec0.length / 2],
+                         [0.30, 0.08, FLOOR_Z + spec1.length / 2]])
+    tops = [SuctionCandidate(p_W=[0.30, 0.0, FLOOR_Z + spec0.length], n_W=[0, 0, 1], score=1.0),
+            SuctionCandidate(p_W=[0.30, 0.08, FLOOR_Z + spec1.length], n_W=[0, 0, 1],
+                             score=0.9)]
+    return poses, tops
+
+
+def _carry_object_0(rig, camera: CameraView):
+    """A supervisor with the camera, sealed on cylinder 0 and just starting the carry,
+    with cylinder 0 gone from the camera's view and cylinder 1 still in the tote."""
+    _, station = rig
+    supervisor, context = _make(rig, camera=camera)
+    poses, tops = _two_standing(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, tops)
+    context.SetTime(START)
+    _step_until(supervisor, context, {"descend"}, track=True)
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    _step_until(supervisor, context, {"carry"}, track=True)
+    spec1 = station.handles.cylinders[1]
+    supervisor.body_poses_input_port().FixValue(
+        context, _poses(rig, [[2.0, 2.0, 0.5], [0.30, 0.08, FLOOR_Z + spec1.length / 2]]))
+    supervisor.candidates_input_port().FixValue(context, tops[1:])
+    return supervisor, context
+
+
+def _moving_points_in_view(rig, view: CameraView, q: np.ndarray) -> bool:
+    """Whether the tip or the origin of any link that moves is in the camera's view."""
+    _, station = rig
+    plant = station.plant()
+    plant_context = plant.CreateDefaultContext()
+    plant.SetPositions(plant_context, station.handles.robot, q)
+    fixed = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+    points = [plant.GetFrameByName(TIP_FRAME).CalcPoseInWorld(plant_context).translation()]
+    points += [plant.EvalBodyPoseInWorld(plant_context, plant.get_body(i)).translation()
+               for i in plant.GetBodyIndices(station.handles.robot) if int(i) not in fixed]
+    return bool(view.points_in_view(np.array(points)).any())
+
+
+def test_the_next_pick_is_captured_in_the_carry_once_the_arm_is_out_of_view(rig):
+    scenario, _ = rig
+    view = _station_camera(rig)
+    supervisor, context = _carry_object_0(rig, view)
+    carry = supervisor._plan(context)
+    assert _moving_points_in_view(rig, view, carry.trajectory.value(0.0).ravel())
+    # Step through the carry: no capture while the arm is in view.
+    t = context.get_time()
+    captured_at = None
+    while supervisor.status(context)[0] == "carry":
+        q = supervisor.desired_state_output_port().Eval(context)[:6].copy()
+        in_view = _moving_points_in_view(rig, view, q)
+        t = _step_until(supervisor, context, {"carry", "release"}, track=True)
+        if captured_at is None and supervisor._plan(context).prepared is not None:
+            captured_at = t
+            assert not in_view
+    assert captured_at is not None
+    carry_end = carry.t0 + carry.trajectory.end_time()
+    assert captured_at < carry_end - 0.2  # Hidden behind the carry.
+    # The release lets go, then goes straight on to the prepared pick of cylinder 1.
+    drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
+    released = context.get_time()
+    supervisor.body_poses_input_port().FixValue(
+        context, _poses(rig, [drop, [0.30, 0.08, FLOOR_Z + 0.05]]))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    left = _step_until(supervisor, context, {"approach"}, limit_s=0.5, track=True)
+    assert left - released == pytest.approx(supervisor._config.let_go_s, abs=0.015)
+    assert supervisor.attempts(context) == []  # Not judged yet,
+    _step_until(supervisor, context, {"descend"}, track=True)
+    (first,) = supervisor.attempts(context)  # but judged at the usual time.
+    assert first["outcome"] == "success"
+    assert first["end_s"] == pytest.approx(left)
+    assert first["judged_s"] == pytest.approx(released + supervisor._config.release_wait_s,
+                                              abs=0.015)
+    second = supervisor._plan(context).attempt
+    assert second["start_s"] == pytest.approx(left)
+    assert second["capture_s"] == pytest.approx(captured_at)
+    assert second["target_p_W"][1] == pytest.approx(0.08)
+
+
+def test_no_capture_in_the_carry_while_the_camera_sees_the_arm(rig):
+    # A wide camera high over both bins: the arm never leaves its view.
+    K = np.array([[250.0, 0.0, 320.0], [0.0, 250.0, 240.0], [0.0, 0.0, 1.0]])
+    X_WC = RigidTransform(RollPitchYaw(np.pi, 0.0, 0.0), [0.15, 0.17, 2.0])
+    wide = CameraView(K=K, X_WC=X_WC, width=640, height=480)
+    supervisor, context = _carry_object_0(rig, wide)
+    _step_until(supervisor, context, {"release"}, track=True)
+    assert supervisor._plan(context).prepared is None
+    assert len(supervisor.detection_times_s(context)) == 1  # Only the first capture.
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    released = context.get_time()
+    t = _step_until(supervisor, context, {"approach"}, track=True)
+    # It waited the whole release, then captured at the drop pose as before.
+    assert t - released >= supervisor._config.release_wait_s - 1e-6
+    assert len(supervisor.detection_times_s(context)) == 2
+    assert "capture_s" not in supervisor._plan(context).attempt
+
+
+def test_records_live_in_the_context_and_a_rerun_gives_the_same(rig):
+    builder = DiagramBuilder()
+    supervisor = builder.AddSystem(_make_supervisor(rig))
+    diagram = builder.Build()
+    poses, top = _standing_scene(rig)
+    counts = []
+    for accessor in ("root", "own"):
+        root = diagram.CreateDefaultContext()
+        context = supervisor.GetMyMutableContextFromRoot(root)
+        _fix_inputs(supervisor, context)
+        supervisor.body_poses_input_port().FixValue(context, poses)
+        supervisor.candidates_input_port().FixValue(context, [top])
+        Simulator(diagram, root).AdvanceTo(START + 0.3)
+        given = root if accessor == "root" else context
+        planning = supervisor.planning_times_s(given)
+        detection = supervisor.detection_times_s(given)
+        assert all(isinstance(x, float) and x > 0 for x in planning + detection)
+        counts.append((len(planning), len(detection), supervisor.planner_fallbacks(given)))
+    assert counts[0] == counts[1]  # Not doubled by the second run.
+    assert counts[0][0] >= 1 and counts[0][1] == 1

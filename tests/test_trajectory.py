@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform
+from pydrake.trajectories import PiecewisePolynomial
 
 from planning.ik import SuctionIk
 from planning.trajectory import (
@@ -12,7 +13,9 @@ from planning.trajectory import (
     first_collision,
     max_rates,
     plan_joint_move,
+    plan_smooth_move,
     plan_straight_line,
+    retime_toppra,
 )
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
@@ -75,6 +78,46 @@ def test_multi_joint_move_through_a_via_point_keeps_per_joint_limits():
     direct = (plan_joint_move(q_start, via, limits=limits).end_time()
               + plan_joint_move(via, q_goal, limits=limits).end_time())
     assert trajectory.end_time() == pytest.approx(direct, rel=1e-9)
+
+
+def test_a_smooth_move_passes_a_via_point_without_stopping_and_keeps_the_limits():
+    limits = JointLimits(velocity=[3.0, 2.0, 2.5, 4.0, 4.0, 5.0],
+                         acceleration=[6.0, 5.0, 8.0, 10.0, 10.0, 12.0])
+    q_start = np.array([1.57, -1.2, 1.0, 0.0, 0.8, 0.0])
+    via = np.array([0.3, -1.5, 1.2, 0.0, 1.0, 0.0])
+    q_goal = np.array([0.0, -0.5, 0.6, 0.0, 1.2, 0.0])
+    move = plan_smooth_move(q_start, q_goal, limits=limits, via=[via])
+    assert move.method == "toppra"
+    trajectory = move.trajectory
+    assert_rest_to_rest(trajectory, q_start, q_goal)
+    assert_keeps_limits(trajectory, limits)
+    peak_v, peak_a = max_rates(trajectory)  # Exact, as the supervisor checks them.
+    assert np.all(peak_v <= limits.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= limits.acceleration * (1 + 1e-6))
+    times = np.linspace(0.0, trajectory.end_time(), 4001)
+    distance = np.linalg.norm(trajectory.vector_values(times) - via[:, None], axis=0)
+    at_via = int(np.argmin(distance))
+    assert distance[at_via] < 1e-3
+    assert np.linalg.norm(trajectory.EvalDerivative(times[at_via], 1)) > 0.5  # Moving.
+    stopping = plan_joint_move(q_start, q_goal, limits=limits, via=[via])
+    assert trajectory.end_time() < 0.95 * stopping.end_time()
+
+
+def test_the_vectorized_limit_check_agrees_with_the_exact_peaks():
+    from planning.trajectory import _hermite_peaks
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.05, 0.3, 12)) - 0.05
+    trajectory = PiecewisePolynomial.CubicHermite(times, rng.normal(size=(6, 12)),
+                                                  rng.normal(size=(6, 12)))
+    for fast, exact in zip(_hermite_peaks(trajectory), max_rates(trajectory), strict=True):
+        np.testing.assert_allclose(fast, exact, rtol=1e-9)
+
+
+def test_a_move_without_via_points_stays_the_time_optimal_trapezoid():
+    q_start, q_goal = np.zeros(6), np.array([0.5, -0.2, 1.0, 0.0, 0.3, 2.0])
+    move = plan_smooth_move(q_start, q_goal, limits=LIMITS)
+    assert move.method == "direct"
+    assert move.trajectory.end_time() == pytest.approx(minimum_time(2.0, math.pi, 8.0))
 
 
 def test_exact_peak_rates_match_dense_samples():
@@ -154,6 +197,40 @@ def test_straight_descent_keeps_the_tip_on_the_line(scene):
     assert max(deviations) < 2e-3
     np.testing.assert_allclose(scene.tip_position(line.value(line.end_time()).ravel()), p_end,
                                atol=1e-3)
+
+
+def test_toppra_times_a_line_faster_within_the_same_limits(scene):
+    p_start, p_end = np.array([0.30, 0.0, 0.06]), np.array([0.30, 0.0, 0.24])
+    q_start = scene.solve(p_start)
+    lines = {method: plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start,
+                                        p_end_W=p_end, z_W=DOWN, q_start=q_start,
+                                        limits=LIMITS, retime=method)
+             for method in ("trapezoid", "toppra", "fastest")}
+    for line in lines.values():
+        assert_rest_to_rest(line, q_start, None)
+        assert_keeps_limits(line, LIMITS)
+        np.testing.assert_allclose(scene.tip_position(line.value(line.end_time()).ravel()),
+                                   p_end, atol=1e-3)
+    assert lines["toppra"].end_time() < lines["trapezoid"].end_time()
+    assert lines["fastest"].end_time() == pytest.approx(
+        min(lines["toppra"].end_time(), lines["trapezoid"].end_time()))
+    with pytest.raises(ValueError):
+        plan_straight_line(scene.ik, scene.plant_context, p_start_W=p_start, p_end_W=p_end,
+                           z_W=DOWN, q_start=q_start, limits=LIMITS, retime="fast")
+
+
+def test_toppra_keeps_per_joint_limits_on_a_curved_path():
+    limits = JointLimits(velocity=[1.0, 2.0, 3.0, 1.0, 2.0, 3.0],
+                         acceleration=[2.0, 4.0, 6.0, 8.0, 2.0, 4.0])
+    s = np.linspace(0.0, 1.0, 5)
+    values = np.array([np.sin(2 * s + k) for k in range(6)])
+    path = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+        s, values, np.zeros((6, 1)), np.zeros((6, 1)))
+    trajectory = retime_toppra(path, limits)
+    assert_rest_to_rest(trajectory, values[:, 0], values[:, -1])
+    peak_v, peak_a = max_rates(trajectory)
+    assert np.all(peak_v <= limits.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= limits.acceleration * (1 + 1e-6))
 
 
 def test_a_rising_line_can_turn_the_cup_upright(scene):

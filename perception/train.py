@@ -2,6 +2,7 @@
 
     python -m perception.train --data DIR --mode rgb|rgbd|rgbpoints --out FILE
         [--epochs N --batch-size B --width W --seed S --workers 0 --resume]
+        [--precision auto|float32|bfloat16]
 
 Loss: eq. 2's weighted cross-entropy, alpha y (-log p) - (1 - y) log(1 - p),
 computed on the logits (``binary_cross_entropy_with_logits`` with
@@ -16,6 +17,13 @@ All train and val scenes are encoded once, up front, and held in memory
 (about 0.4 MB per scene for rgbpoints); ``--workers`` processes encode them.
 Randomness (init, shuffling, augmentation) comes from ``--seed`` through
 torch only, so a run is reproducible and a resumed run continues exactly.
+
+Precision: ``--precision bfloat16`` runs the forward and backward passes
+under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (the AVX-512 BF16 / AMX
+units) with float32 master weights, optimiser state and loss; ``auto`` (the
+default) picks it where the CPU supports bf16 (`perception.inference`), else
+float32. Weights and activations are channels-last either way. Validation
+loss is always computed in float32, so runs at either precision compare.
 
 Every epoch writes FILE.ckpt (model, optimiser, scheduler, epoch, RNG states,
 history); ``--resume`` continues from it. At the end FILE gets the weights
@@ -38,6 +46,7 @@ import torch.nn.functional as F
 
 from perception.encoding import MODES, PerceptionError, encode_scene, load_scene, split_entries
 from perception.errors import cli_entry
+from perception.inference import PRECISIONS, resolve_precision
 from perception.unet import SuctionUNet, atomic_torch_save, count_parameters, save_weights
 
 ALPHA = {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
@@ -63,6 +72,7 @@ class TrainConfig:
     alpha: float | None = None
     threads: int = 2
     quiet: bool = False
+    precision: str = "auto"
 
     def positive_weight(self) -> float:
         return float(ALPHA[self.mode] if self.alpha is None else self.alpha)
@@ -137,8 +147,13 @@ class _Progress:
             sys.stderr.flush()
 
 
+def _channels_last(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def _evaluate_loss(model: SuctionUNet, x: torch.Tensor, y: torch.Tensor, *, alpha: float,
                    batch_size: int) -> float | None:
+    """Mean loss over (x, y) in float32 (whatever precision trains)."""
     if len(x) == 0:
         return None
     model.eval()
@@ -146,7 +161,7 @@ def _evaluate_loss(model: SuctionUNet, x: torch.Tensor, y: torch.Tensor, *, alph
     with torch.no_grad():
         for start in range(0, len(x), batch_size):
             xb, yb = x[start:start + batch_size], y[start:start + batch_size]
-            total += float(weighted_bce(model.logits(xb), yb, alpha)) * len(xb)
+            total += float(weighted_bce(model.logits(_channels_last(xb)), yb, alpha)) * len(xb)
     return total / len(x)
 
 
@@ -160,6 +175,10 @@ def train(config: TrainConfig) -> dict:
                               key="--mode")
     if config.epochs < 1 or config.batch_size < 1 or not config.width > 0:
         raise PerceptionError("expected --epochs >= 1, --batch-size >= 1 and --width > 0")
+    try:
+        precision = resolve_precision(config.precision)
+    except ValueError as error:
+        raise PerceptionError(str(error), key="--precision") from None
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     out = Path(config.out)
@@ -170,7 +189,8 @@ def train(config: TrainConfig) -> dict:
 
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
-    model = SuctionUNet(MODES[config.mode], config.width)
+    model = SuctionUNet(MODES[config.mode], config.width).to(
+        memory_format=torch.channels_last)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr,
                                  weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
@@ -213,7 +233,10 @@ def train(config: TrainConfig) -> dict:
         for b in range(n_batches):
             idx = order[b * config.batch_size:(b + 1) * config.batch_size]
             xb, yb = augment(x_train[idx], y_train[idx], generator)
-            loss = weighted_bce(model.logits(xb), yb, alpha)
+            with torch.autocast("cpu", dtype=torch.bfloat16,
+                                enabled=precision == "bfloat16"):
+                logits = model.logits(_channels_last(xb))
+            loss = weighted_bce(logits.float(), yb, alpha)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -224,7 +247,7 @@ def train(config: TrainConfig) -> dict:
                                   batch_size=config.batch_size)
         seconds = time.perf_counter() - started
         history.append({"epoch": epoch + 1, "train_loss": running, "val_loss": val_loss,
-                        "lr": lr, "seconds": seconds})
+                        "lr": lr, "seconds": seconds, "precision": precision})
         val_text = "n/a" if val_loss is None else f"{val_loss:.4f}"
         progress.finish(f"train loss {running:.4f}  val loss {val_text}  ({seconds:.1f} s)")
         atomic_torch_save({"model": model.state_dict(), "optimizer": optimiser.state_dict(),
@@ -239,7 +262,7 @@ def train(config: TrainConfig) -> dict:
             "train_loss": last.get("train_loss"), "val_loss": last.get("val_loss"),
             "optimiser": OPTIMISER.format(lr=config.lr, decay=config.lr_decay,
                                           wd=config.weight_decay),
-            "torch": str(torch.__version__)}
+            "precision": precision, "torch": str(torch.__version__)}
     save_weights(model, out, mode=config.mode, meta=meta)
     log = {"config": asdict(config), "parameters": count_parameters(model), "meta": meta,
            "history": history, "weights": str(out), "checkpoint": str(ckpt_path)}
@@ -270,6 +293,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="positive weight of eq. 2 (default 5/4/2 by mode)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="bfloat16: autocast with float32 master weights; auto: "
+                             "bfloat16 where the CPU supports it")
     return parser
 
 

@@ -8,6 +8,7 @@ import torch
 
 from perception.bench_detector import write_synthetic_dataset
 from perception.encoding import PerceptionError
+from perception.inference import bf16_supported
 from perception.train import (
     ALPHA,
     TrainConfig,
@@ -113,3 +114,62 @@ def test_cli(dataset, tmp_path, capsys):
                  str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "index.json" in err and "\n" not in err
+
+
+def test_precision_is_resolved_logged_and_validated(dataset, tmp_path, monkeypatch):
+    import perception.inference as inference
+
+    log = train(_config(dataset, tmp_path / "f.pt", epochs=1, precision="float32"))
+    assert log["meta"]["precision"] == "float32"
+    assert log["history"][0]["precision"] == "float32"
+    monkeypatch.setattr(inference, "bf16_supported", lambda: False)
+    log = train(_config(dataset, tmp_path / "a.pt", epochs=1, precision="auto"))
+    assert log["meta"]["precision"] == "float32"
+    with pytest.raises(PerceptionError, match="precision"):
+        train(_config(dataset, tmp_path / "b.pt", epochs=1, precision="bfloat16"))
+    with pytest.raises(PerceptionError, match="precision"):
+        train(_config(dataset, tmp_path / "c.pt", epochs=1, precision="half"))
+
+
+@pytest.mark.skipif(not bf16_supported(), reason="CPU has no bf16 support")
+def test_bfloat16_training_autocasts_with_float32_master_weights(dataset, tmp_path,
+                                                                 monkeypatch):
+    """Under bf16 the convs run in bf16; the weights stay float32; it learns like float32."""
+    import perception.train as train_module
+
+    seen: list[torch.dtype] = []
+    real_logits = train_module.SuctionUNet.logits
+
+    def spy(self, x):
+        out = real_logits(self, x)
+        if self.training:
+            seen.append(out.dtype)
+        return out
+
+    monkeypatch.setattr(train_module.SuctionUNet, "logits", spy)
+    logs = {p: train(_config(dataset, tmp_path / f"{p}.pt", epochs=2, precision=p, seed=5))
+            for p in ("bfloat16", "float32")}
+    monkeypatch.undo()
+    assert logs["bfloat16"]["meta"]["precision"] == "bfloat16"
+    n = len(seen) // 2
+    assert seen[:n] == [torch.bfloat16] * n and seen[n:] == [torch.float32] * n
+    model, _, _ = load_weights(tmp_path / "bfloat16.pt")
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    a = torch.load(tmp_path / "bfloat16.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "float32.pt", weights_only=True)["state_dict"]
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the bf16 run really differed
+    for p in logs:
+        losses = [h["train_loss"] for h in logs[p]["history"]]
+        assert losses[-1] < losses[0]
+    val = {p: logs[p]["history"][-1]["val_loss"] for p in logs}
+    assert val["bfloat16"] == pytest.approx(val["float32"], rel=0.25)
+
+
+def test_cli_precision_option(capsys):
+    from perception.train import _parser
+
+    assert _parser().parse_args(["--data", "d", "--mode", "rgb", "--out", "o"]).precision \
+        == "auto"
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--data", "d", "--mode", "rgb", "--out", "o",
+                              "--precision", "fp16"])

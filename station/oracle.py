@@ -251,7 +251,12 @@ def _trace_down(query: QueryObject, p_WS: np.ndarray, *, depth: float, geometrie
         if nearest is None:
             return None
         if nearest.distance <= tolerance:
+            # The normal seen from just above the hit: Drake's gradient on the surface of
+            # a convex mesh itself is not reliable.
             n_W = np.asarray(nearest.grad_W, dtype=float).reshape(3)
+            for result in query.ComputeSignedDistanceToPoint(p_WQ + [0.0, 0.0, 5e-4], 1e-3):
+                if result.id_G == nearest.id_G:
+                    n_W = np.asarray(result.grad_W, dtype=float).reshape(3)
             norm = float(np.linalg.norm(n_W))
             if not np.isfinite(norm) or norm < 1e-9:
                 return None

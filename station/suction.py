@@ -48,6 +48,8 @@ _MAX_TRACE_STEPS = 12
 # Rays start this far (m) behind the cup face (inside the cup), in addition to the
 # tilt allowance, so that a cup pressed slightly into an object still starts outside it.
 _RAY_BACKOFF = 0.002
+# How far back along the ray a convex mesh's normal is taken (m).
+_NORMAL_PROBE_M = 0.0005
 # Below this vacuum level the stored target is forgotten (no force).
 _VACUUM_EPSILON = 1e-4
 
@@ -198,6 +200,7 @@ class SealTester:
         )
         self._p_TS = np.vstack([np.zeros((1, 3)), rim])
         self.backoff = _RAY_BACKOFF + self._radius * self._tan_max_angle
+        self._convex_ids: set[GeometryId] | None = None  # Filled from the first QueryObject.
 
     def seal_at(self, query: QueryObject, X_WT: RigidTransform) -> _SealResult:
         """Whether a cup with its face at X_WT (+z out of the cup) seals, and on what."""
@@ -247,6 +250,23 @@ class SealTester:
             sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
         )
 
+    def _is_convex_mesh(self, query: QueryObject, geometry_id: GeometryId) -> bool:
+        if self._convex_ids is None:
+            inspector = query.inspector()
+            self._convex_ids = {g for g in self._geometry_to_body
+                                if isinstance(inspector.GetShape(g), Convex | Mesh)}
+        return geometry_id in self._convex_ids
+
+    @staticmethod
+    def _normal_off_surface(query: QueryObject, geometry_id: GeometryId, p_WQ: np.ndarray, *,
+                            fallback: np.ndarray) -> np.ndarray:
+        """The outward normal of a convex mesh seen from a point just outside it: Drake's
+        gradient on the surface of a Convex itself is not reliable, one off it is."""
+        for result in query.ComputeSignedDistanceToPoint(p_WQ, 2 * _NORMAL_PROBE_M):
+            if result.id_G == geometry_id:
+                return np.asarray(result.grad_W, dtype=float).reshape(3)
+        return fallback
+
     def _cast(
         self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float
     ) -> _Hit | None:
@@ -269,6 +289,9 @@ class SealTester:
                 return None
             if abs(best.distance) <= _HIT_TOLERANCE:
                 n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
+                if self._is_convex_mesh(query, best.id_G):
+                    n_W = self._normal_off_surface(query, best.id_G, p_WQ - _NORMAL_PROBE_M * z_W,
+                                                   fallback=n_W)
                 return _Hit(
                     t=t,
                     p_WH=p_WQ,

@@ -24,13 +24,15 @@ RGBA = (0.5, 0.5, 0.5, 1.0)
 
 def _mesh_spec(mesh, name: str) -> MeshSpec:
     _, inertia = shapes.mass_properties(mesh, mass_kg=0.1)
-    return MeshSpec(name=name, family="mesh", kind=name, path=str(shapes.mesh_file(mesh, name=name)),
+    path = str(shapes.mesh_file(mesh, name=name))
+    return MeshSpec(name=name, family="mesh", kind=name, path=path,
                     inertia=tuple(map(tuple, inertia)), radius=shapes.bounding_radius(mesh),
                     extents=tuple(mesh.extents), mass=0.1, rgba=RGBA)
 
 
-def _tester_on(spec, X_WO: RigidTransform = RigidTransform()):
-    """(tester, query) for one object welded at X_WO."""
+def _tester_on(spec, X_WO: RigidTransform | None = None):
+    """(tester, query) for one object welded at X_WO (default: the identity)."""
+    X_WO = X_WO or RigidTransform()
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
     (instance,) = Parser(plant).AddModelsFromString(object_sdf(spec, friction=0.6), "sdf")

@@ -4,6 +4,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from pydrake.geometry import (
     Meshcat,
     MeshcatParams,
@@ -44,6 +45,7 @@ class ReplayRecorder:
             delete_on_initialization_event=visualization.delete_on_initialization_event)
         self.visualizer = MeshcatVisualizer.AddToBuilder(
             builder, query_object_port, self.meshcat, params)
+        frame_station(self.meshcat, query_object_port)
 
     def start(self) -> None:
         """Starts recording; frames are kept in memory, not sent to a browser."""
@@ -71,6 +73,46 @@ class ReplayRecorder:
         self.visualizer.PublishRecording()
         html = self.meshcat.StaticHtml()
         return write_atomically(Path(path), html.encode())
+
+
+def station_view(query_object_port: OutputPort) -> tuple[np.ndarray, np.ndarray] | None:
+    """A camera position p_WC and target p_WT that frame the tote, the arm and the drop bin.
+
+    From the station's plant (the port's system must be a station Diagram with
+    ``handles``): the box around the bins' and the arm's bodies at their default
+    poses, seen from the front right and above, far enough back for the box to fill
+    Meshcat's 75-degree view. None if the port is not a station's.
+    """
+    handles = getattr(query_object_port.get_system(), "handles", None)
+    if handles is None:
+        return None
+    plant = handles.plant
+    context = plant.CreateDefaultContext()
+    instances = [i for i in (handles.robot, handles.tote, handles.drop_bin) if i is not None]
+    p_WB = np.array([plant.EvalBodyPoseInWorld(context, plant.get_body(b)).translation()
+                     for i in instances for b in plant.GetBodyIndices(i)])
+    low = p_WB.min(axis=0) - [_VIEW_MARGIN_M, _VIEW_MARGIN_M, 0.0]
+    high = p_WB.max(axis=0) + [_VIEW_MARGIN_M, _VIEW_MARGIN_M, _VIEW_MARGIN_M]
+    p_WT = (low + high) / 2
+    radius = np.linalg.norm(high - low) / 2
+    direction = np.array(_VIEW_DIRECTION) / np.linalg.norm(_VIEW_DIRECTION)
+    distance = 1.2 * radius / np.sin(np.radians(_VIEW_FOV_DEG / 2))
+    return p_WT + direction * distance, p_WT
+
+
+# Margin around the bodies' origins (m), the bins' walls and the arm's links lie beyond
+# them; view direction from the target (x forward, -y right, up); Meshcat's default field
+# of view (deg).
+_VIEW_MARGIN_M = 0.12
+_VIEW_DIRECTION = (1.0, -0.8, 0.9)
+_VIEW_FOV_DEG = 75.0
+
+
+def frame_station(meshcat: Meshcat, query_object_port: OutputPort) -> None:
+    """Points Meshcat's default camera at the station (kept in the replay's HTML)."""
+    view = station_view(query_object_port)
+    if view is not None:
+        meshcat.SetCameraPose(camera_in_world=view[0], target_in_world=view[1])
 
 
 def write_atomically(path: Path, data: bytes) -> int:

@@ -183,6 +183,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                  home_q: np.ndarray, start_time_s: float, config: PlannerConfig | None = None,
                  task: TaskConfig | None = None, camera: CameraView | None = None):
         super().__init__()
+        if config is not None and config.line_retime not in ("toppra", "trapezoid", "fastest"):
+            raise ValueError(f"PlannerConfig.line_retime: expected toppra, trapezoid or "
+                             f"fastest, got {config.line_retime!r}")
         self._camera = camera
         self._plant = plant
         self._robot = robot

@@ -2,6 +2,7 @@
 
 from pydrake.systems.framework import DiagramBuilder
 
+from planning.camera_view import CameraView
 from planning.pick_and_place import PickAndPlaceSupervisor
 from station.bins import bin_region
 from station.build import TIP_FRAME, StationDiagram
@@ -19,13 +20,17 @@ def add_pick_and_place(builder: DiagramBuilder, station: StationDiagram,
     handles = station.handles
     plant = handles.plant
     source = add_candidate_source(builder, station, scenario)
-    planning_context = plant.GetMyMutableContextFromRoot(station.CreateDefaultContext())
+    planning_root = station.CreateDefaultContext()
+    planning_context = plant.GetMyMutableContextFromRoot(planning_root)
+    camera = CameraView.from_render_camera(scenario.camera.config.MakeCameras()[0],
+                                           station.GetOutputPort("camera.X_WC").Eval(planning_root))
     supervisor = builder.AddSystem(PickAndPlaceSupervisor(
         plant, planning_context=planning_context, robot=handles.robot,
         tip_frame=plant.GetFrameByName(TIP_FRAME, handles.robot),
         object_bodies=handles.cylinder_bodies, tote=bin_region(scenario.bin),
         drop_bin=bin_region(scenario.drop_bin), home_q=scenario.robot.home_positions,
-        start_time_s=scenario.clutter.settle_time, config=scenario.planner, task=scenario.task))
+        start_time_s=scenario.clutter.settle_time, config=scenario.planner, task=scenario.task,
+        camera=camera))
     supervisor.set_name("supervisor")
     builder.Connect(station.GetOutputPort("robot.state"), supervisor.robot_state_input_port())
     builder.Connect(source, supervisor.candidates_input_port())

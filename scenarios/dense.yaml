@@ -14,11 +14,11 @@ robot:
   # waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate (rad)
   home_positions: [0.0, -1.85, 1.55, 0.0, 0.8, 0.0]
 
-bin:                              # the tote the objects are picked from
+bin:                              # a larger, deeper tote: 20 cylinders pack to about 7.8 L
   pose:
     translation: [0.30, 0.0, 0.0]
-  inner_size: [0.22, 0.30]
-  wall_height: 0.10
+  inner_size: [0.26, 0.34]
+  wall_height: 0.13
 
 drop_bin:
   pose:

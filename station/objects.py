@@ -103,6 +103,12 @@ def check_clutter_config(config: ClutterConfig, *, tote: BinConfig,
             raise ConfigProblem(f"families[{i}].{problem.key}", problem.message) from None
     if config.families and not sum(f.share for f in config.families) > 0:
         raise ConfigProblem("families", "expected at least one family with a share > 0")
+    packed, holds = packed_volume(config), tote_volume(tote)
+    if packed > holds:
+        raise ConfigProblem("count", f"expected clutter that fits in the tote: {config.count} "
+                            f"objects pack to about {packed * 1e3:.1f} L, the tote holds "
+                            f"{holds * 1e3:.1f} L up to its rim (lower the count or enlarge "
+                            "bin.inner_size / bin.wall_height)")
     value_range("radius_range", config.radius_range, low=1e-3)
     value_range("length_range", config.length_range, low=1e-3)
     value_range("mass_range", config.mass_range, low=1e-4)
@@ -117,6 +123,51 @@ def check_clutter_config(config: ClutterConfig, *, tote: BinConfig,
     if 2 * config.radius_range[1] > min(tote.inner_size):
         raise ConfigProblem("radius_range", f"expected cylinders narrower than the tote "
                             f"{tote.inner_size}, got a radius up to {config.radius_range[1]}")
+
+
+# Loose random packing of rigid objects fills about this fraction of the volume they take.
+PACKING_FRACTION = 0.5
+
+
+def tote_volume(tote: BinConfig) -> float:
+    """The tote's inner volume up to its rim (m³)."""
+    return float(tote.inner_size[0] * tote.inner_size[1] * tote.wall_height)
+
+
+def packed_volume(config: ClutterConfig) -> float:
+    """The expected bulk volume of the clutter once poured (m³): the mean solid volume of
+    each family's objects, over the packing fraction."""
+    if not config.families:
+        families, counts = [FamilyConfig(radius_range=config.radius_range,
+                                         length_range=config.length_range)], [config.count]
+    else:
+        families, counts = config.families, family_counts(config)
+    solid = sum(n * _mean_volume(f) for f, n in zip(families, counts, strict=True))
+    return solid / PACKING_FRACTION
+
+
+def _mean_volume(family: FamilyConfig) -> float:
+    """The expected solid volume of one object of the family (m³), from its ranges."""
+    def mean_power(values: list[float], k: int) -> float:  # E[x^k], x uniform in the range
+        lo, hi = values
+        return lo**k if hi - lo < 1e-12 else (hi**(k + 1) - lo**(k + 1)) / ((k + 1) * (hi - lo))
+
+    r2, r3 = mean_power(family.radius_range, 2), mean_power(family.radius_range, 3)
+    length = mean_power(family.length_range, 1)
+    side = mean_power(family.size_range, 1)
+    kind = family.family
+    if kind == "cylinder":
+        return math.pi * r2 * length
+    if kind == "capsule":
+        return math.pi * r2 * length + 4 / 3 * math.pi * r3
+    if kind in ("sphere", "ellipsoid"):
+        return 4 / 3 * math.pi * (r3 if kind == "sphere" else mean_power(family.radius_range, 1)**3)
+    if kind == "box":
+        return side**3
+    if kind == "procedural":  # Solids about half as wide as tall: about a quarter of the cube.
+        return 0.25 * mean_power(family.size_range, 3)
+    from station.shapes import load_user_mesh  # A mesh family: its file is checked already.
+    return float(load_user_mesh(family.file, scale=family.scale).volume)
 
 
 def _check_family(family: FamilyConfig, *, tote: BinConfig, scenario_path: str) -> None:

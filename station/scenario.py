@@ -142,12 +142,13 @@ def load_scenario(path: str | Path, *, overrides: dict | None = None) -> Scenari
     for key, value in (overrides or {}).items():
         if value is not None:
             setattr(scenario, key, value)
+    for family in scenario.clutter.families:  # Mesh files relative to the scenario file.
+        if family.file:
+            family.file = str(resolve_mesh_file(family.file, name).absolute())
     validate_scenario(scenario, path=name)
     if scenario.detector.weights:  # Resolved once, relative to the scenario file if there.
         scenario.detector.weights = str(detector_weights_path(scenario.detector, name))
-    for family in scenario.clutter.families:  # Mesh files likewise.
-        if family.file:
-            family.file = str(resolve_mesh_file(family.file, name).resolve())
+
     return scenario
 
 

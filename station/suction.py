@@ -532,6 +532,8 @@ class SuctionGripper(LeafSystem):
                        p_WT: np.ndarray, reach: float) -> bool:
         """Cheap pre-check on bounding spheres: can any candidate body be within reach?"""
         bounds = self._bounding_radii(query)
+        if not bounds:  # An empty tote: nothing to seal on.
+            return False
         centres = np.array([poses[index].translation() for index in bounds])
         radii = np.fromiter(bounds.values(), float, len(bounds))
         return bool(np.any(np.linalg.norm(centres - p_WT, axis=1) - radii <= reach))

@@ -1,6 +1,7 @@
 """Generated bins and cylinders: correct mass properties, non-overlapping release poses."""
 
 import numpy as np
+import pytest
 import trimesh
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
@@ -78,3 +79,39 @@ def test_drop_poses_do_not_overlap_and_lie_over_the_tote():
     assert np.all(np.abs(p_T[:, 0]) + radii <= tote.inner_size[0] / 2)
     assert np.all(np.abs(p_T[:, 1]) + radii <= tote.inner_size[1] / 2)
     assert np.all(p_T[:, 2] - radii >= tote.floor_thickness)
+
+
+def test_family_mix_splits_the_count_by_share_and_reports_each_family():
+    from station.objects import FamilyConfig, family_counts, sample_objects
+
+    config = ClutterConfig(count=7, families=[
+        FamilyConfig(family="box", share=2.0), FamilyConfig(family="sphere", share=1.0),
+        FamilyConfig(family="capsule", share=1.0, radius_range=[0.015, 0.02])])
+    assert family_counts(config) == [3, 2, 2]  # 3.5, 1.75, 1.75 by largest remainder
+    specs = sample_objects(config, np.random.default_rng(3))
+    assert sorted(s.family for s in specs) == ["box"] * 3 + ["capsule"] * 2 + ["sphere"] * 2
+    again = sample_objects(config, np.random.default_rng(3))
+    assert [s.name for s in specs] == [s.name for s in again]  # Deterministic per seed.
+    for spec in specs:
+        assert 0.020 <= spec.mass <= 0.150 and spec.size()
+
+
+def test_density_sets_the_mass_from_the_volume():
+    from station.objects import FamilyConfig, sample_objects
+
+    config = ClutterConfig(count=3, families=[FamilyConfig(
+        family="box", size_range=[0.05, 0.05], density_range=[400.0, 400.0])])
+    for spec in sample_objects(config, np.random.default_rng(0)):
+        assert spec.mass == pytest.approx(400.0 * 0.05**3)
+
+
+def test_a_clutter_larger_than_the_tote_is_a_scenario_error():
+    from station.checks import ConfigProblem
+    from station.objects import check_clutter_config
+
+    check_clutter_config(ClutterConfig(count=10), tote=BinConfig())
+    with pytest.raises(ConfigProblem, match="fits in the tote") as error:
+        check_clutter_config(ClutterConfig(count=20), tote=BinConfig())
+    assert error.value.key == "count"
+    with pytest.raises(ConfigProblem, match="0..200"):
+        check_clutter_config(ClutterConfig(count=100000), tote=BinConfig())

@@ -11,7 +11,15 @@ oneDNN's fast kernels want), and with ``precision="bfloat16"`` the forward
 runs under ``torch.autocast("cpu", dtype=torch.bfloat16)`` so the convs use
 the CPU's AVX-512 BF16 / AMX units. The folded weights are cast to bf16 once
 (autocast would re-cast them on every call; the result is bit-identical).
-The sigmoid and the output are float32 whatever the precision.
+The last conv (32 -> 1 channels, about 0.1% of the FLOPs) runs in float32 on
+the bf16 features: bf16 logits keep 8 significant bits, which turned
+near-ties of the best pixel into ties and moved the top-1 pixel by 10 px on
+one of 120 scenes; with the float32 head all 120 agree within 1 px. The
+sigmoid and the output are float32 whatever the precision.
+
+``python -m perception.inference --data DIR --weights FILE --splits val test``
+prints how the bf16 path agrees with eager float32 on a dataset (top-1
+pixel moves, `perception.evaluate` metric differences).
 
 ``torch.jit.trace`` + ``freeze`` was tried and not kept: at width 1.0 with 2
 threads it saved about 1 ms of 12 (within the noise of a shared machine) for
@@ -22,9 +30,12 @@ threads it saved about 1 ms of 12 (within the noise of a shared machine) for
 CPU has no bf16 support). The resolved choice is `InferenceModel.precision`.
 """
 
+import argparse
 import copy
+import json
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
@@ -81,11 +92,26 @@ def fold_batch_norm(model: SuctionUNet) -> SuctionUNet:
     return folded
 
 
+class _Float32Conv(nn.Module):
+    """A conv run in float32 under bf16 autocast (the 1-channel head: bf16 logits would be
+    rounded to 8 significant bits, enough to turn near-ties of the best pixel into ties)."""
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.conv = conv.float()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", enabled=False):
+            return self.conv(x.float())
+
+
 class InferenceModel:
     """A folded, channels-last `SuctionUNet` that maps float32 inputs to float32 probabilities."""
 
-    def __init__(self, model: SuctionUNet, *, precision: str = "auto"):
+    def __init__(self, model: SuctionUNet, *, precision: str = "auto",
+                 float32_head: bool = True):
         self.precision: str = resolve_precision(precision)
+        self.float32_head = bool(float32_head)
         self.in_channels = model.in_channels
         self.width = model.width
         device = next(model.parameters()).device
@@ -96,6 +122,8 @@ class InferenceModel:
             # What autocast would cast on every call, cast once (bit-identical, and
             # about 40% faster at width 1.0 than re-casting 2 M weights per frame).
             self.model = self.model.to(torch.bfloat16)
+            if self.float32_head:
+                self.model.conv9 = _Float32Conv(self.model.conv9)
 
     @property
     def bf16(self) -> bool:
@@ -123,3 +151,81 @@ class InferenceModel:
 def prepare_for_inference(model: SuctionUNet, precision: str = "auto") -> InferenceModel:
     """The fast path for ``model`` (left unchanged) at ``precision`` (auto/float32/bfloat16)."""
     return InferenceModel(model, precision=precision)
+
+
+# --- agreement of the precisions on a dataset ------------------------------------------------
+
+def _top1_pixels(prob: np.ndarray) -> np.ndarray:
+    """(N, 2) row, column of each (N, H, W) map's best pixel."""
+    flat = prob.reshape(len(prob), -1).argmax(axis=1)
+    return np.stack(np.unravel_index(flat, prob.shape[1:]), axis=1)
+
+
+def _metric_deltas(a: dict, b: dict, prefix: str = "") -> dict[str, float]:
+    """|a - b| for every number in two nested metric dicts (PR curves left out)."""
+    deltas = {}
+    for key, value in a.items():
+        name = f"{prefix}{key}"
+        if key == "pr_curve":
+            continue
+        if isinstance(value, dict):
+            deltas.update(_metric_deltas(value, b[key], prefix=f"{name}."))
+        elif isinstance(value, (int, float)) and isinstance(b[key], (int, float)):
+            deltas[name] = abs(float(value) - float(b[key]))
+    return deltas
+
+
+def compare_precisions(model: SuctionUNet, x: np.ndarray, masks: np.ndarray | None = None,
+                       *, batch_size: int = 8) -> dict:
+    """bf16 fast path against eager float32 on encoded inputs (N, C, 128, 128).
+
+    Returns the share of inputs whose top-1 pixel moved at most 2 px, the
+    largest move, the largest probability difference and, with the 64x64
+    ``masks``, the largest difference of any `perception.evaluate` metric.
+    """
+    from perception.evaluate import predict, score_maps  # evaluate is heavier to import
+
+    fast = prepare_for_inference(model, precision="bfloat16")
+    f32 = predict(model, x, batch_size=batch_size)
+    bf16 = predict(fast, x, batch_size=batch_size)
+    moved = np.abs(_top1_pixels(bf16) - _top1_pixels(f32)).max(axis=1)
+    report = {"n": len(x), "top1_within_2px": float(np.mean(moved <= 2)),
+              "top1_max_px": int(moved.max()), "max_abs_prob_diff":
+              float(np.abs(bf16 - f32).max()), "bit_identical": bool(np.array_equal(bf16, f32))}
+    if masks is not None:
+        scores_f32 = score_maps(f32, masks)
+        deltas = _metric_deltas(score_maps(bf16, masks), scores_f32)
+        worst = max(deltas, key=deltas.get)
+        report.update({"max_metric_diff": deltas[worst], "worst_metric": worst,
+                       "top1_float32": scores_f32["raw"]["top1"]})
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Prints how bf16 agrees with float32 on a dataset's splits (JSON)."""
+    from perception.encoding import encode_scene, load_scene, split_entries
+    from perception.unet import load_weights
+
+    parser = argparse.ArgumentParser(
+        prog="python -m perception.inference", description=main.__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--data", required=True, help="dataset directory (index.json)")
+    parser.add_argument("--weights", required=True, help="weights file")
+    parser.add_argument("--splits", nargs="+", default=["test"], help="splits to score")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model, mode, _ = load_weights(args.weights)
+    entries = [e for split in args.splits for e in split_entries(args.data, split)]
+    pairs = [encode_scene(load_scene(args.data, e), mode)[:2] for e in entries]
+    if not pairs:
+        raise SystemExit(f"error: no scenes in splits {args.splits} of {args.data}")
+    x = np.stack([p[0] for p in pairs])
+    masks = np.stack([p[1] for p in pairs])
+    print(json.dumps({"weights": args.weights, "splits": args.splits,
+                      **compare_precisions(model, x, masks)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

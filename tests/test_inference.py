@@ -130,6 +130,17 @@ def test_auto_resolves_to_bfloat16_where_supported(shipped):
         handle.remove()
     assert seen == [torch.bfloat16]  # the convs really run in bf16
     assert out.dtype == torch.float32
+    assert fast.model.conv2[0].weight.dtype == torch.bfloat16
+    assert fast.model.conv9.conv.weight.dtype == torch.float32  # the float32 head
+
+
+def test_compare_precisions_reports_agreement(shipped, scenes):
+    if not bf16_supported():
+        pytest.skip("CPU has no bf16 support")
+    x = _encoded(scenes[:6]).numpy()
+    report = inference.compare_precisions(shipped, x)
+    assert report["n"] == 6 and not report["bit_identical"]
+    assert report["top1_within_2px"] == 1.0 and report["max_abs_prob_diff"] < 0.05
 
 
 @needs_bf16

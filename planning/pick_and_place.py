@@ -440,14 +440,16 @@ class PickAndPlaceSupervisor(LeafSystem):
         tried = [c.p_W for c in usable[:self._config.max_candidates_tried]]
         return self._fail_at_capture(plan, t, attempt, "unreachable", points=tried)
 
-    def _detect(self, context: Context, plan: _Plan):
-        """(plan with the detection time recorded, all candidates, the usable ones)."""
+    def _detect(self, context: Context, plan: _Plan, *, also_suppress: tuple = ()):
+        """(plan with the detection time recorded, all candidates, the usable ones:
+        in the tote, away from failed points and ``also_suppress``)."""
         start = time.perf_counter()
         candidates: list[SuctionCandidate] = list(self._candidates.Eval(context))
         plan = dataclasses.replace(
             plan, detection_times=plan.detection_times + (time.perf_counter() - start,))
+        suppressed = dataclasses.replace(plan, failed_points=plan.failed_points + also_suppress)
         usable = [c for c in candidates if self._tote.contains(c.p_W, margin=0.01)
-                  and not self._suppressed(plan, c.p_W)]
+                  and not self._suppressed(suppressed, c.p_W)]
         return plan, candidates, usable
 
     def _select(self, usable: list[SuctionCandidate], q_now: np.ndarray):
@@ -490,7 +492,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         for body, boxes in self._arm_boxes:
             X_WB = self._plant.EvalBodyPoseInWorld(self._planning_context, body)
             corners.extend(box_corners(X_WB @ X_BG, half) for X_BG, half in boxes)
-        if plan.target_body in self._objects:
+        if plan.target_body in self._objects and not plan.lost:
             X_WO = self._poses.Eval(context)[plan.target_body]
             corners.extend(box_corners(X_WO @ X_OG, half)
                            for X_OG, half in self._body_boxes(self._objects[plan.target_body]))
@@ -517,11 +519,13 @@ class PickAndPlaceSupervisor(LeafSystem):
         if len(plan.attempts) + 1 >= task.max_attempts or t - self._start >= task.max_time_s:
             return plan
         poses = self._poses.Eval(context)
-        held = plan.target_body
+        held = None if plan.lost else plan.target_body  # A lost object is where it fell.
         if not any(self._tote.contains(poses[i].translation()) for i in self._objects
                    if i != held):
             return plan
-        plan, candidates, usable = self._detect(context, plan)
+        # A seal lost on the way fails this attempt: its point is suppressed, as it will be.
+        lost_point = (plan.target.p_W,) if plan.lost and plan.target is not None else ()
+        plan, candidates, usable = self._detect(context, plan, also_suppress=lost_point)
         if not usable:
             return plan
         start = time.perf_counter()

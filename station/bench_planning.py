@@ -5,7 +5,10 @@
 Prints Markdown: IK solve times over random tote points (vertical approach, the
 clutter parked out of the way), then the planning time of a full pick of every
 settled object from above (pre-grasp IK, grasp IK, descend line, lift line,
-drop-pose IK, carry move and its collision check). Wall-clock on this machine.
+drop-pose IK, carry move and its collision check), and the motion time of the
+descend and lift lines under each retiming (trapezoid, Toppra) and of a return
+over a high waypoint (stopping there, or one smooth Toppra move). Wall-clock on
+this machine.
 
 The planning package itself does not depend on the station; this entry point
 does (it needs a plant to plan on), so it imports the station inside main().
@@ -24,7 +27,13 @@ from pydrake.multibody.tree import RigidBody
 from pydrake.systems.framework import Context
 
 from planning.ik import SuctionIk
-from planning.trajectory import JointLimits, first_collision, plan_joint_move, plan_straight_line
+from planning.trajectory import (
+    JointLimits,
+    first_collision,
+    plan_joint_move,
+    plan_smooth_move,
+    plan_straight_line,
+)
 from station.build import TIP_FRAME, build_station, home_desired_state
 from station.errors import ScenarioError
 from station.scenario import load_scenario
@@ -48,6 +57,8 @@ class PickTiming:
     carry: float | None = None
     total: float = 0.0
     success: bool = False
+    # Motion time (s) of the descend and lift lines by retiming method.
+    line_durations: dict | None = None
 
 
 def tote_points(count: int, *, centre: np.ndarray, half: np.ndarray, floor_z: float,
@@ -107,6 +118,18 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
     timing.carry = time.perf_counter() - step
     timing.total = time.perf_counter() - start
     timing.success = clear
+    timing.line_durations = {}
+    for method in ("trapezoid", "toppra"):
+        step = time.perf_counter()
+        down = plan_straight_line(ik, plant_context, p_start_W=p_WS - STANDOFF_M * DOWN,
+                                  p_end_W=p_WS, z_W=DOWN, q_start=pre.q, limits=limits,
+                                  ignore_bodies=ignore, retime=method)
+        up = plan_straight_line(ik, plant_context, p_start_W=p_WS,
+                                p_end_W=p_WS - LIFT_M * DOWN, z_W=DOWN, q_start=q_grasped,
+                                limits=limits, ignore_bodies=ignore, retime=method)
+        if down is not None and up is not None:
+            timing.line_durations[method] = (down.end_time(), up.end_time(),
+                                             time.perf_counter() - step)
     return timing
 
 
@@ -188,10 +211,45 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| step (planned picks) | median |")
     print("|---|---|")
     for label, name in (("pre-grasp IK", "pregrasp"), ("grasp IK", "grasp"),
-                        ("descend line (10 IK samples)", "descend"),
-                        ("lift line (10 IK samples)", "lift"),
+                        ("descend line (10 IK samples, Toppra)", "descend"),
+                        ("lift line (10 IK samples, Toppra)", "lift"),
                         ("carry move + collision check (40 samples)", "carry")):
         print(f"| {label} | {_ms([getattr(p, name) for p in planned])} ms |")
+    timed = [p.line_durations for p in planned
+             if p.line_durations and len(p.line_durations) == 2]
+    print("\n| retiming of the lines (same paths, same limits) | descend, median | "
+          "lift, median | faster on | descend + lift planning, median |")
+    print("|---|---|---|---|---|")
+    for method in ("trapezoid", "toppra"):
+        other = "toppra" if method == "trapezoid" else "trapezoid"
+        faster = sum(d[method][0] + d[method][1] < d[other][0] + d[other][1] for d in timed)
+        print(f"| {method} | {np.median([d[method][0] for d in timed]):.3f} s | "
+              f"{np.median([d[method][1] for d in timed]):.3f} s | {faster} / {len(timed)} | "
+              f"{_ms([d[method][2] for d in timed])} ms |")
+    print("\n| return drop pose -> pre-grasp over a high waypoint | motion, median | "
+          "planning, median |")
+    print("|---|---|---|")
+    returns = {"stopping at the waypoint": [], "one smooth Toppra move": []}
+    for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
+        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
+        p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
+        pre = ik.solve(plant_context, p_WS=p_WS, z_W=DOWN, standoff_m=STANDOFF_M,
+                       q_seed=drop.q, ignore_bodies=(body,))
+        high = ik.solve(plant_context, p_WS=np.array([p_WS[0], p_WS[1], p_drop[2]]), z_W=DOWN,
+                        q_seed=pre.q)
+        if not (pre.success and high.success):
+            continue
+        for label, plan in (("stopping at the waypoint", plan_joint_move),
+                            ("one smooth Toppra move", plan_smooth_move)):
+            step = time.perf_counter()
+            move = plan(drop.q, pre.q, limits=limits, via=[high.q])
+            spent = time.perf_counter() - step
+            move = getattr(move, "trajectory", move)
+            returns[label].append((move.end_time(), spent))
+    for label, rows in returns.items():
+        if rows:
+            print(f"| {label} | {np.median([r[0] for r in rows]):.3f} s | "
+                  f"{_ms([r[1] for r in rows])} ms |")
     return 0
 
 

@@ -428,3 +428,19 @@ def test_records_live_in_the_context_and_a_rerun_gives_the_same(rig):
         counts.append((len(planning), len(detection), supervisor.planner_fallbacks(given)))
     assert counts[0] == counts[1]  # Not doubled by the second run.
     assert counts[0][0] >= 1 and counts[0][1] == 1
+
+
+def test_an_object_lost_in_the_carry_does_not_hold_up_the_capture(rig):
+    _, station = rig
+    supervisor, context = _carry_object_0(rig, _station_camera(rig))
+    # The seal is lost and cylinder 0 falls back into the tote, in the camera's view.
+    spec0, spec1 = station.handles.cylinders
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    supervisor.body_poses_input_port().FixValue(
+        context, _poses(rig, [[0.26, -0.08, FLOOR_Z + spec0.length / 2],
+                              [0.30, 0.08, FLOOR_Z + spec1.length / 2]]))
+    _step_until(supervisor, context, {"release"}, track=True)
+    plan = supervisor._plan(context)
+    assert plan.lost
+    assert plan.prepared is not None
+    assert plan.prepared["body"] == int(station.handles.cylinder_bodies[1].index())

@@ -197,7 +197,7 @@ def save_weights(model: SuctionUNet, path: str | Path, *, mode: str,
 
 def _first_line(error: BaseException) -> str:
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(error)).strip().splitlines()
-    return text[0].strip() if text else type(error).__name__
+    return text[0].strip().split(". ")[0] if text else type(error).__name__  # not torch's advice
 
 
 def load_weights(path: str | Path, *, mode: str | None = None,

@@ -1,32 +1,43 @@
-"""Benchmark of bin clearing over many episodes.
+"""Benchmark of bin clearing over many episodes, for one or several candidate sources.
 
     python -m station.benchmark scenarios/cylinders.yaml --episodes 20 --seed 0 \
-        --workers 2 [--source oracle] [--out DIR]
+        --workers 2 [--source unet oracle heuristic] [--out DIR]
 
 Episode i runs the scenario with random seed ``seed + i`` (so results do not
 depend on the number of workers), without a replay, in a local process pool or
-on a Ray cluster (``--ray ADDRESS``, with the ``ray`` extra).
-Writes ``DIR/benchmark.json`` and ``DIR/benchmark.md``.
+on a Ray cluster (``--ray ADDRESS``, with the ``ray`` extra). Each local worker
+runs ``--max-tasks-per-child`` episodes and is then replaced, so that the native
+memory a station build leaves behind does not pile up.
+Writes ``DIR/benchmark.json``, ``DIR/benchmark.md`` and ``DIR/benchmark.png``
+(attempt success with its Wilson interval per source, and failure reasons stacked).
+Ctrl-C or SIGTERM ends the workers and writes the episodes already finished
+(exit status 130 or 143).
 """
 
 import argparse
 import json
 import math
+import multiprocessing
+import os
+import signal
 import statistics
 import sys
 import tempfile
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from station.errors import ScenarioError, cli_entry
+from station.errors import ScenarioError, UserError, cli_entry
 from station.replay import write_atomically
 from station.scenario import load_scenario, validate_scenario
 from station.sources import DETECTOR_SOURCES
 
+MAX_EPISODES = 10_000  # a week of episodes on one machine; split bigger studies
+BENCHMARK_FILES = ("benchmark.json", "benchmark.md", "benchmark.png")
+
 
 def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
-    """One episode; returns its summary (no files kept)."""
+    """One episode; returns its summary (no files kept) with the worker's memory after it."""
     from station.run import run  # Imported here: a worker process builds its own Drake.
 
     overrides = {"random_seed": seed}
@@ -34,33 +45,103 @@ def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
     if source is not None:
         scenario.detector.source = source
     with tempfile.TemporaryDirectory() as tmp:
-        return run(scenario, scenario_path=scenario_path, out=Path(tmp), replay=False,
-                   progress=False)
+        summary = run(scenario, scenario_path=scenario_path, out=Path(tmp), replay=False,
+                      progress=False)
+    summary["worker"] = {"pid": os.getpid(), **_memory_mb()}
+    return summary
+
+
+def _memory_mb() -> dict:
+    """This process's resident memory now and at its peak (MB), from /proc where there."""
+    try:
+        status = Path("/proc/self/status").read_text().splitlines()
+    except OSError:
+        return {}
+    fields = dict(line.split(":", 1) for line in status if ":" in line)
+    return {name: round(int(fields[key].split()[0]) / 1024, 1)
+            for name, key in (("rss_mb", "VmRSS"), ("peak_rss_mb", "VmHWM")) if key in fields}
+
+
+def _run_task(task: tuple[int, str, int, str | None]) -> tuple[int, dict]:
+    index, scenario_path, seed, source = task
+    return index, run_episode(scenario_path, seed, source)
+
+
+def _worker_init() -> None:
+    """Workers leave Ctrl-C to the parent (no traceback per worker) and die on SIGTERM."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # Not on Linux.
+        return os.cpu_count() or 1
+
+
+def capped_workers(workers: int, episodes: int) -> int:
+    """At most one worker per episode and per CPU."""
+    return max(1, min(workers, episodes, usable_cpus()))
 
 
 def map_episodes(scenario_path: str, seeds: list[int], *, source: str | None, workers: int,
-                 ray: str | None = None):
-    """Runs the episodes and yields their summaries in seed order.
+                 ray: str | None = None, max_tasks_per_child: int | None = 1,
+                 stop_requested: Callable[[], bool] = lambda: False,
+                 sources: list[str | None] | None = None) -> Iterator[tuple[int, dict]]:
+    """Runs the episodes and yields ``(index, summary)`` as they finish.
 
-    Locally in a process pool of ``workers``, or on a Ray cluster at ``ray``
-    (an address such as ``auto`` or ``ray://host:10001``; needs the ``ray``
-    extra). The order, and so the result, does not depend on where they ran.
+    The tasks are every seed for each of ``sources`` (default ``[source]``), source by
+    source; ``index`` numbers them in that order, so the result does not depend on where
+    or in which order they ran. Locally in a process pool of ``workers``, each replaced
+    after ``max_tasks_per_child`` episodes (None: never), or on a Ray cluster at ``ray``
+    (an address such as ``auto`` or ``ray://host:10001``; needs the ``ray`` extra).
+    Stops, ending the workers, once ``stop_requested()`` turns true.
     """
+    tasks = [(i, scenario_path, seed, src) for i, (src, seed) in enumerate(
+        (src, seed) for src in (sources or [source]) for seed in seeds)]
     if ray is not None:
-        try:
-            import ray as ray_module
-        except ImportError:
-            raise ScenarioError("--ray needs Ray: pip install -e '.[ray]'") from None
-        ray_module.init(address=ray, ignore_reinit_error=True)
-        remote = ray_module.remote(run_episode)
-        refs = [remote.remote(scenario_path, seed, source) for seed in seeds]
-        for ref in refs:
-            yield ray_module.get(ref)
+        yield from _map_on_ray(tasks, ray, stop_requested)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_episode, scenario_path, seed, source) for seed in seeds]
-        for future in futures:
-            yield future.result()
+    context = multiprocessing.get_context("fork")
+    pool = context.Pool(processes=workers, initializer=_worker_init,
+                        maxtasksperchild=max_tasks_per_child)
+    try:
+        results = pool.imap_unordered(_run_task, tasks)
+        for _ in tasks:
+            while True:
+                if stop_requested():
+                    return
+                try:
+                    yield results.next(timeout=0.2)
+                    break
+                except multiprocessing.TimeoutError:
+                    continue
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _map_on_ray(tasks: list, address: str, stop_requested: Callable[[], bool]):
+    try:
+        import ray as ray_module
+    except ImportError:
+        raise ScenarioError("--ray needs Ray: pip install -e '.[ray]'") from None
+    ray_module.init(address=address, ignore_reinit_error=True)
+    remote = ray_module.remote(_run_task)
+    pending = [remote.remote(task) for task in tasks]
+    try:
+        while pending:
+            if stop_requested():
+                return
+            done, pending = ray_module.wait(pending, num_returns=1, timeout=0.2)
+            for ref in done:
+                yield ray_module.get(ref)
+    finally:
+        for ref in pending:
+            ray_module.cancel(ref, force=True)
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -141,51 +222,180 @@ def markdown(result: dict, *, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot_benchmark(results: dict[str, dict], path: Path, *, title: str) -> int:
+    """``benchmark.png``: attempt success with its 95% Wilson interval per source, and each
+    source's failure reasons (attempt outcomes other than success) stacked; returns the
+    file's size in bytes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    rates = [results[n]["attempt_success_rate"] or 0.0 for n in names]
+    intervals = [results[n]["attempt_success_wilson95"] for n in names]
+    errors = [[rate - low for rate, (low, _) in zip(rates, intervals, strict=True)],
+              [high - rate for rate, (_, high) in zip(rates, intervals, strict=True)]]
+    left.bar(names, rates, yerr=errors, capsize=6, color="tab:blue")
+    left.set_ylim(0, 1.05)
+    left.set_ylabel("attempt success rate (95% Wilson)")
+    for x, rate in enumerate(rates):
+        left.annotate(f"{rate:.3f}", (x, rate), ha="center", va="bottom",
+                      xytext=(14, 2), textcoords="offset points", fontsize=8)
+    reasons = sorted({o for n in names for o in results[n]["outcomes"] if o != "success"})
+    bottom = [0] * len(names)
+    for reason in reasons:
+        counts = [results[n]["outcomes"].get(reason, 0) for n in names]
+        right.bar(names, counts, bottom=bottom, label=reason)
+        bottom = [b + c for b, c in zip(bottom, counts, strict=True)]
+    if not reasons:
+        right.bar(names, [0] * len(names))
+        right.text(0.5, 0.5, "no failed attempt", ha="center", transform=right.transAxes)
+    right.set_ylabel("failed attempts")
+    right.set_title("failure reasons", fontsize=10)
+    if reasons:
+        right.legend(fontsize=8)
+    figure.suptitle(title, fontsize=10)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path.stat().st_size
+
+
+def _prepare_out(out: Path) -> None:
+    """Checks the output directory before any episode runs; clears an earlier benchmark's
+    files so that none is left stale beside the new ones."""
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a directory (expected a directory for the "
+                        "outputs)", path=str(out), key="--out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for name in BENCHMARK_FILES:
+            (out / name).unlink(missing_ok=True)
+        (out / ".write_test").write_bytes(b"")
+        (out / ".write_test").unlink()
+    except OSError as error:
+        raise UserError(f"cannot write the outputs there ({error.strerror or error})",
+                        path=str(out), key="--out") from None
+
+
+def _episode_row(summary: dict) -> dict:
+    return {"seed": summary["seed"], "picked": summary["picked"],
+            "objects": len(summary["objects"]), "stopped": summary["stopped"],
+            "outcomes": dict(Counter(a["outcome"] for a in summary["attempts"])),
+            "wall_time_s": summary["wall_time_s"], "worker": summary.get("worker", {})}
+
+
+def _worker_memory(summaries: list[dict]) -> dict:
+    """Resident memory of the workers after their episodes (MB): not deterministic."""
+    rss = [s["worker"]["rss_mb"] for s in summaries if "rss_mb" in s.get("worker", {})]
+    if not rss:
+        return {}
+    return {"median_rss_mb": statistics.median(rss), "max_rss_mb": max(rss),
+            "processes": len({s["worker"]["pid"] for s in summaries})}
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m station.benchmark",
+                                     description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("scenario", help="scenario YAML file, e.g. scenarios/cylinders.yaml")
+    parser.add_argument("--episodes", type=int, default=20,
+                        help=f"episodes per source, 1..{MAX_EPISODES}")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="local worker processes (capped at the episodes and the CPUs)")
+    parser.add_argument("--max-tasks-per-child", type=int, default=1, metavar="N",
+                        help="episodes a local worker runs before a fresh one replaces it "
+                        "(0: never replace)")
+    parser.add_argument("--source", choices=DETECTOR_SOURCES, nargs="+", default=None,
+                        help="candidate sources to compare, e.g. --source unet oracle "
+                        "heuristic (None: the scenario's detector.source)")
+    parser.add_argument("--out", default=None,
+                        help="output directory (None: runs/benchmark_<scenario name>)")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run the episodes on a Ray cluster (auto, ray://host:10001, or "
+                        "local to start one here) instead of the local pool")
+    return parser.parse_args(argv)
+
+
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m station.benchmark",
-                                     description=__doc__.split("\n")[0])
-    parser.add_argument("scenario")
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--source", choices=DETECTOR_SOURCES, default=None,
-                        help="override the scenario's detector.source")
-    parser.add_argument("--out", default=None, help="default: runs/benchmark_<scenario>")
-    parser.add_argument("--ray", default=None, metavar="ADDRESS",
-                        help="run the episodes on a Ray cluster (e.g. auto) instead of locally")
-    args = parser.parse_args(argv)
+    from station.run import StopOnSignal
+
+    args = _parse_args(argv)
     scenario = load_scenario(args.scenario)
-    if args.source is not None:  # The override is checked like the file's own value.
-        scenario.detector.source = args.source
+    sources = list(dict.fromkeys(args.source or [scenario.detector.source]))
+    for source in sources:  # Each override is checked like the file's own value.
+        scenario.detector.source = source
         validate_scenario(scenario, path=args.scenario)
-    if args.episodes < 1 or args.workers < 1:
-        raise ScenarioError("expected --episodes and --workers of at least 1",
-                            path=args.scenario)
+    if args.episodes < 1 or args.workers < 1 or args.max_tasks_per_child < 0:
+        raise ScenarioError("expected --episodes and --workers of at least 1 and "
+                            "--max-tasks-per-child of at least 0", path=args.scenario)
+    if args.episodes > MAX_EPISODES:
+        raise ScenarioError(f"expected --episodes of at most {MAX_EPISODES} (a week of "
+                            f"episodes on one machine; split bigger studies), got "
+                            f"{args.episodes}", path=args.scenario)
     out = Path(args.out or f"runs/benchmark_{Path(args.scenario).stem}")
+    _prepare_out(out)
     seeds = [args.seed + i for i in range(args.episodes)]
-    summaries = []
-    for done, summary in enumerate(map_episodes(args.scenario, seeds, source=args.source,
-                                                workers=args.workers, ray=args.ray),
-                                   start=1):
-        summaries.append(summary)
-        print(f"\repisodes {done}/{len(seeds)}  last: seed {summary['seed']} picked "
-              f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
-              flush=True)
+    tasks = len(seeds) * len(sources)
+    workers = capped_workers(args.workers, tasks)
+    if workers < args.workers and args.ray is None:
+        print(f"capping --workers {args.workers} to {workers} ({tasks} episodes, "
+              f"{usable_cpus()} CPUs)", file=sys.stderr)
+    done: dict[int, dict] = {}
+    with StopOnSignal() as stop:
+        for index, summary in map_episodes(
+                args.scenario, seeds, source=None, sources=sources, workers=workers,
+                ray=args.ray, max_tasks_per_child=args.max_tasks_per_child or None,
+                stop_requested=stop):
+            done[index] = summary
+            print(f"\repisodes {len(done)}/{tasks}  last: seed {summary['seed']} picked "
+                  f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
+                  flush=True)
     print(file=sys.stderr)
-    result = aggregate(summaries)
-    source = args.source or load_scenario(args.scenario).detector.source
-    report = {"scenario": args.scenario, "source": source, "seeds": seeds, **result,
-              "per_episode": [{"seed": s["seed"], "picked": s["picked"],
-                               "objects": len(s["objects"]), "stopped": s["stopped"],
-                               "outcomes": dict(Counter(a["outcome"] for a in s["attempts"])),
-                               "wall_time_s": s["wall_time_s"]} for s in summaries]}
-    text = markdown(result, title=f"{args.scenario}, source {source}, seeds "
-                    f"{seeds[0]}..{seeds[-1]}")
+    interrupted = stop.signum is not None
+    reports, texts = {}, []
+    for k, source in enumerate(sources):
+        summaries = [done[k * len(seeds) + i] for i in range(len(seeds))
+                     if k * len(seeds) + i in done]
+        if not summaries:
+            continue
+        result = aggregate(summaries)
+        finished = [s["seed"] for s in summaries]
+        reports[source] = {"scenario": args.scenario, "source": source, "seeds": finished,
+                           "episodes_requested": len(seeds), "interrupted": interrupted,
+                           **result, "worker_memory": _worker_memory(summaries),
+                           "per_episode": [_episode_row(s) for s in summaries]}
+        texts.append(markdown(result, title=f"{args.scenario}, source {source}, seeds "
+                              f"{_seed_span(finished)}"
+                              + (" (interrupted)" if interrupted else "")))
+    if len(sources) == 1:
+        report = reports.get(sources[0], {"scenario": args.scenario, "source": sources[0],
+                                          "seeds": [], "interrupted": interrupted})
+    else:
+        report = {"scenario": args.scenario, "sources": sources, "seeds": seeds,
+                  "interrupted": interrupted, "by_source": reports}
+    text = "\n".join(texts)
     write_atomically(out / "benchmark.json", (json.dumps(report, indent=2) + "\n").encode())
     write_atomically(out / "benchmark.md", text.encode())
+    if reports:
+        plot_benchmark(reports, out / "benchmark.png",
+                       title=f"{args.scenario}, seeds {_seed_span(seeds)}")
     print(text)
+    if interrupted:
+        name = signal.Signals(stop.signum).name
+        print(f"interrupted by {name}: wrote {len(done)} finished episodes to {out}/",
+              file=sys.stderr)
+        return 128 + stop.signum
     return 0
+
+
+def _seed_span(seeds: list[int]) -> str:
+    return f"{seeds[0]}..{seeds[-1]}" if seeds else "none"
 
 
 if __name__ == "__main__":

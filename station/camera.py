@@ -41,6 +41,11 @@ class DepthNoiseConfig:
     max_range_m: float = 1.5
 
 
+# Upper bounds of the camera section: past them a render eats gigabytes or blanks the image.
+MAX_IMAGE_SIDE_PX = 4096
+MAX_HOLE_RADIUS_PX = 64
+
+
 def _default_camera_config() -> CameraConfig:
     return CameraConfig(
         name="overhead", width=640, height=480, fps=10.0,
@@ -177,6 +182,11 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
     if camera.width <= 0 or camera.height <= 0:
         raise ConfigProblem("config.width", f"expected a positive image size, got "
                             f"{camera.width}x{camera.height}")
+    for key in ("width", "height"):
+        if getattr(camera, key) > MAX_IMAGE_SIDE_PX:
+            raise ConfigProblem(f"config.{key}", f"expected at most {MAX_IMAGE_SIDE_PX} "
+                                f"pixels (beyond any RGB-D camera's sensor; a larger render "
+                                f"needs gigabytes and fails), got {getattr(camera, key)}")
     if not camera.depth:
         raise ConfigProblem("config.depth", "expected true: the station needs a depth image")
     try:
@@ -228,5 +238,9 @@ def _check_depth_noise(noise: DepthNoiseConfig) -> None:
         non_negative(f"depth_noise.{key}", getattr(noise, key))
     for key in ("dropout_fraction", "edge_dropout"):
         fraction(f"depth_noise.{key}", getattr(noise, key))
+    if not 0 <= noise.hole_radius_px <= MAX_HOLE_RADIUS_PX:
+        raise ConfigProblem("depth_noise.hole_radius_px", f"expected >= 0 and at most "
+                            f"{MAX_HOLE_RADIUS_PX} pixels (a wider hole blanks the image), got "
+                            f"{noise.hole_radius_px}")
     if noise.min_range_m >= noise.max_range_m:
         raise ConfigProblem("depth_noise.min_range_m", "expected min_range_m < max_range_m")

@@ -17,10 +17,13 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from station.build import build_station, home_desired_state
-from station.errors import cli_entry
+from station.errors import UserError, cli_entry
 from station.replay import ReplayRecorder
 from station.scenario import Scenario, load_scenario
 from station.suction import SuctionGripper
+
+MAX_COUNT = 100  # cylinders whose settling is timed
+MAX_SEEDS = 50
 
 
 def settle_realtime_factor(scenario: Scenario) -> float:
@@ -113,11 +116,19 @@ def replay_bytes_per_second(scenario: Scenario) -> float:
 
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m station.perf", description=__doc__)
-    parser.add_argument("scenario")
-    parser.add_argument("--counts", type=int, nargs="+", default=[10, 20])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser = argparse.ArgumentParser(prog="python -m station.perf",
+                                     description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("scenario", help="scenario YAML file, e.g. scenarios/cylinders.yaml")
+    parser.add_argument("--counts", type=int, nargs="+", default=[10, 20],
+                        help=f"cylinder counts whose settling is timed, 1..{MAX_COUNT}")
+    parser.add_argument("--seeds", type=int, default=3,
+                        help=f"seeds per count (the median is reported), 1..{MAX_SEEDS}")
     args = parser.parse_args(argv)
+    if not 1 <= args.seeds <= MAX_SEEDS or not all(1 <= c <= MAX_COUNT for c in args.counts):
+        raise UserError(f"expected --seeds in 1..{MAX_SEEDS} and --counts in 1..{MAX_COUNT} "
+                        f"(a settling run takes minutes past that), got --seeds {args.seeds} "
+                        f"--counts {' '.join(map(str, args.counts))}", path=args.scenario)
     base = load_scenario(args.scenario)
     print(f"| figure | value ({args.scenario}, seeds 0..{args.seeds - 1}) |\n|---|---|")
     for count in args.counts:

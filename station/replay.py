@@ -1,5 +1,6 @@
 """Self-contained Meshcat HTML replays of a run."""
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,8 +37,16 @@ class ReplayRecorder:
     """
 
     def __init__(self, builder: DiagramBuilder, query_object_port: OutputPort, *,
-                 replay: ReplayConfig, visualization: VisualizationConfig):
-        self.meshcat = Meshcat(MeshcatParams(host="localhost"))
+                 replay: ReplayConfig, visualization: VisualizationConfig, live: bool = False):
+        self.live = live  # Also send each frame to a connected browser.
+        drake_log = logging.getLogger("drake")
+        level = drake_log.level
+        if not live:  # Recording needs a server, but nobody should be sent to it.
+            drake_log.setLevel(logging.WARNING)
+        try:
+            self.meshcat = Meshcat(MeshcatParams(host="localhost"))
+        finally:
+            drake_log.setLevel(level)
         params = MeshcatVisualizerParams(
             publish_period=1.0 / replay.frames_per_second,
             role=Role.kIllustration,
@@ -48,8 +57,8 @@ class ReplayRecorder:
         frame_station(self.meshcat, query_object_port)
 
     def start(self) -> None:
-        """Starts recording; frames are kept in memory, not sent to a browser."""
-        self.visualizer.StartRecording(set_transforms_while_recording=False)
+        """Starts recording; frames are kept in memory, and sent to a browser if live."""
+        self.visualizer.StartRecording(set_transforms_while_recording=self.live)
 
     def mark_targets(self, attempts: list[dict], *, radius: float = 0.008) -> None:
         """Shows each attempt's chosen suction point as a sphere while the attempt lasts

@@ -2,12 +2,19 @@
 
     python -m station.run scenarios/cylinders.yaml [--out DIR] [--seed N]
         [--duration S] [--source unet|oracle|heuristic] [--no-replay]
+        [--meshcat [--realtime]]
+
+Ctrl-C or SIGTERM stops the run cleanly: the outputs so far are written, with
+``stopped: interrupted`` in ``summary.json``, and the exit status is 130 or 143.
 """
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -17,13 +24,17 @@ from pydrake.systems.framework import DiagramBuilder
 
 from station.build import StationDiagram, build_station
 from station.controller import add_pick_and_place
-from station.errors import cli_entry
+from station.errors import ScenarioError, UserError, cli_entry
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, write_attempt_images
 from station.scenario import Scenario, load_scenario, validate_scenario
 from station.sources import DETECTOR_SOURCES
 from station.summary import object_report
+
+# The files a run writes directly in its output directory (besides the replay and attempts/).
+OUTPUT_FILES = ("summary.json", "camera_rgb.png", "camera_depth.png",
+                "camera_depth_preview.png")
 
 
 @cli_entry
@@ -35,59 +46,154 @@ def main(argv: list[str] | None = None) -> int:
         scenario.detector.source = args.source
         validate_scenario(scenario, path=args.scenario)
     out = Path(args.out) if args.out else Path("runs") / Path(args.scenario).stem
-    summary = run(scenario, scenario_path=args.scenario, out=out,
-                  replay=scenario.replay.enabled and not args.no_replay)
+    with StopOnSignal() as stop:
+        summary = run(scenario, scenario_path=args.scenario, out=out,
+                      replay=scenario.replay.enabled and not args.no_replay,
+                      live=args.meshcat, realtime=args.realtime, stop_requested=stop)
     print(f"wrote {out}/ (sim {summary['sim_time_s']:.2f} s in {summary['wall_time_s']:.1f} s, "
           f"realtime factor {summary['realtime_factor']:.2f})")
+    if stop.signum is not None:
+        name = signal.Signals(stop.signum).name
+        print(f"interrupted by {name}: wrote the run so far to {out}/", file=sys.stderr)
+        return 128 + stop.signum
     return 0
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m station.run", description=__doc__.split(
-        "\n")[0])
+        "\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("scenario", help="scenario YAML file, e.g. scenarios/cylinders.yaml")
-    parser.add_argument("--out", help="output directory (default: runs/<scenario name>)")
-    parser.add_argument("--seed", type=int, help="override the scenario's random_seed")
+    parser.add_argument("--out", help="output directory (None: runs/<scenario name>)")
+    parser.add_argument("--seed", type=int, help="override the scenario's random_seed "
+                        "(None: the file's)")
     parser.add_argument("--duration", type=float,
-                        help="override simulation_duration (s after the clutter settled)")
+                        help="override simulation_duration, s after the clutter settled "
+                        "(None: the file's)")
     parser.add_argument("--source", choices=DETECTOR_SOURCES,
-                        help="override the scenario's detector.source")
+                        help="override the scenario's detector.source (None: the file's)")
     parser.add_argument("--no-replay", action="store_true", help="skip the HTML replay")
+    parser.add_argument("--meshcat", action="store_true",
+                        help="serve a live Meshcat view that moves with the run and print "
+                        "its URL (otherwise no URL is shown and nothing is sent live)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the simulation to wall-clock time (for watching live)")
     return parser.parse_args(argv)
 
 
+class StopOnSignal:
+    """Turns SIGINT and SIGTERM into a request the run loop sees between steps, so that a
+    run stops cleanly and keeps its outputs. Call it to ask whether a stop was requested."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopOnSignal":
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _handle(self, signum: int, frame) -> None:
+        self.signum = signum
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+
+def prepare_out(out: Path, *, replay_name: str | None) -> None:
+    """Checks the output directory before anything is built, and clears the outputs an
+    earlier run left there (so an old replay never sits beside a new ``--no-replay`` run).
+
+    Raises UserError if ``out`` is a file, cannot be written, or the replay would land
+    outside it (through a link).
+    """
+    where = str(out)
+    if out.exists() and not out.is_dir():
+        raise UserError("exists and is not a directory (expected a directory for the "
+                        "outputs)", path=where, key="--out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise UserError(f"cannot write the outputs there ({error.strerror or error})",
+                        path=where, key="--out") from None
+    if replay_name is not None and not (out / replay_name).resolve().is_relative_to(
+            out.resolve()):
+        raise ScenarioError(f"expected the replay inside --out, but {replay_name!r} leads "
+                            f"outside {where}", key="replay.path")
+    stale = set(OUTPUT_FILES) | {"replay.html"}
+    try:  # What the earlier run's summary says it wrote, if it stays inside out.
+        files = json.loads((out / "summary.json").read_text()).get("files", {})
+        stale |= {name for name in files.values() if isinstance(name, str)}
+    except (OSError, ValueError, AttributeError):
+        pass
+    root = out.resolve()
+    for name in stale:
+        path = out / name
+        if path.resolve().is_relative_to(root) and path.is_file():
+            path.unlink()
+    attempts = out / "attempts"
+    if attempts.is_dir():
+        for old in attempts.glob("attempt_*.png"):
+            old.unlink()
+
+
 def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = True,
-        progress: bool = True) -> dict:
-    """Simulates the scenario: clutter settles, then the task phase; writes the outputs."""
+        progress: bool = True, live: bool = False, realtime: bool = False,
+        stop_requested: Callable[[], bool] = lambda: False) -> dict:
+    """Simulates the scenario: clutter settles, then the task phase; writes the outputs.
+
+    ``live`` serves a Meshcat view that moves with the simulation; ``realtime`` paces it
+    to wall time. When ``stop_requested()`` turns true the run stops at the next step and
+    writes what it has, with ``stopped: interrupted``.
+    """
+    prepare_out(out, replay_name=scenario.replay.path if replay else None)
     builder = DiagramBuilder()
     station: StationDiagram = builder.AddSystem(build_station(scenario))
     supervisor = add_pick_and_place(builder, station, scenario)
     event_log = builder.AddSystem(SuctionEventLog(period_s=scenario.suction.update_period_s))
     builder.Connect(station.GetOutputPort("suction.state"), event_log.suction_state_input_port())
     recorder = None
-    if replay:
+    if replay or live:
         recorder = ReplayRecorder(builder, station.GetOutputPort("query_object"),
-                                  replay=scenario.replay, visualization=scenario.visualization)
+                                  replay=scenario.replay, visualization=scenario.visualization,
+                                  live=live)
+        if live:
+            print(f"live view: {recorder.meshcat.web_url()}", file=sys.stderr, flush=True)
     diagram = builder.Build()
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
+    if realtime:
+        simulator.set_target_realtime_rate(1.0)
     if recorder:
         recorder.start()
     simulator.Initialize()
+    station_context = station.GetMyContextFromRoot(simulator.get_context())
+    _check_frame(station, station_context, scenario_path=scenario_path)
 
     settle = scenario.clutter.settle_time
     end = settle + scenario.simulation_duration
     wall_start = time.perf_counter()
     _advance_with_progress(simulator, settle, label="settling", wall_start=wall_start,
-                           show=progress)
-    station_context = station.GetMyContextFromRoot(simulator.get_context())
-    rgb = station.GetOutputPort("camera.rgb_image").Eval(station_context).data
-    depth = station.GetOutputPort("camera.depth_image").Eval(station_context).data
+                           show=progress, interrupted=stop_requested)
+    # Copies: the ports' values are views into caches that later frames overwrite.
+    rgb, depth = _check_frame(station, station_context, scenario_path=scenario_path)
     supervisor_context = supervisor.GetMyContextFromRoot(simulator.get_context())
-    _advance_with_progress(simulator, end, label="task", wall_start=wall_start,
-                           stop=lambda: supervisor.status(supervisor_context)[0] == "done",
-                           describe=lambda: _describe_progress(supervisor, supervisor_context),
-                           show=progress)
+    if not stop_requested():
+        _advance_with_progress(
+            simulator, end, label="task", wall_start=wall_start,
+            stop=lambda: supervisor.status(supervisor_context)[0] == "done",
+            describe=lambda: _describe_progress(supervisor, supervisor_context),
+            show=progress, interrupted=stop_requested)
     wall = time.perf_counter() - wall_start
 
     out.mkdir(parents=True, exist_ok=True)
@@ -103,7 +209,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     if attempt_images:
         files["attempt_images"] = [f"attempts/{name}" for name in attempt_images]
     replay_bytes = None
-    if recorder:
+    if recorder and replay:
         files["replay"] = scenario.replay.path
         recorder.mark_targets(attempts)
         replay_bytes = recorder.save(out / scenario.replay.path)
@@ -114,6 +220,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     objects = object_report(station.handles, plant_context, tote=scenario.bin,
                             drop_bin=scenario.drop_bin)
     mode, reason = supervisor.status(supervisor_context)
+    if stop_requested():
+        reason = "interrupted"
     summary = {
         "scenario": str(scenario_path),
         "seed": scenario.random_seed,
@@ -137,16 +245,35 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     return summary
 
 
+def _check_frame(station: StationDiagram, context, *, scenario_path: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's colour and depth now, copied; an all-black colour image or a depth image
+    without one valid pixel is a scenario error, not a quiet ``no_candidate``."""
+    rgb = np.array(station.GetOutputPort("camera.rgb_image").Eval(context).data, copy=True)
+    depth = np.array(station.GetOutputPort("camera.depth_image").Eval(context).data, copy=True)
+    if not rgb[:, :, :3].any():
+        raise ScenarioError("the camera rendered an all-black colour image (expected lights "
+                            "and a scene in view: check renderer_class, its lights and the "
+                            "image size)", path=scenario_path, key="camera.config")
+    if not (np.isfinite(depth) & (depth > 0)).any():
+        raise ScenarioError("the camera rendered a depth image with no valid pixel (expected "
+                            "the tote within z_near..z_far)", path=scenario_path,
+                            key="camera.config")
+    return rgb, depth
+
+
 def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
                            wall_start: float, step: float = 0.1,
-                           stop=lambda: False, describe=lambda: "", show: bool = True) -> None:
+                           stop=lambda: False, describe=lambda: "", show: bool = True,
+                           interrupted: Callable[[], bool] = lambda: False) -> None:
     """Advances the simulator in small steps, printing one updating progress line.
 
-    Stops early, half a second after ``stop()`` turns true.
+    Stops early, half a second after ``stop()`` turns true, or at once when
+    ``interrupted()`` does.
     """
     context = simulator.get_context()
     stop_at = None
-    while context.get_time() < until - 1e-9:
+    while context.get_time() < until - 1e-9 and not interrupted():
         if stop_at is None and stop():
             stop_at = context.get_time() + 0.5
         if stop_at is not None and context.get_time() >= stop_at - 1e-9:
@@ -164,10 +291,12 @@ def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
 
 
 def _describe_progress(supervisor, context) -> str:
+    """Mode, attempts and successful attempts (not ``picked``: summary.json's ``picked``
+    counts the objects in the drop bin, which can differ when one rides along)."""
     attempts = supervisor.attempts(context)
-    picked = sum(a["outcome"] == "success" for a in attempts)
+    successful = sum(a["outcome"] == "success" for a in attempts)
     mode, _ = supervisor.status(context)
-    return f"{mode:<9} attempts {len(attempts):3d}  picked {picked:3d}"
+    return f"{mode:<9} attempts {len(attempts):3d}  successful {successful:3d}"
 
 
 def _stats(values: list[float]) -> dict:

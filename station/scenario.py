@@ -10,6 +10,7 @@ naming the file, the key path and what was expected.
 
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -205,6 +206,7 @@ def _schema_fields(schema: type) -> dict[str, typing.Any] | None:
     return None
 
 
+_YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 _SCALAR_NAMES = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
 
 
@@ -243,6 +245,8 @@ def _check_keys_and_types(raw: typing.Any, schema: typing.Any, *, key: str, path
         ok = isinstance(raw, schema) and not (schema is not bool and isinstance(raw, bool))
         if schema is float and isinstance(raw, int) and not isinstance(raw, bool):
             ok = True
+        if schema is float and isinstance(raw, str) and _YAML12_FLOAT.fullmatch(raw):
+            ok = True  # 1e6 or 1.0e6: a number to YAML 1.2 and to Drake, a string to PyYAML.
         if not ok:
             raise ScenarioError(f"expected {_SCALAR_NAMES[schema]}, got {_describe(raw)}",
                                 path=path, key=key)

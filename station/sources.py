@@ -20,6 +20,7 @@ from station.checks import ConfigProblem, at_least_one, one_of
 from station.oracle import OracleCandidates
 
 DETECTOR_SOURCES = ("oracle", "unet", "heuristic")
+MAX_TOP_K = 100  # candidates per capture
 
 
 @dataclass
@@ -29,7 +30,7 @@ class DetectorConfig:
     # "oracle": ground truth (the upward, sealable, exposed faces of the objects);
     # "unet": the paper's U-net on the camera's colour and depth; "heuristic": depth
     # only, flat upward-facing high surfaces (the normal-variance baseline).
-    source: str = "oracle"
+    source: str = "unet"
     mode: str = "rgbpoints"  # U-net input: rgb, rgbd or rgbpoints
     # U-net weights; empty means the shipped perception/weights/<mode>.pt.
     weights: str = ""
@@ -56,6 +57,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     one_of("source", detector.source, DETECTOR_SOURCES)
     one_of("mode", detector.mode, tuple(MODES))
     at_least_one("top_k", detector.top_k)
+    if detector.top_k > MAX_TOP_K:
+        raise ConfigProblem("top_k", f"expected at most {MAX_TOP_K} (more candidates than a "
+                            f"capture can hold apart), got {detector.top_k}")
     if detector.nms_radius_m < 0 or not 0 <= detector.min_score <= 1:
         raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
     weights = detector_weights_path(detector, scenario_path)

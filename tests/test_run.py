@@ -1,11 +1,14 @@
 """The CLI end to end, with a short task phase."""
 
 import json
+import re
 import subprocess
 import sys
+import time
 
 import pytest
 
+from station import run as run_module
 from station.run import main
 from tests.conftest import CYLINDERS, REPO
 
@@ -35,11 +38,16 @@ def test_run_writes_replay_summary_and_images(short_run):
 
 
 def test_same_seed_same_summary(short_run, tmp_path):
+    # An earlier run's outputs in the same folder are cleared, not left stale beside the new.
+    (tmp_path / "replay.html").write_text("<html>an old replay</html>")
+    (tmp_path / "attempts").mkdir()
+    (tmp_path / "attempts" / "attempt_07_success.png").write_bytes(b"old")
     assert main([str(CYLINDERS), "--out", str(tmp_path), "--duration", "0.2",
                  "--no-replay"]) == 0
     first = json.loads((short_run / "summary.json").read_text())
     second = json.loads((tmp_path / "summary.json").read_text())
     assert not (tmp_path / "replay.html").exists()
+    assert not (tmp_path / "attempts" / "attempt_07_success.png").exists()
     assert first["objects"] == second["objects"]
 
 
@@ -63,3 +71,90 @@ def test_source_override_is_validated_like_the_files_value(write_scenario, tmp_p
     assert main([str(oracle), "--source", "unet", "--out", str(tmp_path / "out")]) == 2
     assert "detector.weights" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.fixture
+def tiny_scenario(write_scenario):
+    """One cylinder, a thumbnail camera, a short settle: a station that builds in seconds."""
+    return write_scenario("clutter:\n  count: 1\n  settle_time: 0.2\ndetector:\n"
+                          "  source: oracle\ncamera:\n  config:\n    width: 64\n"
+                          "    height: 48\n", name="tiny.yaml")
+
+
+@pytest.mark.parametrize("where", ["file", "below_a_file"])
+def test_out_is_checked_before_simulating(tmp_path, capsys, where):
+    taken = tmp_path / "taken"
+    taken.write_text("not a directory")
+    out = taken if where == "file" else taken / "sub"
+    start = time.perf_counter()
+    assert main([str(CYLINDERS), "--out", str(out), "--duration", "5"]) == 2
+    assert time.perf_counter() - start < 5  # No station was built, nothing simulated.
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and str(taken) in err[0]
+
+
+def test_an_all_black_frame_is_an_error(write_scenario, tmp_path, capsys):
+    black = write_scenario(
+        "clutter:\n  count: 1\ndetector:\n  source: oracle\ncamera:\n  config:\n"
+        "    width: 64\n    height: 48\n    background: {rgba: [0, 0, 0, 1]}\n"
+        "    renderer_class: !RenderEngineVtkParams\n      lights:\n"
+        "      - {type: directional, intensity: 0.0}\n")
+    assert main([str(black), "--out", str(tmp_path / "out"), "--no-replay"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "camera.config" in err[0] and "all-black" in err[0]
+
+
+def test_no_meshcat_server_url_unless_asked(tiny_scenario, tmp_path, capsys, caplog):
+    caplog.set_level("INFO", logger="drake")
+    assert main([str(tiny_scenario), "--out", str(tmp_path), "--duration", "0"]) == 0
+    assert (tmp_path / "replay.html").is_file()
+    shown = caplog.text + capsys.readouterr().err
+    assert "Meshcat listening" not in shown and "http://" not in shown
+
+
+def test_meshcat_flag_serves_a_live_view_that_moves(tiny_scenario, tmp_path, capsys,
+                                                   monkeypatch):
+    recorders = []
+
+    class SpyRecorder(run_module.ReplayRecorder):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            recorders.append(self)
+
+    monkeypatch.setattr(run_module, "ReplayRecorder", SpyRecorder)
+    assert main([str(tiny_scenario), "--out", str(tmp_path), "--duration", "0", "--no-replay",
+                 "--meshcat", "--realtime"]) == 0
+    assert "live view: http://" in capsys.readouterr().err
+    (recorder,) = recorders
+    # The live scene got the cylinder's pose, not just the recording.
+    assert recorder.meshcat._GetPackedTransform("/drake/visualizer/cylinder_00/cylinder_00")
+    assert not (tmp_path / "replay.html").exists()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["wall_time_s"] >= 0.9 * summary["sim_time_s"]  # Paced to wall time.
+
+
+def test_progress_line_names_attempts_apart_from_picked():
+    class Supervisor:
+        def attempts(self, context):
+            return [{"outcome": "success"}, {"outcome": "no_seal"}, {"outcome": "success"}]
+
+        def status(self, context):
+            return ("carry", None)
+
+    line = run_module._describe_progress(Supervisor(), None)
+    assert "picked" not in line  # summary.json's picked counts objects in the drop bin.
+    assert "attempts   3" in line and "successful   2" in line
+
+
+@pytest.mark.parametrize("module", ["station.run", "station.benchmark", "station.perf"])
+def test_every_option_has_help_with_its_default(module, capsys):
+    cli = __import__(module, fromlist=["main"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out.split("options:", 1)[1]
+    entries = [" ".join(e.split()) for e in re.split(r"\n  (?=-)", text) if e.strip()]
+    options = [e for e in entries if not e.startswith("-h, --help")]
+    assert options
+    for entry in options:
+        assert "(default:" in entry, f"{module}: {entry}"

@@ -114,3 +114,52 @@ def test_camera_looking_away(write_scenario):
 
 def test_validate_defaults_pass():
     validate_scenario(Scenario())
+
+
+@pytest.mark.parametrize("name", ["/tmp/elsewhere.html", "../../x.html", "runs/../../x.html",
+                                  "..\\x.html", "C:/x.html", "sub/"])
+def test_replay_path_must_stay_inside_out(write_scenario, name):
+    message = _error(write_scenario(f"replay:\n  path: {name!r}\n"))
+    assert "replay.path" in message and ("inside --out" in message or "file name" in message)
+
+
+def test_replay_path_in_a_subfolder_is_fine(write_scenario):
+    assert load_scenario(write_scenario("replay:\n  path: replays/run.html\n")).replay.path
+
+
+@pytest.mark.parametrize("text, key", [
+    ("camera:\n  config:\n    width: 100000\n", "camera.config.width"),
+    ("camera:\n  config:\n    height: 100000\n", "camera.config.height"),
+    ("camera:\n  depth_noise:\n    hole_radius_px: 100000\n", "camera.depth_noise.hole_radius_px"),
+    ("simulation_duration: 1.0e9\n", "simulation_duration"),
+    ("replay:\n  frames_per_second: 1.0e6\n", "replay.frames_per_second"),
+    ("task:\n  max_attempts: 10000000\n", "task.max_attempts"),
+    ("planner:\n  max_candidates_tried: 10000000\n", "planner.max_candidates_tried"),
+    ("detector:\n  source: oracle\n  top_k: 10000000\n", "detector.top_k"),
+])
+def test_absurd_sizes_have_an_explained_upper_bound(write_scenario, text, key):
+    message = _error(write_scenario(text))
+    assert key in message and "at most" in message and "(" in message  # The bound's reason.
+
+
+@pytest.mark.parametrize("text, key", [
+    ("clutter:\n  count: 3\n  count: 4\n", "count"),
+    ("clutter:\n  count: 3\nclutter:\n  count: 4\n", "clutter"),
+    ("camera:\n  config:\n    X_PB:\n      rotation: !Rpy { deg: [0, 0, 0], deg: [1, 1, 1] }\n",
+     "deg"),
+])
+def test_duplicate_keys_are_errors(write_scenario, text, key):
+    message = _error(write_scenario(text))
+    assert "duplicate key" in message and f": {key}:" in message and "line" in message
+
+
+def test_a_directory_is_not_reported_as_missing(tmp_path):
+    message = _error(tmp_path)
+    assert "is a directory" in message and "not found" not in message
+
+
+def test_the_default_source_is_the_unet_as_the_readme_says(write_scenario):
+    assert Scenario().detector.source == "unet"
+    assert load_scenario(write_scenario("")).detector.source == "unet"
+    readme = (REPO / "README.md").read_text()
+    assert "`source: unet` (default)" in readme

@@ -2,13 +2,15 @@
 
 import json
 
+import cv2
 import pytest
 
+from station import benchmark
 from station.benchmark import aggregate, main, wilson_interval
 from tests.conftest import CYLINDERS
 
 WALL_KEYS = {"wall_time_s", "realtime_factor", "median_planning_time_s",
-             "median_detection_time_s"}
+             "median_detection_time_s", "worker", "worker_memory"}
 
 
 def test_wilson_interval_matches_the_formula():
@@ -76,3 +78,58 @@ def test_bad_arguments_exit_2(tmp_path):
     weightless.write_text(CYLINDERS.read_text().replace("  source: unet", "  source: oracle\n"
                                                         "  weights: missing.pt"))
     assert main([str(weightless), "--source", "unet"]) == 2  # Checked before any episode.
+
+
+def _fake_episode(scenario_path: str, seed: int, source: str | None) -> dict:
+    """An episode whose outcomes depend on the source: the oracle never fails."""
+    outcomes = ["success"] if source == "oracle" else ["no_seal", "success"]
+    if source == "heuristic":
+        outcomes = ["dropped", "unreachable", "success"]
+    summary = _summary(outcomes, 1)
+    summary.update(seed=seed, wall_time_s=0.1, detector_source=source)
+    return summary
+
+
+def test_several_sources_in_one_call_and_a_plot(monkeypatch, tmp_path):
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    out = tmp_path / "out"
+    assert main([str(CYLINDERS), "--episodes", "2", "--workers", "1", "--out", str(out),
+                 "--source", "unet", "oracle", "heuristic"]) == 0
+    report = json.loads((out / "benchmark.json").read_text())
+    assert report["sources"] == ["unet", "oracle", "heuristic"]
+    by_source = report["by_source"]
+    assert by_source["oracle"]["attempt_success_rate"] == 1.0
+    assert by_source["unet"]["outcomes"] == {"no_seal": 2, "success": 2}
+    assert by_source["heuristic"]["attempts"] == 6 and by_source["heuristic"]["seeds"] == [0, 1]
+    assert (out / "benchmark.md").read_text().count("## ") == 3
+    image = cv2.imread(str(out / "benchmark.png"))
+    assert image is not None and image.shape[1] > 600
+    assert (image < 200).any(axis=2).mean() > 0.02  # Bars, not an empty canvas.
+
+
+def test_plot_draws_intervals_and_stacks(tmp_path):
+    results = {"a": aggregate([_summary(["success", "no_seal"], 1)]),
+               "b": aggregate([_summary(["success"] * 9 + ["dropped"], 3)])}
+    assert benchmark.plot_benchmark(results, tmp_path / "p.png", title="t") > 5000
+    assert cv2.imread(str(tmp_path / "p.png")) is not None
+
+
+def test_sizes_and_out_are_checked_before_any_episode(monkeypatch, tmp_path, capsys):
+    def no_episode(*args):
+        raise AssertionError("an episode ran")
+
+    monkeypatch.setattr(benchmark, "run_episode", no_episode)
+    assert main([str(CYLINDERS), "--episodes", "100000000", "--source", "oracle"]) == 2
+    assert "at most" in capsys.readouterr().err
+    taken = tmp_path / "taken"
+    taken.write_text("a file")
+    assert main([str(CYLINDERS), "--episodes", "2", "--source", "oracle", "--out",
+                 str(taken)]) == 2
+    assert "--out" in capsys.readouterr().err
+    stale = tmp_path / "old"
+    stale.mkdir()
+    (stale / "benchmark.png").write_bytes(b"an old plot")
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    assert main([str(CYLINDERS), "--episodes", "1", "--source", "oracle", "--workers", "1",
+                 "--out", str(stale)]) == 0
+    assert (stale / "benchmark.png").read_bytes() != b"an old plot"

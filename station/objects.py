@@ -8,6 +8,7 @@ Initial poses are sampled in layers above the tote so that no two overlap at
 release.
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -597,6 +598,29 @@ def _volume(spec: ObjectSpec) -> float:
     if isinstance(spec, EllipsoidSpec):
         return 4 / 3 * math.pi * float(np.prod(spec.semi_axes))
     return spec.volume
+
+
+_SPEC_CLASSES = {cls.__name__: cls for cls in
+                 (CylinderSpec, BoxSpec, EllipsoidSpec, CapsuleSpec, MeshSpec)}
+
+
+def spec_to_dict(spec: ObjectSpec) -> dict:
+    """A JSON-ready record of a spec (its class and fields), for scene files."""
+    record = dataclasses.asdict(spec)
+    record["class"] = type(spec).__name__
+    return record
+
+
+def spec_from_dict(record: dict) -> ObjectSpec:
+    """The spec a :func:`spec_to_dict` record describes."""
+    fields = dict(record)
+    cls = _SPEC_CLASSES[fields.pop("class")]
+    for key in ("rgba", "sides", "semi_axes", "extents"):
+        if key in fields:
+            fields[key] = tuple(fields[key])
+    if "inertia" in fields:
+        fields["inertia"] = tuple(tuple(row) for row in fields["inertia"])
+    return cls(**fields)
 
 
 def sample_drop_poses(specs: list[ObjectSpec], *, tote: BinConfig, drop_height: float,

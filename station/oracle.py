@@ -201,7 +201,7 @@ class OracleCandidates(LeafSystem):
             if any(np.linalg.norm(p_W - c.p_W) < params.separation_m for c in found):
                 continue
             approach_W = _UP if self._max_tilt_deg is None else n_W
-            X_WT = RigidTransform(_rotation_with_z(-approach_W), p_W + 0.001 * approach_W)
+            X_WT = RigidTransform(rotation_with_z(-approach_W), p_W + 0.001 * approach_W)
             seal = self._tester.seal_at(query, X_WT)
             if not seal.sealed or seal.body_index != body_index:
                 continue
@@ -267,7 +267,7 @@ def _trace_down(query: QueryObject, p_WS: np.ndarray, *, depth: float, geometrie
     return None
 
 
-def _rotation_with_z(z_W: np.ndarray) -> RotationMatrix:
+def rotation_with_z(z_W: np.ndarray) -> RotationMatrix:
     """A rotation whose z axis is z_W (any x about it)."""
     z = z_W / np.linalg.norm(z_W)
     helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])

@@ -250,6 +250,13 @@ class SealTester:
             sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
         )
 
+    def normal_at(self, query: QueryObject, p_W: np.ndarray,
+                  toward_W: np.ndarray) -> np.ndarray | None:
+        """The outward normal of the object surface at p_W, seen from ``toward_W`` (a ray
+        cast back at p_W from 5 mm along it), or None when nothing is hit there."""
+        hit = self._cast(query, p_W + 0.005 * toward_W, -toward_W, 0.01)
+        return None if hit is None else hit.n_W
+
     def _is_convex_mesh(self, query: QueryObject, geometry_id: GeometryId) -> bool:
         if self._convex_ids is None:
             inspector = query.inspector()

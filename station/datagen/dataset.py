@@ -6,8 +6,10 @@
 Each scene is the scenario's clutter, sampled afresh and dropped and settled by
 physics, seen by the station's camera with its pose jittered, the light and
 the object colours varied, and the station's SR300-like depth noise (holes are
-0, as in the paper). Labels come from :mod:`station.datagen.labels` on the
-ground truth, with the scenario's suction parameters.
+0, as in the paper). Labels come from the gripper's own seal test on every
+tested pixel (:mod:`station.datagen.physics_labels`, ``--labels physics``, any
+object family), or from the cylinder-only geometric rule the shipped model was
+trained on (:mod:`station.datagen.labels`, ``--labels analytic``).
 
 Output (the format a detector trains on):
 
@@ -23,7 +25,9 @@ Output (the format a detector trains on):
   ``workspace_min_W``, ``workspace_max_W`` float64 (3,): a box from the tote's
   inner floor to 15 cm above its rim; ``seed`` int (the scene's
   ``random_seed``); ``object_poses`` float64 (N, 4, 4) X_WO and
-  ``object_specs`` float64 (N, 4) (radius, length, mass, body index).
+  ``object_specs`` float64 (N, 4) (radius, length, mass, body index; NaN radius
+  and length for other families); ``objects_json`` (a JSON string): each object's
+  spec (family, sizes, mass, mesh file), as ``station.objects.spec_to_dict``.
 
 Scene i depends only on (S, i): runs are deterministic per seed, whatever the
 number of workers, and resumable: files already there are kept, missing ones
@@ -69,7 +73,9 @@ from station.bins import workspace_box
 from station.build import StationDiagram, build_station, home_desired_state
 from station.camera import render_engine_params
 from station.datagen.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
+from station.datagen.physics_labels import label_tester, physics_mask
 from station.errors import ScenarioError
+from station.objects import spec_to_dict
 from station.scenario import Scenario, load_scenario, validate_scenario
 
 SPLITS = (("train", 0.8), ("val", 0.1), ("test", 0.1))
@@ -117,6 +123,8 @@ def vary_scenario(base: Scenario, rng: np.random.Generator, *,
     scenario = copy.deepcopy(base)
     scenario.random_seed = int(rng.integers(2**31 - 1))
     scenario.clutter.colors = [_random_color(rng) for _ in range(max(scenario.clutter.count, 1))]
+    for family in scenario.clutter.families:  # Every family draws from the random colours.
+        family.colors = []
     scenario.bin.color = [float(np.clip(c + rng.uniform(-1, 1) * variation.tote_color_jitter,
                                         0.0, 1.0)) for c in base.bin.color[:3]] + [1.0]
     X_WB = base.camera.config.X_PB.GetDeterministicValue()
@@ -161,8 +169,11 @@ def _random_lights(rng: np.random.Generator, variation: Variation) -> list[Light
     return [key, fill]
 
 
-def make_scene(base: Scenario, *, seed: int, index: int,
-               variation: Variation = Variation()) -> dict[str, np.ndarray]:
+LABEL_METHODS = ("physics", "analytic")
+
+
+def make_scene(base: Scenario, *, seed: int, index: int, variation: Variation = Variation(),
+               labels: str = "physics") -> dict[str, np.ndarray]:
     """Generates scene ``index`` of the dataset with this seed: all arrays of its file.
 
     A clutter whose simulation fails (Drake's contact geometry rarely rejects a
@@ -172,7 +183,7 @@ def make_scene(base: Scenario, *, seed: int, index: int,
         rng = np.random.default_rng([seed, index] if attempt == 0 else [seed, index, attempt])
         scenario, lights = vary_scenario(base, rng, variation=variation)
         try:
-            return _settle_and_capture(scenario, lights=lights)
+            return _settle_and_capture(scenario, lights=lights, labels=labels)
         except RuntimeError as error:
             failure = error
             print(f"note: {scene_id(index)}: the simulation failed, drawing again "
@@ -181,8 +192,8 @@ def make_scene(base: Scenario, *, seed: int, index: int,
                        f"{failure}")
 
 
-def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter]
-                        ) -> dict[str, np.ndarray]:
+def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter],
+                        labels: str = "physics") -> dict[str, np.ndarray]:
     station = build_station(scenario)
     simulator = Simulator(station)
     context = simulator.get_mutable_context()
@@ -191,7 +202,7 @@ def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter]
     _set_lights(station, context, camera=scenario.camera.config, lights=lights)
     simulator.Initialize()
     simulator.AdvanceTo(scenario.clutter.settle_time)
-    return _capture(station, context, scenario=scenario)
+    return _capture(station, context, scenario=scenario, labels=labels)
 
 
 def _set_lights(station: StationDiagram, context, *, camera: CameraConfig,
@@ -207,8 +218,13 @@ def _set_lights(station: StationDiagram, context, *, camera: CameraConfig,
                             MakeRenderEngineVtk(params))
 
 
-def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[str, np.ndarray]:
-    """Images, labels and ground truth of the station's current state."""
+def _capture(station: StationDiagram, context, *, scenario: Scenario,
+             labels: str = "physics") -> dict[str, np.ndarray]:
+    """Images, labels and ground truth of the station's current state.
+
+    ``labels``: "physics" runs the gripper's seal test per pixel (every family);
+    "analytic" is the cylinder-only geometric rule the shipped model was trained on.
+    """
     rgb = station.GetOutputPort("camera.rgb_image").Eval(context).data[:, :, :3].copy()
     depth = station.GetOutputPort("camera.depth_image").Eval(context).data[:, :, 0].copy()
     truth = station.GetOutputPort("camera.depth_image_ground_truth").Eval(context).data[:, :, 0]
@@ -221,21 +237,26 @@ def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[st
     plant = station.plant()
     plant_context = plant.GetMyContextFromRoot(context)
     handles = station.handles
-    indices = [int(body.index()) for body in handles.cylinder_bodies]
+    indices = [int(body.index()) for body in handles.object_bodies]
     poses = np.array([body.EvalPoseInWorld(plant_context).GetAsMatrix4()
-                      for body in handles.cylinder_bodies]).reshape(-1, 4, 4)
-    specs = np.array([[s.radius, s.length, s.mass, i]
-                      for s, i in zip(handles.cylinders, indices, strict=True)],
+                      for body in handles.object_bodies]).reshape(-1, 4, 4)
+    specs = np.array([[getattr(s, "radius", np.nan), getattr(s, "length", np.nan), s.mass, i]
+                      for s, i in zip(handles.objects, indices, strict=True)],
                      dtype=float).reshape(-1, 4)
     label = np.where(np.isin(render_label, indices), render_label, -1).astype(np.int32)
-    cylinders = [SceneCylinder(body_index=i, radius=s.radius, length=s.length, X_WO=X)
-                 for i, s, X in zip(indices, handles.cylinders, poses, strict=True)]
     tote = scenario.bin
-    boxes = tote_boxes(X_WT=tote.pose.GetDeterministicValue().GetAsMatrix4(),
-                       inner_size=tote.inner_size, wall_height=tote.wall_height,
-                       wall_thickness=tote.wall_thickness, floor_thickness=tote.floor_thickness)
-    mask = graspable_mask(depth=truth, label=label, K=K, X_WC=X_WC, cylinders=cylinders,
-                          boxes=boxes, params=label_params(scenario))
+    if labels == "analytic":
+        mask = _analytic_mask(handles, indices, poses, truth=truth, label=label, K=K,
+                              X_WC=X_WC, scenario=scenario)
+    else:
+        geometries_of = {i: set(plant.GetCollisionGeometriesForBody(body))
+                         for i, body in zip(indices, handles.object_bodies, strict=True)}
+        tester = label_tester(scenario.suction, label_params(scenario),
+                              {g: i for i, ids in geometries_of.items() for g in ids})
+        query = station.GetOutputPort("query_object").Eval(context)
+        mask = physics_mask(query=query, depth=truth, label=label, K=K, X_WC=X_WC,
+                            tester=tester, geometries_of=geometries_of,
+                            params=label_params(scenario), max_tilt_deg=_label_tilt(scenario))
     workspace_min, workspace_max = workspace_box(tote)
     return {"rgb": rgb.astype(np.uint8), "depth": depth.astype(np.float32),
             "depth_ground_truth": truth, "label": label, "mask": mask.astype(np.uint8),
@@ -243,7 +264,31 @@ def _capture(station: StationDiagram, context, *, scenario: Scenario) -> dict[st
             "workspace_min_W": workspace_min.astype(np.float64),
             "workspace_max_W": workspace_max.astype(np.float64),
             "seed": np.array(scenario.random_seed, dtype=np.int64),
-            "object_poses": poses.astype(np.float64), "object_specs": specs}
+            "object_poses": poses.astype(np.float64), "object_specs": specs,
+            "objects_json": np.array(json.dumps([spec_to_dict(s) for s in handles.objects]))}
+
+
+def _label_tilt(scenario: Scenario) -> float | None:
+    """How far from vertical a labelled approach may lean: the planner's, unless it only
+    approaches vertically."""
+    planner = scenario.planner
+    return None if planner.approach == "vertical" else planner.max_tilt_deg
+
+
+def _analytic_mask(handles, indices, poses, *, truth, label, K, X_WC,
+                   scenario: Scenario) -> np.ndarray:
+    """The cylinder-only geometric labels (:mod:`station.datagen.labels`)."""
+    if any(spec.family != "cylinder" for spec in handles.objects):
+        raise ScenarioError("analytic labels know cylinders only; use --labels physics",
+                            key="clutter.families")
+    cylinders = [SceneCylinder(body_index=i, radius=s.radius, length=s.length, X_WO=X)
+                 for i, s, X in zip(indices, handles.objects, poses, strict=True)]
+    tote = scenario.bin
+    boxes = tote_boxes(X_WT=tote.pose.GetDeterministicValue().GetAsMatrix4(),
+                       inner_size=tote.inner_size, wall_height=tote.wall_height,
+                       wall_thickness=tote.wall_thickness, floor_thickness=tote.floor_thickness)
+    return graspable_mask(depth=truth, label=label, K=K, X_WC=X_WC, cylinders=cylinders,
+                          boxes=boxes, params=label_params(scenario))
 
 
 # ---------------------------------------------------------------------------
@@ -263,7 +308,7 @@ class SceneStats:
 
 def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int, seed: int,
                      workers: int = 1, progress: Callable[[int, int, float], None] | None = None,
-                     note: Callable[[str], None] | None = None) -> dict:
+                     note: Callable[[str], None] | None = None, labels: str = "physics") -> dict:
     """Generates (or completes) a dataset; returns a summary of what this run made.
 
     The scenario is copied to ``out/scenario.yaml`` when the dataset begins, and
@@ -278,6 +323,9 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
         raise PerceptionError(f"expected a number of scenes >= 0, got {scenes}", key="--scenes")
     if workers < 1:
         raise PerceptionError(f"expected at least 1 worker, got {workers}", key="--workers")
+    if labels not in LABEL_METHODS:
+        raise PerceptionError(f"expected one of {', '.join(LABEL_METHODS)}, got {labels!r}",
+                              key="--labels")
     base = load_scenario(scenario_path)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -310,7 +358,7 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
 
     if len(todo) <= 1 or (workers == 1 and len(todo) <= _SCENES_PER_WORKER):
         for index in todo:
-            finished(_make_and_write(base, out=out, seed=seed, index=index))
+            finished(_make_and_write(base, out=out, seed=seed, index=index, labels=labels))
     else:
         # Each scene leaks ~15 MB of native memory (render engine and plant, not
         # reclaimed by Python), so a fresh pool serves each chunk of scenes. (Python
@@ -319,17 +367,18 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
         chunk = workers * _SCENES_PER_WORKER
         for first in range(0, len(todo), chunk):
             _run_pool(todo[first:first + chunk], workers=workers, snapshot=snapshot, out=out,
-                      seed=seed, finished=finished)
+                      seed=seed, finished=finished, labels=labels)
     wall = time.perf_counter() - start
     return _summary(stats, wall=wall, workers=workers, total=len(done), requested=scenes)
 
 
 def _run_pool(indices: list[int], *, workers: int, snapshot: Path, out: Path, seed: int,
-              finished: Callable[[SceneStats], None]) -> None:
+              finished: Callable[[SceneStats], None], labels: str) -> None:
     """Makes these scenes in a pool of spawned processes, reporting each as it is done."""
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                              initializer=_init_worker, initargs=(str(snapshot),)) as pool:
-        pending: set[Future] = {pool.submit(_work, str(out), seed, i) for i in indices}
+        pending: set[Future] = {pool.submit(_work, str(out), seed, i, labels)
+                                for i in indices}
         try:
             while pending:
                 complete, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -341,9 +390,10 @@ def _run_pool(indices: list[int], *, workers: int, snapshot: Path, out: Path, se
             raise
 
 
-def _make_and_write(base: Scenario, *, out: Path, seed: int, index: int) -> SceneStats:
+def _make_and_write(base: Scenario, *, out: Path, seed: int, index: int,
+                    labels: str = "physics") -> SceneStats:
     start = time.perf_counter()
-    arrays = make_scene(base, seed=seed, index=index)
+    arrays = make_scene(base, seed=seed, index=index, labels=labels)
     size = write_npz(out / f"{scene_id(index)}.npz", arrays)
     mask, label = arrays["mask"], arrays["label"]
     objects = int((label >= 0).sum())
@@ -360,9 +410,10 @@ def _init_worker(scenario_path: str) -> None:
     _WORKER_SCENARIO = load_scenario(scenario_path)
 
 
-def _work(out: str, seed: int, index: int) -> SceneStats:
+def _work(out: str, seed: int, index: int, labels: str) -> SceneStats:
     assert _WORKER_SCENARIO is not None
-    return _make_and_write(_WORKER_SCENARIO, out=Path(out), seed=seed, index=index)
+    return _make_and_write(_WORKER_SCENARIO, out=Path(out), seed=seed, index=index,
+                           labels=labels)
 
 
 def _check_existing_index(out: Path, *, scenario: str, seed: int) -> None:
@@ -445,10 +496,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", type=int, required=True, help="number of scenes")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    parser.add_argument("--labels", choices=LABEL_METHODS, default="physics",
+                        help="physics: the gripper's seal test per pixel, any object family "
+                        "(default); analytic: the cylinder-only rule of the shipped model")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         summary = generate_dataset(scenario_path=args.scenario, out=args.out, scenes=args.scenes,
+                                   labels=args.labels,
                                    seed=args.seed, workers=args.workers, progress=_ProgressBar(),
                                    note=lambda text: print(f"note: {text}", file=sys.stderr))
     except KeyboardInterrupt:

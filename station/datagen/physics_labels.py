@@ -1,0 +1,86 @@
+"""Graspable-region labels from the gripper's own seal test, for objects of any shape.
+
+A pixel is graspable (mask 1) iff a suction cup approaching the pixel's surface
+point (vertically, or, with ``max_tilt_deg``, along the surface normal when it
+leans up to that far from vertical, as the planner's ``auto`` approach does)
+would seal there on the pixel's object, as :class:`station.suction.SealTester` (the
+gripper's rule) decides it with small safety margins, and its approach corridor
+is free of other geometry (:func:`station.oracle.corridor_clear`, the oracle's
+test). The test runs on a grid of pixels (``stride``) and each result labels
+its cell's pixels of the same object, so the mask keeps object boundaries
+sharp.
+"""
+
+import dataclasses
+
+import numpy as np
+from pydrake.geometry import QueryObject
+from pydrake.math import RigidTransform
+
+from station.datagen.labels import LabelParams, back_project
+from station.oracle import corridor_clear, rotation_with_z
+from station.suction import SealTester, SuctionConfig
+
+# The cup's face starts this far short of the surface point (m), inside seal_distance.
+_START_GAP_M = 0.001
+
+
+def label_tester(config: SuctionConfig, params: LabelParams,
+                 geometry_to_body: dict) -> SealTester:
+    """The gripper's seal test, a little stricter by the label margins."""
+    strict = dataclasses.replace(
+        config,
+        max_seal_angle_deg=max(config.max_seal_angle_deg - params.tilt_margin_deg, 0.0),
+        max_rim_gap=config.max_rim_gap * (1.0 - params.rim_gap_margin),
+        min_radius_of_curvature_factor=(config.min_radius_of_curvature_factor
+                                        * (1.0 + params.curvature_margin)))
+    return SealTester(strict, geometry_to_body=geometry_to_body)
+
+
+def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K: np.ndarray,
+                 X_WC: np.ndarray, tester: SealTester, geometries_of: dict[int, set],
+                 params: LabelParams, stride: int = 4,
+                 max_tilt_deg: float | None = None) -> np.ndarray:
+    """The graspable mask (uint8, the image's size) of a scene.
+
+    Args:
+        query: the scene's geometry at the capture.
+        depth: ground-truth depth (m), 0 where none.
+        label: per-pixel body index of the objects, -1 elsewhere.
+        K, X_WC: the camera intrinsics and pose (4x4).
+        tester: the seal test over the objects' geometry (see :func:`label_tester`).
+        geometries_of: each object body index's collision geometry ids.
+        stride: pixels between two tested pixels, in both directions.
+        max_tilt_deg: approach along the normal up to this tilt (None: vertical only).
+    """
+    vertical_W = np.asarray(params.approach_W, dtype=float)
+    vertical_W /= np.linalg.norm(vertical_W)
+    cos_max_tilt = None if max_tilt_deg is None else np.cos(np.radians(max_tilt_deg))
+    clearance = params.cup_radius_m + params.clearance_margin_m
+    mask = np.zeros(label.shape, dtype=np.uint8)
+    height, width = label.shape
+    half = stride // 2
+    rows, cols = np.arange(half, height, stride), np.arange(half, width, stride)
+    v, u = np.meshgrid(rows, cols, indexing="ij")
+    v, u = v.ravel(), u.ravel()
+    keep = (label[v, u] >= 0) & (depth[v, u] > 0)
+    v, u = v[keep], u[keep]
+    points = back_project(depth, K=K, X_WC=X_WC, pixels=(v, u))
+    for vi, ui, p_W in zip(v, u, points, strict=True):
+        body = int(label[vi, ui])
+        approach_W = vertical_W
+        if cos_max_tilt is not None:
+            n_W = tester.normal_at(query, p_W, vertical_W)
+            if n_W is not None and cos_max_tilt <= float(n_W @ vertical_W):
+                approach_W = n_W
+        X_WT = RigidTransform(rotation_with_z(-approach_W), p_W + _START_GAP_M * approach_W)
+        seal = tester.seal_at(query, X_WT)
+        if not seal.sealed or seal.body_index != body:
+            continue
+        if not corridor_clear(query, p_W, clearance=clearance,
+                              own_geometries=geometries_of[body], direction_W=approach_W):
+            continue
+        v0, u0 = max(vi - half, 0), max(ui - half, 0)
+        cell = label[v0:vi - half + stride, u0:ui - half + stride] == body
+        mask[v0:vi - half + stride, u0:ui - half + stride][cell] = 1
+    return mask

@@ -1,6 +1,7 @@
 """The RGB-D camera: Drake's RgbdSensor plus an SR300-like depth noise model."""
 
 import copy
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -193,6 +194,10 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
         render_engine_params(camera)
     except ValueError as e:
         raise ConfigProblem("config.renderer_class", str(e)) from None
+    for key in ("clipping_near", "clipping_far", "z_near", "z_far", "fps"):
+        if not math.isfinite(getattr(camera, key)):
+            raise ConfigProblem(f"config.{key}", f"expected a finite number, got "
+                                f"{getattr(camera, key)}")
     if not 0 < camera.clipping_near < camera.clipping_far:
         raise ConfigProblem("config.clipping_near", f"expected 0 < clipping_near < "
                             f"clipping_far, got {camera.clipping_near}, {camera.clipping_far}")
@@ -222,7 +227,11 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
             f"expected a clipping and depth range that sees the tote ({nearest:.3f}.."
             f"{deepest:.3f} m from the camera), got {near:.3f}..{far:.3f} m")
     p_C = X_WC.inverse() @ (X_WT @ points_T[0])
-    color, _ = camera.MakeCameras()
+    try:
+        color, _ = camera.MakeCameras()
+    except Exception as e:  # Drake checks the intrinsics (focal, center) and raises.
+        raise ConfigProblem("config.focal", f"expected valid camera intrinsics: "
+                            f"{(str(e).splitlines() or [type(e).__name__])[0]}") from None
     intrinsics = color.core().intrinsics()
     u = intrinsics.focal_x() * p_C[0] / p_C[2] + intrinsics.center_x()
     v = intrinsics.focal_y() * p_C[1] / p_C[2] + intrinsics.center_y()

@@ -1,6 +1,7 @@
 """Replays: the default camera frames the station, and the offline HTML renders it in a real
 browser (headless chromium with software WebGL; skipped where no chromium is installed)."""
 
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -68,6 +69,13 @@ def test_the_view_frames_the_tote_the_arm_and_the_drop_bin():
         p_WT[:2] <= points.max(axis=0)[:2])
     assert p_WC[2] > p_WT[2] + 0.2
     assert 0.5 < np.linalg.norm(p_WC - p_WT) < 3.0  # The scene fills the view, not a speck.
+
+
+def test_the_replay_loads_nothing_from_the_network(replay_html):
+    html = replay_html.read_text()
+    assert "<script" in html
+    assert not re.search(r"<script[^>]*\bsrc=", html), "a script is loaded, not embedded"
+    assert not re.search(r"<link[^>]*\bhref=[\"']?https?:", html), "a stylesheet is fetched"
 
 
 def test_a_port_that_is_not_a_station_gives_no_view():

@@ -179,6 +179,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     simulator.Initialize()
     station_context = station.GetMyContextFromRoot(simulator.get_context())
     _check_frame(station, station_context, scenario_path=scenario_path)
+    simulator.ResetStatistics()  # --realtime paces from here, after the first render.
 
     settle = scenario.clutter.settle_time
     end = settle + scenario.simulation_duration

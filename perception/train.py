@@ -50,7 +50,7 @@ from perception.inference import PRECISIONS, resolve_precision
 from perception.unet import SuctionUNet, atomic_torch_save, count_parameters, save_weights
 
 ALPHA = {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
-OPTIMISER = "Adam lr {lr:g}, ExponentialLR gamma {decay:g} per epoch, weight decay {wd:g}"
+OPTIMISER = "Adam (fused) lr {lr:g}, ExponentialLR gamma {decay:g} per epoch, weight decay {wd:g}"
 
 
 @dataclass
@@ -191,8 +191,10 @@ def train(config: TrainConfig) -> dict:
     generator = torch.Generator().manual_seed(config.seed)
     model = SuctionUNet(MODES[config.mode], config.width).to(
         memory_format=torch.channels_last)
+    # fused: one kernel for Adam's update (at width 1.0 the per-tensor ops took about a
+    # fifth of a bf16 step).
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr,
-                                 weight_decay=config.weight_decay)
+                                 weight_decay=config.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
     history: list[dict] = []
     start_epoch = 0

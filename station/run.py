@@ -107,7 +107,8 @@ class StopOnSignal:
         return self.signum is not None
 
 
-def prepare_out(out: Path, *, replay_name: str | None) -> None:
+def prepare_out(out: Path, *, replay_name: str | None, scenario_path: str | None = None
+                ) -> None:
     """Checks the output directory before anything is built, and clears the outputs an
     earlier run left there (so an old replay never sits beside a new ``--no-replay`` run).
 
@@ -129,7 +130,7 @@ def prepare_out(out: Path, *, replay_name: str | None) -> None:
     if replay_name is not None and not (out / replay_name).resolve().is_relative_to(
             out.resolve()):
         raise ScenarioError(f"expected the replay inside --out, but {replay_name!r} leads "
-                            f"outside {where}", key="replay.path")
+                            f"outside {where}", path=scenario_path, key="replay.path")
     stale = set(OUTPUT_FILES) | {"replay.html"}
     try:  # What the earlier run's summary says it wrote, if it stays inside out.
         files = json.loads((out / "summary.json").read_text()).get("files", {})
@@ -156,7 +157,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     to wall time. When ``stop_requested()`` turns true the run stops at the next step and
     writes what it has, with ``stopped: interrupted``.
     """
-    prepare_out(out, replay_name=scenario.replay.path if replay else None)
+    prepare_out(out, replay_name=scenario.replay.path if replay else None,
+                scenario_path=str(scenario_path))
     builder = DiagramBuilder()
     station: StationDiagram = builder.AddSystem(build_station(scenario))
     supervisor = add_pick_and_place(builder, station, scenario)

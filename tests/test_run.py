@@ -158,3 +158,17 @@ def test_every_option_has_help_with_its_default(module, capsys):
     assert options
     for entry in options:
         assert "(default:" in entry, f"{module}: {entry}"
+
+
+def test_replay_path_through_a_link_out_of_out_is_refused(write_scenario, tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "escape").symlink_to(elsewhere, target_is_directory=True)
+    scenario = write_scenario("replay:\n  path: escape/replay.html\n")
+    assert main([str(scenario), "--out", str(out), "--duration", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "replay.path" in err[0] and "outside" in err[0]
+    assert str(scenario) in err[0]
+    assert not list(elsewhere.iterdir())

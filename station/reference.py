@@ -104,7 +104,7 @@ def collect_sections() -> list[Section]:
 def _dataclass_keys(obj: typing.Any, *, prefix: str) -> list[Key]:
     cls = type(obj)
     hints = typing.get_type_hints(cls)
-    notes = _field_notes(cls)
+    notes, units = _field_comments(cls)
     keys = []
     for f in dataclasses.fields(cls):
         if f.name.startswith("_"):
@@ -117,7 +117,8 @@ def _dataclass_keys(obj: typing.Any, *, prefix: str) -> list[Key]:
         elif _is_drake_struct(value):
             keys += _drake_keys(value, prefix=key)
         else:
-            keys.append(_leaf_key(key, hints[f.name], value, notes.get(f.name, "")))
+            keys.append(_leaf_key(key, hints[f.name], value, notes.get(f.name, ""),
+                                  units.get(f.name, "")))
             if item is not None:  # A list of sections: the keys of each item.
                 keys += _dataclass_keys(item(), prefix=f"{key}[]")
     return keys
@@ -138,9 +139,10 @@ def _drake_keys(obj: typing.Any, *, prefix: str) -> list[Key]:
             for f in type(obj).__fields__]
 
 
-def _leaf_key(key: str, annotation: typing.Any, value: typing.Any, note: str) -> Key:
+def _leaf_key(key: str, annotation: typing.Any, value: typing.Any, note: str,
+              unit: str = "") -> Key:
     description, valid = _split_valid(note)
-    unit = _unit(key.rsplit(".", 1)[-1], description)
+    unit = unit or _unit(key.rsplit(".", 1)[-1], description)
     if description == unit:
         description = ""
     return Key(key, _type_name(annotation), _default_text(value), unit=unit,
@@ -191,11 +193,18 @@ def _default_text(value: typing.Any) -> str:
     return re.sub(r"array\((\[[^\]]*\])\)", r"\1", repr(value))
 
 
-def _unit(name: str, description: str) -> str:
+def _unit_group(description: str) -> list[str]:
+    """The units a description names in parentheses: ``(m)``, ``(N·m/rad, N·m·s/rad)``."""
     for group in re.findall(r"\(([^()]*)\)", description):
         parts = [p.strip() for p in group.split(",")]
         if parts and all(p in _UNITS for p in parts):
-            return ", ".join(parts)
+            return parts
+    return []
+
+
+def _unit(name: str, description: str) -> str:
+    if parts := _unit_group(description):
+        return ", ".join(parts)
     head = re.split(r"[,;]", description, maxsplit=1)[0].strip()
     if head in _UNITS:
         return head
@@ -218,11 +227,19 @@ def _first_line(doc: str | None) -> str:
 def _field_notes(cls: type) -> dict[str, str]:
     """Each field's comment (the lines above it and the end of its line) or its entry in the
     class docstring's ``Attributes:``."""
+    return _field_comments(cls)[0]
+
+
+def _field_comments(cls: type) -> tuple[dict[str, str], dict[str, str]]:
+    """The fields' notes (see :func:`_field_notes`), and the units of fields that share one
+    comment above them: ``# PD gains (N·m/rad, N·m·s/rad)`` over ``kp`` and ``kd`` gives
+    each its own unit, in order."""
     notes = _docstring_attributes(cls.__doc__ or "")
+    units: dict[str, str] = {}
     try:
         lines, _ = inspect.getsourcelines(cls)
     except (OSError, TypeError):
-        return notes
+        return notes, units
     source = textwrap.dedent("".join(lines))
     comments = {}  # line number -> comment text
     for token in tokenize.generate_tokens(io.StringIO(source).readline):
@@ -230,20 +247,31 @@ def _field_notes(cls: type) -> dict[str, str]:
             comments[token.start[0]] = (token.start[1], token.string.lstrip("#").strip())
     code_lines = source.splitlines()
     (class_node,) = ast.parse(source).body
+    group: tuple[str, list[str], int] | None = None  # (note, units, line after the last)
     for node in class_node.body:
         if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            group = None
             continue
+        name = node.target.id
         above = []
         line = node.lineno - 1
         while line in comments and code_lines[line - 1].lstrip().startswith("#"):
             above.insert(0, comments[line][1])
             line -= 1
         trailing = comments.get(node.end_lineno, (0, ""))[1]
-        if not code_lines[node.end_lineno - 1].lstrip().startswith("#"):
-            text = " ".join(above + ([trailing] if trailing else []))
-            if text:
-                notes[node.target.id] = text
-    return notes
+        text = " ".join(above + ([trailing] if trailing else []))
+        if not text and group is not None and node.lineno == group[2] and group[1]:
+            notes[name], units[name] = group[0], group[1].pop(0)
+            group = (group[0], group[1], node.end_lineno + 1)
+            continue
+        group = None
+        if text:
+            notes[name] = text
+            parts = _unit_group(text)
+            if above and len(parts) > 1:
+                units[name] = parts.pop(0)
+                group = (text, parts, node.end_lineno + 1)
+    return notes, units
 
 
 def _docstring_attributes(doc: str) -> dict[str, str]:

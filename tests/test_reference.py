@@ -59,6 +59,9 @@ def test_rows_carry_type_default_unit_and_range():
     assert "0..1" in rows["camera.depth_noise.dropout_fraction"].valid
     assert rows["drop_bin.pose"].default.startswith("translation [0, 0.34, 0]")
     assert rows["plant_config.time_step"].default == str(Scenario().plant_config.time_step)
+    # One comment over kp and kd, "(N·m/rad, N·m·s/rad)": a unit each, in order.
+    assert (rows["robot.kp"].unit, rows["robot.kd"].unit) == ("N·m/rad", "N·m·s/rad")
+    assert rows["planner.vertical_cone_deg"].description == ""  # Not the approach's.
 
 
 def _example_check(config: typing.Any) -> None:

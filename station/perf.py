@@ -129,6 +129,16 @@ def main(argv: list[str] | None = None) -> int:
         raise UserError(f"expected --seeds in 1..{MAX_SEEDS} and --counts in 1..{MAX_COUNT} "
                         f"(a settling run takes minutes past that), got --seeds {args.seeds} "
                         f"--counts {' '.join(map(str, args.counts))}", path=args.scenario)
+    try:
+        _print_figures(args)
+    except KeyboardInterrupt:  # Ctrl-C: the rows printed so far stay; no traceback.
+        print("\ninterrupted by SIGINT", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _print_figures(args: argparse.Namespace) -> None:
+    """Measures and prints the table, one row at a time."""
     base = load_scenario(args.scenario)
     print(f"| figure | value ({args.scenario}, seeds 0..{args.seeds - 1}) |\n|---|---|")
     for count in args.counts:
@@ -151,7 +161,6 @@ def main(argv: list[str] | None = None) -> int:
     rate = replay_bytes_per_second(base)
     print(f"| replay size per simulated second ({base.replay.frames_per_second:g} fps) | "
           f"{rate / 1e3:.0f} kB/s |")
-    return 0
 
 
 if __name__ == "__main__":

@@ -194,3 +194,12 @@ def test_weights_error_does_not_pass_on_torchs_advice(tmp_path):
     message = str(info.value)
     assert "cannot read weights" in message and str(path) in message and "\n" not in message
     assert "weights_only" not in message and "trusted" not in message.lower()
+
+
+def test_perf_sizes_are_bounded(capsys):
+    from station import perf
+
+    assert perf.main([str(CYLINDERS), "--counts", "100000"]) == 2
+    assert perf.main([str(CYLINDERS), "--seeds", "0"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and all("--counts in 1..100" in line for line in lines)

@@ -98,7 +98,7 @@ class _Float32Conv(nn.Module):
 
     def __init__(self, conv: nn.Conv2d):
         super().__init__()
-        self.conv = conv.float()
+        self.conv = conv
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", enabled=False):
@@ -121,9 +121,12 @@ class InferenceModel:
         if self.bf16:
             # What autocast would cast on every call, cast once (bit-identical, and
             # about 40% faster at width 1.0 than re-casting 2 M weights per frame).
-            self.model = self.model.to(torch.bfloat16)
+            for name in _FOLDED_BLOCKS:
+                getattr(self.model, name).to(torch.bfloat16)
             if self.float32_head:
-                self.model.conv9 = _Float32Conv(self.model.conv9)
+                self.model.conv9 = _Float32Conv(self.model.conv9)  # float32 weights kept
+            else:
+                self.model.conv9.to(torch.bfloat16)
 
     @property
     def bf16(self) -> bool:

@@ -131,7 +131,9 @@ def test_auto_resolves_to_bfloat16_where_supported(shipped):
     assert seen == [torch.bfloat16]  # the convs really run in bf16
     assert out.dtype == torch.float32
     assert fast.model.conv2[0].weight.dtype == torch.bfloat16
-    assert fast.model.conv9.conv.weight.dtype == torch.float32  # the float32 head
+    assert fast.model.conv9.conv.weight.dtype == torch.float32  # the float32 head,
+    torch.testing.assert_close(fast.model.conv9.conv.weight, shipped.conv9.weight,
+                               rtol=0, atol=0)  # never rounded to bf16
 
 
 def test_compare_precisions_reports_agreement(shipped, scenes):

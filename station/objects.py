@@ -104,12 +104,6 @@ def check_clutter_config(config: ClutterConfig, *, tote: BinConfig,
             raise ConfigProblem(f"families[{i}].{problem.key}", problem.message) from None
     if config.families and not sum(f.share for f in config.families) > 0:
         raise ConfigProblem("families", "expected at least one family with a share > 0")
-    packed, holds = packed_volume(config), tote_volume(tote)
-    if packed > holds:
-        raise ConfigProblem("count", f"expected clutter that fits in the tote: {config.count} "
-                            f"objects pack to about {packed * 1e3:.1f} L, the tote holds "
-                            f"{holds * 1e3:.1f} L up to its rim (lower the count or enlarge "
-                            "bin.inner_size / bin.wall_height)")
     value_range("radius_range", config.radius_range, low=1e-3)
     value_range("length_range", config.length_range, low=1e-3)
     value_range("mass_range", config.mass_range, low=1e-4)
@@ -124,6 +118,12 @@ def check_clutter_config(config: ClutterConfig, *, tote: BinConfig,
     if 2 * config.radius_range[1] > min(tote.inner_size):
         raise ConfigProblem("radius_range", f"expected cylinders narrower than the tote "
                             f"{tote.inner_size}, got a radius up to {config.radius_range[1]}")
+    packed, holds = packed_volume(config), tote_volume(tote)
+    if packed > holds:
+        raise ConfigProblem("count", f"expected clutter that fits in the tote: {config.count} "
+                            f"objects pack to about {packed * 1e3:.1f} L, the tote holds "
+                            f"{holds * 1e3:.1f} L up to its rim (lower the count or enlarge "
+                            "bin.inner_size / bin.wall_height)")
 
 
 # Loose random packing of rigid objects fills about this fraction of the volume they take.

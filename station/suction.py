@@ -468,6 +468,10 @@ class SuctionGripper(LeafSystem):
         """Returns the configuration this gripper was built with."""
         return self._config
 
+    def seal_tester(self) -> SealTester:
+        """The seal test this gripper runs (its rules, on its object bodies)."""
+        return self._tester
+
     def max_holding_force(self) -> float:
         """Returns Δp · A (N): the pull at full vacuum and contact."""
         return self._max_force

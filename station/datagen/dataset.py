@@ -256,7 +256,7 @@ def _capture(station: StationDiagram, context, *, scenario: Scenario,
         query = station.GetOutputPort("query_object").Eval(context)
         mask = physics_mask(query=query, depth=truth, label=label, K=K, X_WC=X_WC,
                             tester=tester, geometries_of=geometries_of,
-                            params=label_params(scenario), max_tilt_deg=_label_tilt(scenario))
+                            params=label_params(scenario), max_tilt_deg=label_tilt(scenario))
     workspace_min, workspace_max = workspace_box(tote)
     return {"rgb": rgb.astype(np.uint8), "depth": depth.astype(np.float32),
             "depth_ground_truth": truth, "label": label, "mask": mask.astype(np.uint8),
@@ -268,7 +268,7 @@ def _capture(station: StationDiagram, context, *, scenario: Scenario,
             "objects_json": np.array(json.dumps([spec_to_dict(s) for s in handles.objects]))}
 
 
-def _label_tilt(scenario: Scenario) -> float | None:
+def label_tilt(scenario: Scenario) -> float | None:
     """How far from vertical a labelled approach may lean: the planner's, unless it only
     approaches vertically."""
     planner = scenario.planner

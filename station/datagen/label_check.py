@@ -53,10 +53,15 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from perception.errors import PerceptionError, cli_entry
 from perception.scene_files import SCENARIO_SNAPSHOT, read_scene, write_text
+from station.datagen.dataset import label_tilt
 from station.datagen.labels import back_project
-from station.objects import CylinderSpec, bin_sdf, cylinder_sdf
+from station.datagen.physics_labels import label_approach
+from station.objects import CylinderSpec, bin_sdf, object_sdf, spec_from_dict
+from station.oracle import rotation_with_z
 from station.scenario import Scenario, load_scenario
 from station.suction import SuctionGripper
+
+_UP = np.array([0.0, 0.0, 1.0])
 
 APPROACH_HEIGHT_M = 0.05  # the cup starts this far above the point
 OVERSHOOT_M = 0.008  # and is driven this far past the surface
@@ -82,13 +87,20 @@ class TrialResult:
     held: bool  # the cup held that body at the end
     success: bool
     seconds: float  # wall time of the trial
+    family: str = "cylinder"  # the object's family
+    approach_tilt_deg: float = 0.0  # of the cup's approach from vertical
 
 
 class SuctionRig:
-    """The tote, a scene's cylinders at saved poses, and a cup on x-y-z slides."""
+    """The tote, a scene's objects at saved poses, and a cup on x-y-z slides.
+
+    The slides move in a frame A whose z is ``approach_W`` (vertical by default), so
+    the cup comes in along -approach_W, as a tilted approach of the planner does.
+    """
 
     def __init__(self, scenario: Scenario, *, object_poses: np.ndarray,
-                 object_specs: np.ndarray):
+                 object_specs: np.ndarray, objects: list[dict] | None = None,
+                 approach_W: np.ndarray = _UP):
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
         parser = Parser(plant)
@@ -97,15 +109,23 @@ class SuctionRig:
                          scenario.bin.pose.GetDeterministicValue())
         self._bodies: dict[int, RigidBody] = {}
         self._poses: dict[int, RigidTransform] = {}
+        self.families: dict[int, str] = {}
         for i, (X_WO, (radius, length, mass, body_index)) in enumerate(
                 zip(object_poses, object_specs, strict=True)):
-            spec = CylinderSpec(name=f"cylinder_{i:02d}", radius=float(radius),
-                                length=float(length), mass=float(mass), rgba=(0.5, 0.5, 0.5, 1))
+            if objects is not None:
+                spec = spec_from_dict(objects[i])
+            else:  # A scene of an older generator: cylinders only.
+                spec = CylinderSpec(name=f"cylinder_{i:02d}", radius=float(radius),
+                                    length=float(length), mass=float(mass),
+                                    rgba=(0.5, 0.5, 0.5, 1))
             (instance,) = parser.AddModelsFromString(
-                cylinder_sdf(spec, friction=scenario.clutter.friction), "sdf")
+                object_sdf(spec, friction=scenario.clutter.friction), "sdf")
             self._bodies[int(body_index)] = plant.GetBodyByName(spec.name, instance)
             self._poses[int(body_index)] = RigidTransform(np.asarray(X_WO))
-        self._tool, tip = _add_tool(plant, cup_radius=scenario.suction.cup_diameter / 2)
+            self.families[int(body_index)] = spec.family
+        self._R_WA = rotation_with_z(np.asarray(approach_W, dtype=float))
+        self._tool, tip = _add_tool(plant, cup_radius=scenario.suction.cup_diameter / 2,
+                                    R_WA=self._R_WA)
         plant.Finalize()
 
         gripper = builder.AddSystem(SuctionGripper(
@@ -125,18 +145,30 @@ class SuctionRig:
         self._diagram = builder.Build()
         self._plant = plant
         self._gripper = gripper
+        self._scene_graph = scene_graph
+
+    def surface_normal(self, p_W: np.ndarray) -> np.ndarray | None:
+        """The outward normal of the objects' surface at p_W (seen from above)."""
+        context = self._diagram.CreateDefaultContext()
+        plant_context = self._plant.GetMyMutableContextFromRoot(context)
+        for index, body in self._bodies.items():
+            self._plant.SetFreeBodyPose(plant_context, body, self._poses[index])
+        query = self._scene_graph.get_query_output_port().Eval(
+            self._scene_graph.GetMyContextFromRoot(context))
+        return self._gripper.seal_tester().normal_at(query, np.asarray(p_W, dtype=float), _UP)
 
     def trial(self, p_W: np.ndarray, body_index: int) -> tuple[float, bool]:
-        """Sucks vertically at p_W; returns (rise of the body (m), held by the cup at the end)."""
-        p_W = np.asarray(p_W, dtype=float)
-        top = p_W[2] + APPROACH_HEIGHT_M
-        bottom = p_W[2] - OVERSHOOT_M
+        """Sucks at p_W along the rig's approach; returns (rise of the body (m), held by the
+        cup at the end)."""
+        p_A = self._R_WA.inverse() @ np.asarray(p_W, dtype=float)
+        top = p_A[2] + APPROACH_HEIGHT_M
+        bottom = p_A[2] - OVERSHOOT_M
         t_down = (top - bottom) / _SPEED
         t_lift = LIFT_M / _SPEED
         times = np.array([0.0, t_down, t_down + _SEAL_WAIT_S, t_down + _SEAL_WAIT_S + t_lift,
                           t_down + _SEAL_WAIT_S + t_lift + HOLD_S])
         z = [top, bottom, bottom, bottom + LIFT_M, bottom + LIFT_M]
-        knots = np.array([[p_W[0]] * 5, [p_W[1]] * 5, z])
+        knots = np.array([[p_A[0]] * 5, [p_A[1]] * 5, z])
         self._profile.UpdateTrajectory(PiecewisePolynomial.FirstOrderHold(times, knots))
 
         context = self._diagram.CreateDefaultContext()
@@ -144,7 +176,7 @@ class SuctionRig:
         for index, body in self._bodies.items():
             self._plant.SetFreeBodyPose(plant_context, body, self._poses[index])
         self._plant.SetPositions(plant_context, self._tool.model_instance(),
-                                 [p_W[0], p_W[1], top])
+                                 [p_A[0], p_A[1], top])
         body = self._bodies[int(body_index)]
         z_before = body.EvalPoseInWorld(plant_context).translation()[2]
         simulator = Simulator(self._diagram, context)
@@ -156,24 +188,28 @@ class SuctionRig:
         return float(z_after - z_before), bool(held)
 
 
-def _add_tool(plant: MultibodyPlant, *, cup_radius: float):
-    """A cup and stem on prismatic x, y, z joints with PD actuators; gravity off for it.
+def _add_tool(plant: MultibodyPlant, *, cup_radius: float, R_WA: RotationMatrix):
+    """A cup and stem on prismatic x, y, z joints of frame A (A's z: the approach) with PD
+    actuators; gravity off for it.
 
-    Returns the tool body and its suction_tip frame (on the cup face, z down).
+    Returns the tool body and its suction_tip frame (on the cup face, z along -z_A).
     """
     instance = plant.AddModelInstance("suction_rig")
-    parent = plant.world_body()
+    frame_A = plant.AddFrame(FixedOffsetFrame("approach", plant.world_frame(),
+                                              RigidTransform(R_WA)))
+    parent_frame = frame_A
     tool = None
     for name, axis in (("x", [1.0, 0.0, 0.0]), ("y", [0.0, 1.0, 0.0]), ("z", [0.0, 0.0, 1.0])):
         mass = _TOOL_MASS if name == "z" else 0.05
         body = plant.AddRigidBody(f"slide_{name}" if name != "z" else "tool", instance,
                                   SpatialInertia.SolidCylinderWithMass(mass, 0.01, 0.06,
                                                                        [0.0, 0.0, 1.0]))
-        joint = plant.AddJoint(PrismaticJoint(name, parent.body_frame(), body.body_frame(),
+        joint = plant.AddJoint(PrismaticJoint(name, parent_frame, body.body_frame(),
                                               axis, damping=0.0))
         actuator = plant.AddJointActuator(name, joint)
         actuator.set_controller_gains(PdControllerGains(p=_GAINS[name][0], d=_GAINS[name][1]))
-        parent = tool = body
+        parent_frame = body.body_frame()
+        tool = body
     plant.set_gravity_enabled(instance, False)
     cup = ProximityProperties()
     # Rigid hydroelastic cup and stem against the compliant cylinders: under the full
@@ -216,15 +252,23 @@ def sample_pixels(scene: dict[str, np.ndarray], *, positives: int, negatives: in
 
 def check_scene(scenario: Scenario, scene: dict[str, np.ndarray], *, file: str,
                 pixels: Sequence[tuple[int, int, bool]]) -> list[TrialResult]:
-    """Runs one vertical suction trial per pixel in a rig rebuilt from the scene."""
+    """Runs one suction trial per pixel in a rig rebuilt from the scene, the cup coming in
+    as the labels assume (along the normal within the planner's tilt, else vertically)."""
     if not pixels:
         return []
     for key in ("object_poses", "object_specs"):
         if key not in scene:
             raise PerceptionError("missing array (made by an older generator?)", path=file,
                                   key=key)
-    rig = SuctionRig(scenario, object_poses=scene["object_poses"],
-                     object_specs=scene["object_specs"])
+    objects = json.loads(str(scene["objects_json"])) if "objects_json" in scene else None
+
+    def rig_for(approach_W: np.ndarray) -> SuctionRig:
+        return SuctionRig(scenario, object_poses=scene["object_poses"],
+                          object_specs=scene["object_specs"], objects=objects,
+                          approach_W=approach_W)
+
+    vertical = rig_for(_UP)
+    max_tilt = label_tilt(scenario) if objects is not None else None
     truth = scene.get("depth_ground_truth", scene["depth"])
     results = []
     for v, u, positive in pixels:
@@ -232,11 +276,17 @@ def check_scene(scenario: Scenario, scene: dict[str, np.ndarray], *, file: str,
                               pixels=(np.array([v]), np.array([u])))
         body_index = int(scene["label"][v, u])
         start = time.perf_counter()
+        approach_W = label_approach(vertical.surface_normal(p_W), vertical_W=_UP,
+                                    max_tilt_deg=max_tilt)
+        tilt = math.degrees(math.acos(min(1.0, float(approach_W @ _UP))))
+        rig = vertical if tilt < 1e-6 else rig_for(approach_W)
         rise, held = rig.trial(p_W, body_index)
         results.append(TrialResult(file=file, pixel=(v, u), body_index=body_index,
                                    positive=positive, rise_m=round(rise, 4), held=held,
                                    success=held and rise >= SUCCESS_RISE_M,
-                                   seconds=round(time.perf_counter() - start, 3)))
+                                   seconds=round(time.perf_counter() - start, 3),
+                                   family=vertical.families.get(body_index, "cylinder"),
+                                   approach_tilt_deg=round(tilt, 2)))
     return results
 
 
@@ -319,6 +369,8 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
             for part in pool.map(_check_job, jobs):
                 report(part)
     summary = agreement(results)
+    summary["families"] = {family: agreement([r for r in results if r.family == family])
+                           for family in sorted({r.family for r in results})}
     summary.update({"trials": len(results), "scenes": len(plan), "seed": seed,
                     "wall_s": round(time.perf_counter() - start, 1),
                     "s_per_trial": round(float(np.mean([r.seconds for r in results])), 3)

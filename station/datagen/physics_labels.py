@@ -13,6 +13,7 @@ sharp.
 
 import dataclasses
 
+import cv2
 import numpy as np
 from pydrake.geometry import QueryObject
 from pydrake.math import RigidTransform
@@ -23,23 +24,43 @@ from station.suction import SealTester, SuctionConfig
 
 # The cup's face starts this far short of the surface point (m), inside seal_distance.
 _START_GAP_M = 0.001
+# The labels' lip is this much wider than the cup's (m).
+_LIP_MARGIN_M = 0.0015
 
 
 def label_tester(config: SuctionConfig, params: LabelParams,
                  geometry_to_body: dict) -> SealTester:
-    """The gripper's seal test, a little stricter by the label margins."""
+    """The gripper's seal test, a little stricter by the label margins: tilt, rim gap and
+    curvature, and a lip wider by ``_LIP_MARGIN_M`` so that a label stays clear of an edge
+    that the pushing cup could slide over."""
+    radius = config.cup_diameter / 2
     strict = dataclasses.replace(
         config,
+        cup_diameter=config.cup_diameter + 2 * _LIP_MARGIN_M,
         max_seal_angle_deg=max(config.max_seal_angle_deg - params.tilt_margin_deg, 0.0),
         max_rim_gap=config.max_rim_gap * (1.0 - params.rim_gap_margin),
-        min_radius_of_curvature_factor=(config.min_radius_of_curvature_factor
-                                        * (1.0 + params.curvature_margin)))
+        # The wider lip must not tighten the curvature rule beyond the margin: the
+        # factor is per cup radius.
+        min_radius_of_curvature_factor=max(1.0, config.min_radius_of_curvature_factor
+                                           * (1.0 + params.curvature_margin) * radius
+                                           / (radius + _LIP_MARGIN_M)))
     return SealTester(strict, geometry_to_body=geometry_to_body)
+
+
+def label_approach(n_W: np.ndarray | None, *, vertical_W: np.ndarray,
+                   max_tilt_deg: float | None) -> np.ndarray:
+    """The direction a labelled cup comes from: along the surface normal when it leans at
+    most ``max_tilt_deg`` from vertical, else (or with None) vertically."""
+    if max_tilt_deg is None or n_W is None:
+        return vertical_W
+    if float(n_W @ vertical_W) >= np.cos(np.radians(max_tilt_deg)):
+        return n_W
+    return vertical_W
 
 
 def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K: np.ndarray,
                  X_WC: np.ndarray, tester: SealTester, geometries_of: dict[int, set],
-                 params: LabelParams, stride: int = 4,
+                 params: LabelParams, stride: int | None = None,
                  max_tilt_deg: float | None = None) -> np.ndarray:
     """The graspable mask (uint8, the image's size) of a scene.
 
@@ -50,15 +71,16 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
         K, X_WC: the camera intrinsics and pose (4x4).
         tester: the seal test over the objects' geometry (see :func:`label_tester`).
         geometries_of: each object body index's collision geometry ids.
-        stride: pixels between two tested pixels, in both directions.
+        stride: pixels between two tested pixels, in both directions (default: a
+            quarter of a 640-pixel-wide image's 4, so about 160 tests across any image).
         max_tilt_deg: approach along the normal up to this tilt (None: vertical only).
     """
     vertical_W = np.asarray(params.approach_W, dtype=float)
     vertical_W /= np.linalg.norm(vertical_W)
-    cos_max_tilt = None if max_tilt_deg is None else np.cos(np.radians(max_tilt_deg))
     clearance = params.cup_radius_m + params.clearance_margin_m
     mask = np.zeros(label.shape, dtype=np.uint8)
     height, width = label.shape
+    stride = stride or max(1, round(width / 160))
     half = stride // 2
     rows, cols = np.arange(half, height, stride), np.arange(half, width, stride)
     v, u = np.meshgrid(rows, cols, indexing="ij")
@@ -68,11 +90,8 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
     points = back_project(depth, K=K, X_WC=X_WC, pixels=(v, u))
     for vi, ui, p_W in zip(v, u, points, strict=True):
         body = int(label[vi, ui])
-        approach_W = vertical_W
-        if cos_max_tilt is not None:
-            n_W = tester.normal_at(query, p_W, vertical_W)
-            if n_W is not None and cos_max_tilt <= float(n_W @ vertical_W):
-                approach_W = n_W
+        approach_W = label_approach(tester.normal_at(query, p_W, vertical_W),
+                                    vertical_W=vertical_W, max_tilt_deg=max_tilt_deg)
         X_WT = RigidTransform(rotation_with_z(-approach_W), p_W + _START_GAP_M * approach_W)
         seal = tester.seal_at(query, X_WT)
         if not seal.sealed or seal.body_index != body:
@@ -83,4 +102,7 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
         v0, u0 = max(vi - half, 0), max(ui - half, 0)
         cell = label[v0:vi - half + stride, u0:ui - half + stride] == body
         mask[v0:vi - half + stride, u0:ui - half + stride][cell] = 1
-    return mask
+    # A cell's pixels lie up to half a cell from the tested one: keep only the pixels whose
+    # neighbourhood of that size is positive too, so no label spills over an edge.
+    kernel = np.ones((stride + 1, stride + 1), np.uint8)
+    return cv2.erode(mask, kernel) if stride > 1 else mask

@@ -79,14 +79,14 @@ class FirstCaptureUnreachable(LeafSystem):
 
 
 def test_a_failed_attempt_does_not_stop_the_episode(short_scenario, tmp_path, monkeypatch):
-    real_source = controller._add_candidate_source
+    real_source = controller.add_candidate_source
 
     def failing_first(builder, station, scenario):
         wrapper = builder.AddSystem(FirstCaptureUnreachable())
         builder.Connect(real_source(builder, station, scenario), wrapper.get_input_port())
         return wrapper.get_output_port()
 
-    monkeypatch.setattr(controller, "_add_candidate_source", failing_first)
+    monkeypatch.setattr(controller, "add_candidate_source", failing_first)
     scenario = load_scenario(short_scenario)
     scenario.detector.source = "oracle"
     summary = run(scenario, scenario_path=str(short_scenario), out=tmp_path, replay=False,

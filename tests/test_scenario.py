@@ -80,7 +80,8 @@ def test_wrong_type(write_scenario):
 
 @pytest.mark.parametrize("text, key, words", [
     ("clutter:\n  mass_range: [-0.1, 0.1]\n", "clutter.mass_range", ">="),
-    ("clutter:\n  count: -1\n", "clutter.count", ">= 0"),
+    ("clutter:\n  count: -1\n", "clutter.count", "0..200"),
+    ("clutter:\n  count: 60\n", "clutter.count", "fits in the tote"),
     ("clutter:\n  radius_range: [0.04, 0.02]\n", "clutter.radius_range", "min <= max"),
     ("clutter:\n  length_range: [0.1]\n", "clutter.length_range", "[min, max]"),
     ("bin:\n  pose:\n    translation: [1.5, 0.0, 0.0]\n", "bin.pose", "reach"),

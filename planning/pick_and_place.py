@@ -91,9 +91,12 @@ class PlannerConfig:
     # (needs the supervisor's camera); otherwise after the release, at the drop pose.
     capture_during_carry: bool = True
     view_margin_m: float = 0.01  # added to the arm's bounding boxes (tracking lag)
-    # Timing of the straight descend and lift lines: "toppra", "trapezoid" or "fastest"
-    # (both, the shorter kept; costs the trapezoid's time on top).
+    # Timing of the straight lift lines: "toppra", "trapezoid" or "fastest" (both, the
+    # shorter kept; costs the trapezoid's time on top).
     line_retime: str = "toppra"
+    # The same for the descend into the clutter. Default trapezoid: with Toppra's faster
+    # descend the oracle benchmark had more no-seals (7 against 4 in 107 attempts).
+    descend_retime: str = "trapezoid"
     # Moves through via points without stopping (Toppra); False: stop at each via.
     smooth_moves: bool = True
     max_candidates_tried: int = 6  # per capture, best first
@@ -183,9 +186,11 @@ class PickAndPlaceSupervisor(LeafSystem):
                  home_q: np.ndarray, start_time_s: float, config: PlannerConfig | None = None,
                  task: TaskConfig | None = None, camera: CameraView | None = None):
         super().__init__()
-        if config is not None and config.line_retime not in ("toppra", "trapezoid", "fastest"):
-            raise ValueError(f"PlannerConfig.line_retime: expected toppra, trapezoid or "
-                             f"fastest, got {config.line_retime!r}")
+        for key in ("line_retime", "descend_retime"):
+            value = getattr(config or PlannerConfig(), key)
+            if value not in ("toppra", "trapezoid", "fastest"):
+                raise ValueError(f"PlannerConfig.{key}: expected toppra, trapezoid or "
+                                 f"fastest, got {value!r}")
         self._camera = camera
         self._plant = plant
         self._robot = robot
@@ -617,7 +622,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             self._ik, self._planning_context,
             p_start_W=candidate.p_W - config.pregrasp_standoff_m * z_W, p_end_W=end, z_W=z_W,
             q_start=pre.q, limits=self._limits, ignore_bodies=ignore,
-            retime=config.line_retime)
+            retime=config.descend_retime)
         if descend is None:
             return None
         approach = self._free_joint_move(q_now, pre.q, ignore=ignore,

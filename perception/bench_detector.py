@@ -9,13 +9,15 @@ autocast), with each path's speed-up over eager float32 in the same run, and
 prints a Markdown table.
 
 The "LeafSystem Eval" column times `SuctionPointDetector` on the same model
-and frames: FixValue of a new frame, then Eval of ``candidates`` (one network
-run, checked). It used to be timed on another random model (unseeded) and
-another scene than the other columns, with the overlay drawing of
-``probability_map`` folded in, so it was not comparable with "total": the
-post-processing walk depends on the map (a flat map from one random model
-makes the non-maximum suppression visit many more pixels than another's),
-and the overlay adds its own time. The overlay is now its own column.
+and frames, frame by frame in turn with the other paths: FixValue of a new
+frame, then Eval of ``candidates`` (the network runs once per frame, which
+is checked, so there are no cache hits), comparable with "total". It used to
+be timed in a separate pass, on another random model (unseeded) and another
+scene, with the ``probability_map`` overlay drawing included (about 13-20 ms
+a 640x480 frame here): the overlay made it larger than the total, and a
+separate pass on a shared machine saw another load than the table's other
+columns (probably the newcomer run's "far smaller" at the other width). The overlay is
+now its own column.
 
 The synthetic scenes are flat-topped discs (cylinders seen from above) on a
 floor, in the dataset's format, so tests and benchmarks need no renderer;
@@ -340,8 +342,9 @@ def _fmt(value: float | None, digits: int = 1, suffix: str = "") -> str:
 def markdown_table(results: list[dict], systems: list[dict]) -> str:
     """The latency table: one row per mode, width and inference path."""
     lines = ["| mode | width | path | encode ms | infer ms | post-process ms | total ms | "
-             "infer speed-up | total speed-up | first frame ms | LeafSystem Eval ms | "
-             "overlay ms |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "infer speed-up | total speed-up | first frame ms | "
+             "LeafSystem Eval ms (new frame, candidates) | "
+             "LeafSystem overlay ms (cached) |", "|---" * 12 + "|"]
     for r in results:
         system = next((s for s in systems if (s["mode"], s["width"], s["precision"], s["via"])
                        == (r["mode"], r["width"], r["precision"], r["path"])), None)

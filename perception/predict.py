@@ -1,0 +1,304 @@
+"""Suction points on a real RGB-D capture: the U-net on colour, depth and intrinsics alone.
+
+    python -m perception.predict --color C.png --depth D.png --depth-scale S \
+        --intrinsics K.txt [--pose X_WC.txt] [--workspace X0 Y0 Z0 X1 Y1 Z1] --out DIR
+
+Writes ``DIR/overlay.png`` (the probability map over the colour image, the top
+candidates ringed, the best crossed) and ``DIR/candidates.json`` (per
+candidate: pixel, point in the camera and world frames, normal, score). From
+Python, :func:`predict` does the same on arrays, for a user's own camera loop.
+
+The world frame: ``--pose`` gives the camera's pose X_WC (z forward, x right,
+y down, as Drake's camera frame). Without it, the support plane (the tote floor
+or the table) is fitted by RANSAC and becomes the world: z along its normal,
+toward the camera, origin under the image centre. The workspace box (world
+frame) is what the network looks at; without ``--workspace`` it is the box of
+the points from just above the support plane to 30 cm over it.
+"""
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from perception.candidates import SuctionCandidate
+from perception.encoding import Crop, backproject, compute_crop, encode, valid_depth
+from perception.errors import PerceptionError, cli_entry
+from perception.inference import prepare_for_inference
+from perception.postprocess import overlay_probability, select_candidates
+from perception.shipped import shipped_weights_path
+from perception.unet import load_weights
+
+# Points this far above the support plane (m) count as objects or walls, not the plane.
+ABOVE_PLANE_M = (0.005, 0.30)
+
+
+@dataclass
+class Prediction:
+    """One capture's probability map, crop, candidates (best first) and frames."""
+
+    prob: np.ndarray  # (64, 64) in 0..1
+    crop: Crop
+    candidates: list[SuctionCandidate]
+    X_WC: np.ndarray  # (4, 4)
+    workspace_W: tuple[np.ndarray, np.ndarray]
+    notes: list[str] = field(default_factory=list)  # how the frame and box were found
+
+    def as_json(self) -> dict:
+        """The candidates as plain data: pixel, p_C, p_W, n_W, score."""
+        X_CW = np.linalg.inv(self.X_WC)
+        rows = []
+        for c in self.candidates:
+            p_C = X_CW[:3, :3] @ c.p_W + X_CW[:3, 3]
+            rows.append({"pixel_uv": list(c.pixel) if c.pixel else None,
+                         "p_C": [round(float(x), 5) for x in p_C],
+                         "p_W": [round(float(x), 5) for x in c.p_W],
+                         "n_W": [round(float(x), 5) for x in c.n_W],
+                         "score": round(float(c.score), 5)})
+        return {"X_WC": np.round(self.X_WC, 6).tolist(),
+                "workspace_min_W": np.round(self.workspace_W[0], 5).tolist(),
+                "workspace_max_W": np.round(self.workspace_W[1], 5).tolist(),
+                "notes": self.notes, "candidates": rows}
+
+
+def fit_support_plane(points_C: np.ndarray, *, seed: int = 0, iterations: int = 300,
+                      threshold_m: float = 0.006) -> tuple[np.ndarray, float]:
+    """RANSAC plane (n_C, d) with n_C . p + d = 0 over camera-frame points (N, 3), the
+    normal toward the camera; refined by least squares on its inliers."""
+    if len(points_C) < 3:
+        raise PerceptionError("too few depth points to fit a support plane")
+    rng = np.random.default_rng(seed)
+    best, best_count = None, -1
+    for _ in range(iterations):
+        a, b, c = points_C[rng.choice(len(points_C), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        count = int(np.sum(np.abs((points_C - a) @ n) < threshold_m))
+        if count > best_count:
+            best, best_count = (n, a), count
+    if best is None:
+        raise PerceptionError("no support plane found in the depth image")
+    n, a = best
+    inliers = points_C[np.abs((points_C - a) @ n) < threshold_m]
+    centre = inliers.mean(axis=0)
+    n = np.linalg.svd(inliers - centre, full_matrices=False)[2][2]
+    if n @ -centre < 0:  # Toward the camera (at the origin of C).
+        n = -n
+    return n, float(-n @ centre)
+
+
+def frame_from_plane(n_C: np.ndarray, d: float) -> np.ndarray:
+    """X_WC of a world whose z is the plane normal and whose origin is the plane point on
+    the optical axis (or the nearest to the camera if the axis misses it)."""
+    z_W_in_C = n_C / np.linalg.norm(n_C)
+    axis = np.array([0.0, 0.0, 1.0])
+    t = -d / (z_W_in_C @ axis) if abs(z_W_in_C @ axis) > 1e-6 else 0.0
+    origin_C = axis * t if t > 0 else -d * z_W_in_C
+    x = np.cross([0.0, 1.0, 0.0], z_W_in_C)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross([1.0, 0.0, 0.0], z_W_in_C)
+    x /= np.linalg.norm(x)
+    R_CW = np.column_stack([x, np.cross(z_W_in_C, x), z_W_in_C])
+    X_CW = np.eye(4)
+    X_CW[:3, :3], X_CW[:3, 3] = R_CW, origin_C
+    return np.linalg.inv(X_CW)
+
+
+def workspace_from_points(points_W: np.ndarray, *, floor_z: float) -> tuple[np.ndarray,
+                                                                            np.ndarray]:
+    """The box of the points above the support plane (at z = floor_z), from the plane up."""
+    height = points_W[:, 2] - floor_z
+    above = points_W[(height > ABOVE_PLANE_M[0]) & (height < ABOVE_PLANE_M[1])]
+    if len(above) < 50:
+        raise PerceptionError("nothing stands above the support plane: give --workspace")
+    lo = np.percentile(above, 1, axis=0)
+    hi = np.percentile(above, 99, axis=0)
+    lo[2] = floor_z - 0.01
+    hi[2] = max(hi[2], floor_z + 0.05) + 0.02
+    return lo, hi
+
+
+def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
+            X_WC: np.ndarray | None = None,
+            workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
+            weights: str | Path | None = None, mode: str = "rgbpoints", top_k: int = 5,
+            cup_radius_m: float = 0.01, nms_radius_m: float = 0.03,
+            precision: str = "auto") -> Prediction:
+    """Runs the U-net on one capture (colour uint8 (H, W, 3), depth in metres with 0 for
+    none, 3x3 K) and returns its candidates in the world frame (see the module doc)."""
+    rgb, depth, K = _check_inputs(rgb, depth_m, K)
+    notes = []
+    valid = valid_depth(depth)
+    v, u = np.nonzero(valid)
+    step = max(1, len(v) // 20000)
+    points_C = backproject(depth, K=K)[v[::step], u[::step]]
+    if X_WC is None:
+        n_C, d = fit_support_plane(points_C)
+        X_WC = frame_from_plane(n_C, d)
+        notes.append("world frame: the RANSAC support plane (z up from it)")
+        floor_z = 0.0
+    else:
+        X_WC = np.asarray(X_WC, dtype=float)
+        points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+        n_C, d = fit_support_plane(points_C)
+        n_W = X_WC[:3, :3] @ n_C
+        on_plane = points_W[np.abs(points_C @ n_C + d) < 0.006]
+        floor_z = float(np.median(on_plane[:, 2]))
+        notes.append(f"support plane normal in the world {np.round(n_W, 3).tolist()}, "
+                     f"at z = {floor_z:.3f} m")
+    if workspace_W is None:
+        points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+        workspace_W = workspace_from_points(points_W, floor_z=floor_z)
+        notes.append("workspace: the points above the support plane")
+    lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in workspace_W)
+    if not np.all(hi > lo):
+        raise PerceptionError(f"expected workspace min < max, got {lo.tolist()} "
+                              f"{hi.tolist()}", key="--workspace")
+    model, mode, _ = load_weights(weights or shipped_weights_path(mode), mode=None)
+    fast = prepare_for_inference(model, precision)
+    notes.append(f"precision: {fast.precision}")
+    try:
+        crop = compute_crop(K=K, X_WC=X_WC, workspace_min_W=lo, workspace_max_W=hi,
+                            image_width=rgb.shape[1], image_height=rgb.shape[0])
+    except ValueError as error:
+        raise PerceptionError(str(error), key="--workspace") from None
+    x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_WC, workspace_min_W=lo,
+                  workspace_max_W=hi, crop=crop)
+    prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
+    candidates = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_WC,
+                                   cup_radius_m=cup_radius_m, k=top_k,
+                                   nms_radius_m=nms_radius_m, workspace=(lo, hi))
+    return Prediction(prob=prob, crop=crop, candidates=candidates, X_WC=X_WC,
+                      workspace_W=(lo, hi), notes=notes)
+
+
+def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
+    """RGB uint8: the map over the image, candidates ringed, the best one crossed."""
+    image = overlay_probability(rgb, prediction.prob, crop=prediction.crop,
+                                candidates=prediction.candidates)[:, :, :3].copy()
+    for i, candidate in enumerate(prediction.candidates):
+        if candidate.pixel is None:
+            continue
+        u, v = (int(p) for p in candidate.pixel)
+        cv2.putText(image, str(i + 1), (u + 9, v - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (255, 255, 255), 2)
+        if i == 0:
+            cv2.drawMarker(image, (u, v), (255, 40, 40), cv2.MARKER_CROSS, 22, 3)
+    return image
+
+
+def _check_inputs(rgb, depth_m, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth_m, dtype=np.float32)
+    if rgb.ndim != 3 or rgb.shape[2] not in (3, 4):
+        raise PerceptionError(f"expected a colour image (H, W, 3), got shape {rgb.shape}",
+                              key="--color")
+    if depth.ndim != 2:
+        raise PerceptionError(f"expected a one-channel depth image, got shape {depth.shape}",
+                              key="--depth")
+    if depth.shape != rgb.shape[:2]:
+        raise PerceptionError(f"expected colour and depth of one size, got {rgb.shape[:2]} "
+                              f"and {depth.shape}", key="--depth")
+    if not valid_depth(depth).any():
+        raise PerceptionError("the depth image has no valid pixel (all zero)", key="--depth")
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-9:
+        raise PerceptionError(f"expected an invertible 3x3 intrinsic matrix, got {K.tolist()}",
+                              key="--intrinsics")
+    return rgb[:, :, :3].astype(np.uint8), depth, K
+
+
+def _read_matrix(path: str, shape: tuple[int, int], key: str) -> np.ndarray:
+    file = Path(path)
+    if not file.is_file():
+        raise PerceptionError("file not found", path=path, key=key)
+    try:
+        if file.suffix == ".json":
+            data = json.loads(file.read_text())
+            values = np.asarray(data.get("K", data) if isinstance(data, dict) else data,
+                                dtype=float)
+        else:
+            values = np.loadtxt(file, dtype=float)
+    except (ValueError, OSError) as error:
+        raise PerceptionError(f"cannot read a matrix ({str(error).splitlines()[0]})",
+                              path=path, key=key) from None
+    if values.shape != shape:
+        raise PerceptionError(f"expected a {shape[0]}x{shape[1]} matrix, got shape "
+                              f"{values.shape}", path=path, key=key)
+    return values
+
+
+def _read_image(path: str, key: str, *, flags: int) -> np.ndarray:
+    if not Path(path).is_file():
+        raise PerceptionError("file not found", path=path, key=key)
+    image = cv2.imread(path, flags)
+    if image is None:
+        raise PerceptionError("not an image OpenCV can read", path=path, key=key)
+    return image
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m perception.predict",
+                                     description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--color", required=True, help="colour image (PNG/JPEG)")
+    parser.add_argument("--depth", required=True, help="depth image (16-bit PNG), registered "
+                        "to the colour image; 0 = no depth")
+    parser.add_argument("--depth-scale", type=float, required=True,
+                        help="metres per depth unit (0.001 for millimetres, 0.0001 for the "
+                        "ARC captures)")
+    parser.add_argument("--intrinsics", required=True, help="3x3 K as text or JSON")
+    parser.add_argument("--pose", help="4x4 X_WC as text; default: the support plane's frame")
+    parser.add_argument("--workspace", type=float, nargs=6,
+                        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                        help="workspace box in the world frame (m); default: the points "
+                        "above the support plane")
+    parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
+    parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
+    parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
+    parser.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
+                        help="inference precision")
+    parser.add_argument("--out", required=True, help="output directory")
+    args = parser.parse_args(argv)
+    if not (np.isfinite(args.depth_scale) and args.depth_scale > 0):
+        raise PerceptionError(f"expected a positive scale, got {args.depth_scale}",
+                              key="--depth-scale")
+    if not 1 <= args.top_k <= 100:
+        raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
+    bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
+    raw = _read_image(args.depth, "--depth", flags=cv2.IMREAD_UNCHANGED)
+    if raw.ndim != 2:
+        raise PerceptionError(f"expected a one-channel depth image, got shape {raw.shape}",
+                              path=args.depth, key="--depth")
+    K = _read_matrix(args.intrinsics, (3, 3), "--intrinsics")
+    X_WC = _read_matrix(args.pose, (4, 4), "--pose") if args.pose else None
+    workspace = None
+    if args.workspace:
+        workspace = (np.array(args.workspace[:3]), np.array(args.workspace[3:]))
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    prediction = predict(rgb, raw.astype(np.float32) * args.depth_scale, K, X_WC=X_WC,
+                         workspace_W=workspace, weights=args.weights, top_k=args.top_k,
+                         cup_radius_m=args.cup_diameter / 2, precision=args.precision)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise PerceptionError("expected a directory", path=str(out), key="--out")
+    out.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "overlay.png"),
+                cv2.cvtColor(overlay_image(rgb, prediction), cv2.COLOR_RGB2BGR))
+    (out / "candidates.json").write_text(json.dumps(prediction.as_json(), indent=1) + "\n")
+    print(f"wrote {out}/overlay.png and candidates.json ({len(prediction.candidates)} "
+          f"candidates; {'; '.join(prediction.notes)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

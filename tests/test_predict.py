@@ -1,0 +1,87 @@
+"""perception.predict on a synthetic capture and on bad files: no station involved."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.bench_detector import render_discs, synthetic_camera
+from perception.encoding import backproject
+from perception.errors import PerceptionError
+from perception.predict import (
+    fit_support_plane,
+    frame_from_plane,
+    main,
+    predict,
+    workspace_from_points,
+)
+
+
+def _capture():
+    """A tilted camera over a floor with two discs standing on it: (rgb, depth, K, X_WC)."""
+    K, X_WC = synthetic_camera(tilt_rad=0.3)
+    discs = [(0.04, -0.03, 0.06, 0.035), (-0.05, 0.04, 0.04, 0.03)]
+    depth, label = render_discs(discs, K=K, X_WC=X_WC, width=640, height=480)
+    rgb = np.full((480, 640, 3), 120, np.uint8)
+    rgb[label >= 0] = (220, 60, 60)
+    return rgb, depth.astype(np.float32), K, X_WC
+
+
+def test_the_support_plane_and_its_frame_are_found_without_a_pose():
+    rgb, depth, K, X_WC = _capture()
+    points_C = backproject(depth, K=K)[depth > 0]
+    n_C, d = fit_support_plane(points_C[::7])
+    # The floor is z = 0 in the true world: its normal in the camera is X_CW's z column.
+    true_n_C = np.linalg.inv(X_WC)[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert n_C @ true_n_C > 0.999
+    X = frame_from_plane(n_C, d)
+    floor_W = points_C[::7] @ X[:3, :3].T + X[:3, 3]
+    assert np.median(np.abs(floor_W[:, 2])) < 0.002  # The floor is the world's z = 0.
+    lo, hi = workspace_from_points(floor_W, floor_z=0.0)
+    assert lo[2] < 0 < 0.04 < hi[2]
+
+
+def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
+    rgb, depth, K, X_WC = _capture()
+    prediction = predict(rgb, depth, K, X_WC=X_WC, top_k=3)
+    assert prediction.prob.shape == (64, 64) and 1 <= len(prediction.candidates) <= 3
+    for c in prediction.candidates:
+        assert np.all(c.p_W >= prediction.workspace_W[0] - 1e-6)
+        assert np.all(c.p_W <= prediction.workspace_W[1] + 1e-6)
+    # The CLI on the same capture, written as a user's files.
+    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))
+    np.savetxt(tmp_path / "K.txt", K)
+    assert main(["--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
+                 "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
+                 "--out", str(tmp_path / "out")]) == 0
+    result = json.loads((tmp_path / "out" / "candidates.json").read_text())
+    assert result["candidates"] and "p_C" in result["candidates"][0]
+    assert (tmp_path / "out" / "overlay.png").is_file()
+
+
+@pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular"])
+def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
+    rgb, depth, K, _ = _capture()
+    cv2.imwrite(str(tmp_path / "c.png"), rgb)
+    d = np.round(depth * 1000).astype(np.uint16)
+    if problem == "sizes":
+        d = d[:240, :320]
+    if problem == "zeros":
+        d[:] = 0
+    cv2.imwrite(str(tmp_path / "d.png"), d)
+    np.savetxt(tmp_path / "K.txt", np.zeros((3, 3)) if problem == "singular" else K)
+    color = "nothing.png" if problem == "missing" else "c.png"
+    code = main(["--color", str(tmp_path / color), "--depth", str(tmp_path / "d.png"),
+                 "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
+                 "--out", str(tmp_path / "out")])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, lines
+    assert not (tmp_path / "out").exists()
+
+
+def test_predict_rejects_an_image_without_depth():
+    rgb, depth, K, X_WC = _capture()
+    with pytest.raises(PerceptionError, match="no valid pixel"):
+        predict(rgb, np.zeros_like(depth), K, X_WC=X_WC)

@@ -94,9 +94,9 @@ class PlannerConfig:
     # Timing of the straight lift lines: "toppra", "trapezoid" or "fastest" (both, the
     # shorter kept; costs the trapezoid's time on top).
     line_retime: str = "toppra"
-    # The same for the descend into the clutter. Default trapezoid: with Toppra's faster
-    # descend the oracle benchmark had more no-seals (7 against 4 in 107 attempts).
-    descend_retime: str = "trapezoid"
+    # The same for the descend into the clutter (oracle, seeds 0-9: Toppra 0.880 attempt
+    # success, the trapezoid 0.838; both within the noise of 10 episodes).
+    descend_retime: str = "toppra"
     # Moves through via points without stopping (Toppra); False: stop at each via.
     smooth_moves: bool = True
     max_candidates_tried: int = 6  # per capture, best first

@@ -98,7 +98,7 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
     step = time.perf_counter()
     descend = grasp.success and plan_straight_line(
         ik, plant_context, p_start_W=p_WS - STANDOFF_M * DOWN, p_end_W=p_WS, z_W=DOWN,
-        q_start=pre.q, limits=limits, ignore_bodies=ignore, retime="trapezoid")
+        q_start=pre.q, limits=limits, ignore_bodies=ignore)
     timing.descend = time.perf_counter() - step
     if not descend:
         timing.total = time.perf_counter() - start
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| step (planned picks) | median |")
     print("|---|---|")
     for label, name in (("pre-grasp IK", "pregrasp"), ("grasp IK", "grasp"),
-                        ("descend line (10 IK samples, trapezoid)", "descend"),
+                        ("descend line (10 IK samples, Toppra)", "descend"),
                         ("lift line (10 IK samples, Toppra)", "lift"),
                         ("carry move + collision check (40 samples)", "carry")):
         print(f"| {label} | {_ms([getattr(p, name) for p in planned])} ms |")

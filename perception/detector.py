@@ -12,6 +12,7 @@ from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from perception.candidates import SuctionCandidate
 from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode
+from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_probability, select_candidates
 from perception.unet import load_weights
 
@@ -71,7 +72,8 @@ class SuctionPointDetector(LeafSystem):
                  intrinsics: CameraInfo | None = None, workspace_min_W: np.ndarray,
                  workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
-                 min_score: float = 0.0, capture_log_period_s: float | None = None):
+                 min_score: float = 0.0, capture_log_period_s: float | None = None,
+                 precision: str = "auto"):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -98,6 +100,10 @@ class SuctionPointDetector(LeafSystem):
         self._device = torch.device(device)
         self._model, self._mode, self._meta = load_weights(weights_path, mode=mode,
                                                            device=device)
+        # The fast path (folded batch norm, channels-last, bf16 where the CPU has it); a
+        # GPU device keeps the eager model.
+        self._fast = (prepare_for_inference(self._model, precision)
+                      if self._device.type == "cpu" else None)
         self._num_inferences = 0
 
         self._color = self.DeclareAbstractInputPort(
@@ -149,6 +155,11 @@ class SuctionPointDetector(LeafSystem):
         return self._mode
 
     @property
+    def precision(self) -> str:
+        """The inference precision in use: float32 or bfloat16."""
+        return self._fast.precision if self._fast is not None else "float32"
+
+    @property
     def num_inferences(self) -> int:
         """How many times the network has run (for tests and benchmarks)."""
         return self._num_inferences
@@ -177,8 +188,11 @@ class SuctionPointDetector(LeafSystem):
         x, _ = encode(rgb, depth, mode=self._mode, K=self._K, X_WC=X_WC,
                       workspace_min_W=self._workspace[0], workspace_max_W=self._workspace[1],
                       crop=crop)
-        with torch.inference_mode():
-            prob = self._model(torch.from_numpy(x)[None].to(self._device))
+        if self._fast is not None:
+            prob = self._fast(torch.from_numpy(x)[None])
+        else:
+            with torch.inference_mode():
+                prob = self._model(torch.from_numpy(x)[None].to(self._device))
         prob = prob[0, 0].cpu().numpy()
         self._num_inferences += 1
         candidates = select_candidates(

@@ -22,7 +22,7 @@ from pydrake.systems.framework import Context, LeafSystem
 from perception.candidates import SuctionCandidate, sort_candidates
 from planning.regions import BinRegion
 from station.objects import CylinderSpec
-from station.suction import SealTester, SuctionConfig, _shape_radius
+from station.suction import SealTester, SuctionConfig, _shape_radius, strict_seal_config
 
 _UP = np.array([0.0, 0.0, 1.0])
 # The approach corridor must be this much wider than the cup (m).
@@ -96,9 +96,11 @@ class OracleParams:
     """How the oracle samples each object's surface."""
 
     spacing_m: float = 0.007  # grid spacing of the surface samples, seen from above
-    max_seal_tests: int = 10  # seal tests per object, best-scored samples first
+    max_seal_tests: int = 16  # seal tests per object, best-scored samples first
+    lip_margin_m: float = 0.002  # the seal test's lip is this much wider than the cup
+    centrality_weight: float = 0.3  # metres of height one metre off the object's centre costs
     per_object: int = 2  # candidates kept per object
-    separation_m: float = 0.015  # between two candidates of one object
+    separation_m: float = 0.03  # between two candidates of one object (another face)
     tilt_margin_deg: float = 5.0  # a vertical approach keeps this far inside the seal angle
 
 
@@ -135,7 +137,9 @@ class OracleCandidates(LeafSystem):
         self._items = [(int(body.index()), set(plant.GetCollisionGeometriesForBody(body)))
                        for body in bodies]
         geometry_to_body = {g: index for index, geometries in self._items for g in geometries}
-        self._tester = SealTester(suction, geometry_to_body=geometry_to_body)
+        # The seal rules with margins, so that a candidate keeps clear of edges and limits.
+        self._tester = SealTester(strict_seal_config(suction, lip_margin_m=params.lip_margin_m),
+                                  geometry_to_body=geometry_to_body)
         self._suction = suction
         self._clearance = max(suction.cup_diameter / 2, tool_clearance_m) + _CORRIDOR_MARGIN
         self._radii: dict[int, float] | None = None
@@ -194,7 +198,7 @@ class OracleCandidates(LeafSystem):
             if self._region is not None and not self._region.contains(p_W):
                 continue
             centrality = float(np.hypot(*(p_W[:2] - p_WO[:2])))
-            scored.append((float(p_W[2]) - 0.05 * centrality, p_W, n_W))
+            scored.append((float(p_W[2]) - params.centrality_weight * centrality, p_W, n_W))
         scored.sort(key=lambda item: -item[0])
         found: list[SuctionCandidate] = []
         for score, p_W, n_W in scored[:params.max_seal_tests]:

@@ -77,14 +77,18 @@ def suction_cost_share(scenario: Scenario) -> tuple[float, float]:
     return spent["total"] / wall, spent["total"] / max(spent["updates"], 1)
 
 
-def render_times(scenario: Scenario, *, frames: int = 10) -> tuple[float, float]:
-    """Seconds for the first RGB + depth + label render, and the median of later ones."""
+CAMERA_SOURCE_IMAGES = ("camera.rgb_image", "camera.depth_image")  # what the U-net needs
+ALL_IMAGES = (*CAMERA_SOURCE_IMAGES, "camera.label_image")  # and what the dataset needs
+
+
+def render_times(scenario: Scenario, *, frames: int = 10,
+                 images: tuple[str, ...] = ALL_IMAGES) -> tuple[float, float]:
+    """Seconds for the first render of these images, and the median of later ones."""
     station = build_station(scenario)
     simulator = Simulator(station)
     context = simulator.get_mutable_context()
     station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
-    ports = [station.GetOutputPort(name) for name in
-             ("camera.rgb_image", "camera.depth_image", "camera.label_image")]
+    ports = [station.GetOutputPort(name) for name in images]
     times = []
     for i in range(frames + 1):
         simulator.AdvanceTo(0.01 * (i + 1))  # New poses, so nothing is cached.
@@ -122,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("scenario", help="scenario YAML file, e.g. scenarios/cylinders.yaml")
     parser.add_argument("--counts", type=int, nargs="+", default=[10, 20],
                         help=f"cylinder counts whose settling is timed, 1..{MAX_COUNT}")
+    parser.add_argument("--compare", nargs="*", default=[], metavar="SCENARIO",
+                        help="more scenarios whose settling RTF is timed at their own count, "
+                        "beside the first scenario's, in the same run")
     parser.add_argument("--seeds", type=int, default=3,
                         help=f"seeds per count (the median is reported), 1..{MAX_SEEDS}")
     args = parser.parse_args(argv)
@@ -150,11 +157,22 @@ def _print_figures(args: argparse.Namespace) -> None:
         print(f"| settling RTF, {count} cylinders ({base.clutter.settle_time} s) | "
               f"median {statistics.median(rates):.2f} (min {min(rates):.2f}, "
               f"max {max(rates):.2f}) |", flush=True)
+    for path in [args.scenario, *args.compare] if args.compare else []:
+        rates = [settle_realtime_factor(load_scenario(path, overrides={"random_seed": seed}))
+                 for seed in range(args.seeds)]
+        scenario = load_scenario(path)
+        families = ", ".join(f.family for f in scenario.clutter.families) or "cylinder"
+        print(f"| settling RTF, {path} ({scenario.clutter.count} objects: {families}; "
+              f"{scenario.clutter.settle_time} s) | median {statistics.median(rates):.2f} "
+              f"(min {min(rates):.2f}, max {max(rates):.2f}) |", flush=True)
     share, per_update = suction_cost_share(base)
     print(f"| suction gripper share of simulation wall time (idle cup, vacuum on) | "
           f"{100 * share:.1f}% ({per_update * 1e6:.0f} us per update and outputs) |")
-    first, later = render_times(base)
     width, height = base.camera.config.width, base.camera.config.height
+    _, capture = render_times(base, images=CAMERA_SOURCE_IMAGES)
+    print(f"| render RGB+depth {width}x{height} (a U-net or heuristic capture), median | "
+          f"{capture * 1e3:.1f} ms |")
+    first, later = render_times(base)
     print(f"| render RGB+depth+label {width}x{height}, first frame | {first * 1e3:.0f} ms |")
     print(f"| render RGB+depth+label {width}x{height}, later frames (median) | "
           f"{later * 1e3:.1f} ms |")

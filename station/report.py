@@ -39,9 +39,17 @@ def write_attempt_images(captures: list[DetectorResult], attempts: list[dict],
     return names
 
 
-def find_captures(diagram: Diagram, root_context: Context) -> list[DetectorResult]:
-    """The logged frames of the diagram's U-net detector, or [] when it has none."""
+def find_detector(diagram: Diagram) -> SuctionPointDetector | None:
+    """The diagram's U-net detector, or None when the source is another."""
     for system in diagram.GetSystems():
         if isinstance(system, SuctionPointDetector):
-            return system.captures(system.GetMyContextFromRoot(root_context))
-    return []
+            return system
+    return None
+
+
+def find_captures(diagram: Diagram, root_context: Context) -> list[DetectorResult]:
+    """The logged frames of the diagram's U-net detector, or [] when it has none."""
+    detector = find_detector(diagram)
+    if detector is None:
+        return []
+    return detector.captures(detector.GetMyContextFromRoot(root_context))

@@ -27,7 +27,7 @@ from station.controller import add_pick_and_place
 from station.errors import ScenarioError, UserError, cli_entry
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
-from station.report import find_captures, write_attempt_images
+from station.report import find_captures, find_detector, write_attempt_images
 from station.scenario import Scenario, load_scenario, validate_scenario
 from station.sources import DETECTOR_SOURCES
 from station.summary import object_report
@@ -172,6 +172,10 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         if live:
             print(f"live view: {recorder.meshcat.web_url()}", file=sys.stderr, flush=True)
     diagram = builder.Build()
+    detector = find_detector(diagram)
+    precision = detector.precision if detector is not None else None
+    if precision and progress:
+        print(f"U-net inference precision: {precision}", file=sys.stderr, flush=True)
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     if realtime:
@@ -235,6 +239,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "replay_bytes": replay_bytes,
         "files": files,
         "detector_source": scenario.detector.source,
+        "detector_precision": precision,
         "stopped": reason or "simulation_duration",
         "picked": sum(o["location"] == "drop_bin" for o in objects),
         "remaining": sum(o["location"] == "tote" for o in objects),

@@ -27,7 +27,7 @@ from pydrake.visualization import VisualizationConfig
 from planning.pick_and_place import PlannerConfig, TaskConfig
 from station.bins import BinConfig, check_bin_config, schema_transform
 from station.camera import CameraSection, check_camera_section
-from station.checks import ConfigProblem, at_least_one, non_negative, positive
+from station.checks import ConfigProblem, at_least_one, non_negative, one_of, positive
 from station.errors import ScenarioError
 from station.objects import ClutterConfig, check_clutter_config, resolve_mesh_file
 from station.replay import ReplayConfig
@@ -349,6 +349,12 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
                 "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
+    for key in ("line_retime", "descend_retime"):
+        one_of(key, getattr(planner, key), ("toppra", "trapezoid", "fastest"))
+    non_negative("view_margin_m", planner.view_margin_m)
+    if not 0 <= planner.let_go_s <= planner.release_wait_s:
+        raise ConfigProblem("let_go_s", f"expected 0 <= let_go_s <= release_wait_s "
+                            f"({planner.release_wait_s}), got {planner.let_go_s}")
     _at_most("max_candidates_tried", planner.max_candidates_tried, MAX_CANDIDATES_TRIED,
             why="more candidates than a capture yields")
 

@@ -14,6 +14,7 @@ from pydrake.systems.framework import DiagramBuilder, OutputPort
 from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
+from perception.inference import PRECISIONS, resolve_precision
 from perception.shipped import shipped_weights_path
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
@@ -37,6 +38,9 @@ class DetectorConfig:
     top_k: int = 5
     nms_radius_m: float = 0.03
     min_score: float = 0.05  # on the Gaussian-smoothed, normalised map
+    # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
+    # else float32), float32 or bfloat16.
+    precision: str = "auto"
 
 
 def detector_weights_path(detector: DetectorConfig, scenario_path: str = "") -> Path:
@@ -57,6 +61,11 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     one_of("source", detector.source, DETECTOR_SOURCES)
     one_of("mode", detector.mode, tuple(MODES))
     at_least_one("top_k", detector.top_k)
+    one_of("precision", detector.precision, PRECISIONS)
+    try:
+        resolve_precision(detector.precision)
+    except ValueError as error:
+        raise ConfigProblem("precision", str(error)) from None
     if detector.top_k > MAX_TOP_K:
         raise ConfigProblem("top_k", f"expected at most {MAX_TOP_K} (more candidates than a "
                             f"capture can hold apart), got {detector.top_k}")
@@ -122,7 +131,8 @@ def _add_unet(builder: DiagramBuilder, station, scenario) -> SuctionPointDetecto
     detector = builder.AddSystem(SuctionPointDetector(
         **_camera_settings(scenario), weights_path=detector_weights_path(scenario.detector),
         mode=scenario.detector.mode,
-        capture_log_period_s=scenario.planner.update_period_s))
+        capture_log_period_s=scenario.planner.update_period_s,
+        precision=scenario.detector.precision))
     detector.set_name("suction_point_detector")
     builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())

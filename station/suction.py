@@ -14,6 +14,7 @@ periodic update; the force output only re-evaluates the stored contact point
 against the current body poses.
 """
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -175,6 +176,23 @@ def _distance_factor(gap: float, seal_distance: float) -> float:
     """
     x = min(max(gap / seal_distance, 0.0), 1.0)
     return 1.0 - x * x * (3.0 - 2.0 * x)
+
+
+def strict_seal_config(config: SuctionConfig, *, lip_margin_m: float,
+                       tilt_margin_deg: float = 1.0, rim_gap_margin: float = 0.1,
+                       curvature_margin: float = 0.01) -> SuctionConfig:
+    """The same seal rules with safety margins, for labels and the oracle: a lip wider by
+    ``lip_margin_m`` (so a point stays clear of an edge the pushing cup could slide over),
+    less tilt, a tighter rim gap, and a curvature limit kept per the real cup radius."""
+    radius = config.cup_diameter / 2
+    return dataclasses.replace(
+        config,
+        cup_diameter=config.cup_diameter + 2 * lip_margin_m,
+        max_seal_angle_deg=max(config.max_seal_angle_deg - tilt_margin_deg, 0.0),
+        max_rim_gap=config.max_rim_gap * (1.0 - rim_gap_margin),
+        min_radius_of_curvature_factor=max(1.0, config.min_radius_of_curvature_factor
+                                           * (1.0 + curvature_margin) * radius
+                                           / (radius + lip_margin_m)))
 
 
 class SealTester:

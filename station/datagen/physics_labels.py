@@ -11,8 +11,6 @@ its cell's pixels of the same object, so the mask keeps object boundaries
 sharp.
 """
 
-import dataclasses
-
 import cv2
 import numpy as np
 from pydrake.geometry import QueryObject
@@ -20,7 +18,7 @@ from pydrake.math import RigidTransform
 
 from station.datagen.labels import LabelParams, back_project
 from station.oracle import corridor_clear, rotation_with_z
-from station.suction import SealTester, SuctionConfig
+from station.suction import SealTester, SuctionConfig, strict_seal_config
 
 # The cup's face starts this far short of the surface point (m), inside seal_distance.
 _START_GAP_M = 0.001
@@ -30,20 +28,11 @@ _LIP_MARGIN_M = 0.0015
 
 def label_tester(config: SuctionConfig, params: LabelParams,
                  geometry_to_body: dict) -> SealTester:
-    """The gripper's seal test, a little stricter by the label margins: tilt, rim gap and
-    curvature, and a lip wider by ``_LIP_MARGIN_M`` so that a label stays clear of an edge
-    that the pushing cup could slide over."""
-    radius = config.cup_diameter / 2
-    strict = dataclasses.replace(
-        config,
-        cup_diameter=config.cup_diameter + 2 * _LIP_MARGIN_M,
-        max_seal_angle_deg=max(config.max_seal_angle_deg - params.tilt_margin_deg, 0.0),
-        max_rim_gap=config.max_rim_gap * (1.0 - params.rim_gap_margin),
-        # The wider lip must not tighten the curvature rule beyond the margin: the
-        # factor is per cup radius.
-        min_radius_of_curvature_factor=max(1.0, config.min_radius_of_curvature_factor
-                                           * (1.0 + params.curvature_margin) * radius
-                                           / (radius + _LIP_MARGIN_M)))
+    """The gripper's seal test, a little stricter by the label margins."""
+    strict = strict_seal_config(config, lip_margin_m=_LIP_MARGIN_M,
+                                tilt_margin_deg=params.tilt_margin_deg,
+                                rim_gap_margin=params.rim_gap_margin,
+                                curvature_margin=params.curvature_margin)
     return SealTester(strict, geometry_to_body=geometry_to_body)
 
 

@@ -169,6 +169,8 @@ def aggregate(summaries: list[dict]) -> dict:
     detection = [s["detection_time_s"]["median"] for s in summaries
                  if s["detection_time_s"].get("count")]
     low, high = wilson_interval(successes, len(real))
+    sealable = [o for s in summaries for o in s["objects"] if o.get("sealable_at_start")]
+    sealable_delivered = sum(o["location"] == "drop_bin" for o in sealable)
     return {
         "episodes": len(summaries),
         "attempts": len(real),
@@ -184,11 +186,26 @@ def aggregate(summaries: list[dict]) -> dict:
         "median_planning_time_s": statistics.median(planning) if planning else None,
         "median_detection_time_s": statistics.median(detection) if detection else None,
         "realtime_factor": statistics.median(s["realtime_factor"] for s in summaries),
+        "sealable_objects": len(sealable),
+        "sealable_clearance_rate": (sealable_delivered / len(sealable) if sealable
+                                    else None),
         "outcomes": dict(Counter(a["outcome"] for a in attempts)),
+        "outcomes_by_family": _outcomes_by_family(summaries),
         "seal_lost_in": dict(Counter(a["seal_lost_in"] for a in attempts
                                      if "seal_lost_in" in a)),
         "stopped": dict(Counter(s["stopped"] for s in summaries)),
     }
+
+
+def _outcomes_by_family(summaries: list[dict]) -> dict[str, dict[str, int]]:
+    """Attempt outcomes per object family (by the attempt's target object)."""
+    table: dict[str, Counter] = {}
+    for summary in summaries:
+        family_of = {o["name"]: o.get("family", "cylinder") for o in summary["objects"]}
+        for attempt in summary["attempts"]:
+            family = family_of.get(attempt.get("object"), "none")
+            table.setdefault(family, Counter())[attempt["outcome"]] += 1
+    return {family: dict(counts) for family, counts in sorted(table.items())}
 
 
 def markdown(result: dict, *, title: str) -> str:
@@ -206,6 +223,9 @@ def markdown(result: dict, *, title: str) -> str:
         ("attempt success rate (95% Wilson)",
          f"{fmt(result['attempt_success_rate'])} ({low:.3f}-{high:.3f})"),
         ("clearance rate (delivered / objects)", fmt(result["clearance_rate"])),
+        ("objects with a sealable face at the start", fmt(result.get("sealable_objects"))),
+        ("clearance of those (delivered / sealable)",
+         fmt(result.get("sealable_clearance_rate"))),
         ("attempts per object", fmt(result["attempts_per_object"], 2)),
         ("picks per hour (simulated time)", fmt(result["picks_per_hour_sim"], 0)),
         ("mean cycle time of a successful pick (s)", fmt(result["mean_cycle_time_s"], 2)),
@@ -213,6 +233,8 @@ def markdown(result: dict, *, title: str) -> str:
         ("median detection time (s)", fmt(result["median_detection_time_s"], 4)),
         ("simulation real-time factor (median)", fmt(result["realtime_factor"], 2)),
         ("outcomes", ", ".join(f"{k}: {v}" for k, v in sorted(result["outcomes"].items()))),
+        *[(f"outcomes, {family}", ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
+          for family, counts in result.get("outcomes_by_family", {}).items()],
         ("seal lost during", ", ".join(f"{k}: {v}" for k, v in
                                        sorted(result["seal_lost_in"].items())) or "-"),
         ("episode ended by", ", ".join(f"{k}: {v}" for k, v in sorted(result["stopped"].items()))),

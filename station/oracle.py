@@ -168,6 +168,30 @@ class OracleCandidates(LeafSystem):
                                                       geometries))
         output.set_value(sort_candidates(candidates))
 
+    def sealable_bodies(self, query: QueryObject, poses: list[RigidTransform]) -> set[int]:
+        """The objects with at least one face the cup can seal on from an allowed approach,
+        blocked or not (what the labels call graspable, before the corridor test)."""
+        found = set()
+        for body_index, geometries in self._items:
+            X_WO = poses[body_index]
+            radius = self._bounding_radius(query, body_index, geometries)
+            for p_W, n_W in self._surface_samples(query, X_WO.translation(), radius,
+                                                  geometries):
+                if float(n_W @ _UP) < math.cos(math.radians(self._allowed_tilt_deg())):
+                    continue
+                approach_W = _UP if self._max_tilt_deg is None else n_W
+                X_WT = RigidTransform(rotation_with_z(-approach_W), p_W + 0.001 * approach_W)
+                seal = self._tester.seal_at(query, X_WT)
+                if seal.sealed and seal.body_index == body_index:
+                    found.add(body_index)
+                    break
+        return found
+
+    def _allowed_tilt_deg(self) -> float:
+        if self._max_tilt_deg is None:
+            return self._suction.max_seal_angle_deg - self._params.tilt_margin_deg
+        return self._max_tilt_deg
+
     def _bounding_radius(self, query: QueryObject, body_index: int, geometries: set) -> float:
         if self._radii is None:
             self._radii = {}
@@ -186,11 +210,7 @@ class OracleCandidates(LeafSystem):
             return []
         radius = self._bounding_radius(query, body_index, geometries)
         samples = self._surface_samples(query, p_WO, radius, geometries)
-        if self._max_tilt_deg is None:
-            max_tilt = self._suction.max_seal_angle_deg - params.tilt_margin_deg
-        else:
-            max_tilt = self._max_tilt_deg
-        cos_max = math.cos(math.radians(max_tilt))
+        cos_max = math.cos(math.radians(self._allowed_tilt_deg()))
         scored = []
         for p_W, n_W in samples:
             if float(n_W @ _UP) < cos_max:

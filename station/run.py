@@ -29,7 +29,7 @@ from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, find_detector, write_attempt_images
 from station.scenario import Scenario, load_scenario, validate_scenario
-from station.sources import DETECTOR_SOURCES
+from station.sources import DETECTOR_SOURCES, sealable_objects
 from station.summary import object_report
 
 # The files a run writes directly in its output directory (besides the replay and attempts/).
@@ -194,6 +194,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
                            show=progress, interrupted=stop_requested)
     # Copies: the ports' values are views into caches that later frames overwrite.
     rgb, depth = _check_frame(station, station_context, scenario_path=scenario_path)
+    sealable = sealable_objects(station, station_context, scenario)
     supervisor_context = supervisor.GetMyContextFromRoot(simulator.get_context())
     if not stop_requested():
         _advance_with_progress(
@@ -226,6 +227,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     sim_time = simulator.get_context().get_time()
     objects = object_report(station.handles, plant_context, tote=scenario.bin,
                             drop_bin=scenario.drop_bin)
+    for report, body in zip(objects, station.handles.object_bodies, strict=True):
+        report["sealable_at_start"] = int(body.index()) in sealable
     mode, reason = supervisor.status(supervisor_context)
     if stop_requested():
         reason = "interrupted"

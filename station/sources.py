@@ -90,14 +90,25 @@ def add_candidate_source(builder: DiagramBuilder, station, scenario) -> OutputPo
                         f"got {source!r}")
 
 
-def _add_oracle(builder: DiagramBuilder, station, scenario) -> OracleCandidates:
-    """The ground-truth source: sealable, exposed faces of the objects."""
-    oracle = builder.AddSystem(OracleCandidates(
-        station.plant(), bodies=station.handles.cylinder_bodies,
-        specs=station.handles.cylinders, suction=scenario.suction,
+def _oracle(station, scenario) -> OracleCandidates:
+    return OracleCandidates(
+        station.plant(), bodies=station.handles.object_bodies, suction=scenario.suction,
         region=bin_region(scenario.bin),
         max_tilt_deg=(None if scenario.planner.approach == "vertical"
-                      else scenario.planner.max_tilt_deg)))
+                      else scenario.planner.max_tilt_deg))
+
+
+def sealable_objects(station, station_context, scenario) -> set[int]:
+    """Body indices of the objects with a face the cup can seal on from the planner's
+    approaches (by the oracle's seal test, blocked or not), in this station context."""
+    query = station.GetOutputPort("query_object").Eval(station_context)
+    poses = station.GetOutputPort("plant.body_poses").Eval(station_context)
+    return _oracle(station, scenario).sealable_bodies(query, poses)
+
+
+def _add_oracle(builder: DiagramBuilder, station, scenario) -> OracleCandidates:
+    """The ground-truth source: sealable, exposed faces of the objects."""
+    oracle = builder.AddSystem(_oracle(station, scenario))
     oracle.set_name("oracle_candidates")
     builder.Connect(station.GetOutputPort("query_object"), oracle.query_object_input_port())
     builder.Connect(station.GetOutputPort("plant.body_poses"), oracle.body_poses_input_port())

@@ -249,6 +249,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "attempts": attempts,
         "planning_time_s": _stats(supervisor.planning_times_s(supervisor_context)),
         "detection_time_s": _stats(supervisor.detection_times_s(supervisor_context)),
+        "planner_fallbacks": supervisor.planner_fallbacks(supervisor_context),
         "events": event_log.events(event_log.GetMyContextFromRoot(simulator.get_context())),
         "objects": objects,
     }

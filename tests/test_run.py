@@ -172,3 +172,14 @@ def test_replay_path_through_a_link_out_of_out_is_refused(write_scenario, tmp_pa
     assert len(err) == 1 and "replay.path" in err[0] and "outside" in err[0]
     assert str(scenario) in err[0]
     assert not list(elsewhere.iterdir())
+
+
+def test_an_empty_tote_runs_cleanly_and_says_so(tmp_path):
+    text = CYLINDERS.read_text().replace("count: 10", "count: 0").replace(
+        "simulation_duration: 90.0", "simulation_duration: 2.0")
+    (tmp_path / "empty.yaml").write_text(text)
+    assert main([str(tmp_path / "empty.yaml"), "--out", str(tmp_path / "out"), "--no-replay",
+                 "--source", "oracle"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["stopped"] == "tote_empty" and summary["objects"] == []
+    assert summary["attempts"] == []

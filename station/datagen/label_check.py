@@ -158,25 +158,24 @@ class SuctionRig:
         return self._gripper.seal_tester().normal_at(query, np.asarray(p_W, dtype=float), _UP)
 
     def trial(self, p_W: np.ndarray, body_index: int) -> tuple[float, bool]:
-        """Sucks at p_W along the rig's approach; returns (rise of the body (m), held by the
-        cup at the end)."""
+        """Sucks at p_W along the rig's approach, then lifts straight up as the supervisor
+        does; returns (rise of the body (m), held by the cup at the end)."""
         p_A = self._R_WA.inverse() @ np.asarray(p_W, dtype=float)
-        top = p_A[2] + APPROACH_HEIGHT_M
-        bottom = p_A[2] - OVERSHOOT_M
-        t_down = (top - bottom) / _SPEED
+        top = p_A + [0.0, 0.0, APPROACH_HEIGHT_M]
+        bottom = p_A - [0.0, 0.0, OVERSHOOT_M]
+        lifted = bottom + self._R_WA.inverse() @ np.array([0.0, 0.0, LIFT_M])  # world up
+        t_down = (top[2] - bottom[2]) / _SPEED
         t_lift = LIFT_M / _SPEED
         times = np.array([0.0, t_down, t_down + _SEAL_WAIT_S, t_down + _SEAL_WAIT_S + t_lift,
                           t_down + _SEAL_WAIT_S + t_lift + HOLD_S])
-        z = [top, bottom, bottom, bottom + LIFT_M, bottom + LIFT_M]
-        knots = np.array([[p_A[0]] * 5, [p_A[1]] * 5, z])
+        knots = np.column_stack([top, bottom, bottom, lifted, lifted])
         self._profile.UpdateTrajectory(PiecewisePolynomial.FirstOrderHold(times, knots))
 
         context = self._diagram.CreateDefaultContext()
         plant_context = self._plant.GetMyMutableContextFromRoot(context)
         for index, body in self._bodies.items():
             self._plant.SetFreeBodyPose(plant_context, body, self._poses[index])
-        self._plant.SetPositions(plant_context, self._tool.model_instance(),
-                                 [p_A[0], p_A[1], top])
+        self._plant.SetPositions(plant_context, self._tool.model_instance(), top)
         body = self._bodies[int(body_index)]
         z_before = body.EvalPoseInWorld(plant_context).translation()[2]
         simulator = Simulator(self._diagram, context)

@@ -201,7 +201,7 @@ def _outcomes_by_family(summaries: list[dict]) -> dict[str, dict[str, int]]:
     """Attempt outcomes per object family (by the attempt's target object)."""
     table: dict[str, Counter] = {}
     for summary in summaries:
-        family_of = {o["name"]: o.get("family", "cylinder") for o in summary["objects"]}
+        family_of = {o.get("name"): o.get("family", "cylinder") for o in summary["objects"]}
         for attempt in summary["attempts"]:
             family = family_of.get(attempt.get("object"), "none")
             table.setdefault(family, Counter())[attempt["outcome"]] += 1
@@ -306,6 +306,11 @@ def _prepare_out(out: Path) -> None:
 def _episode_row(summary: dict) -> dict:
     return {"seed": summary["seed"], "picked": summary["picked"],
             "objects": len(summary["objects"]), "stopped": summary["stopped"],
+            "sealable_objects": sum(bool(o.get("sealable_at_start"))
+                                    for o in summary["objects"]),
+            "sealable_picked": sum(bool(o.get("sealable_at_start"))
+                                   and o["location"] == "drop_bin"
+                                   for o in summary["objects"]),
             "outcomes": dict(Counter(a["outcome"] for a in summary["attempts"])),
             "wall_time_s": summary["wall_time_s"], "worker": summary.get("worker", {})}
 

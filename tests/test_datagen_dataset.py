@@ -184,7 +184,7 @@ def test_a_failing_simulation_is_replaced_by_a_fresh_draw(monkeypatch, tiny_scen
     base = dataset_module.load_scenario(tiny_scenario)
     seeds = []
 
-    def settle(scenario, *, lights):
+    def settle(scenario, *, lights, labels):
         seeds.append(scenario.random_seed)
         if len(seeds) == 1:
             raise RuntimeError("Cannot instantiate plane from normal")
@@ -194,7 +194,7 @@ def test_a_failing_simulation_is_replaced_by_a_fresh_draw(monkeypatch, tiny_scen
     assert dataset_module.make_scene(base, seed=SEED, index=5) == {"seed": seeds[1]}
     assert len(seeds) == 2 and seeds[0] != seeds[1]
 
-    def always_fail(scenario, *, lights):
+    def always_fail(scenario, *, lights, labels):
         raise RuntimeError("no")
 
     monkeypatch.setattr(dataset_module, "_settle_and_capture", always_fail)

@@ -62,9 +62,9 @@ def _memory_mb() -> dict:
             for name, key in (("rss_mb", "VmRSS"), ("peak_rss_mb", "VmHWM")) if key in fields}
 
 
-def _run_task(task: tuple[int, str, int, str | None]) -> tuple[int, dict]:
-    index, scenario_path, seed, source = task
-    return index, run_episode(scenario_path, seed, source)
+def _run_task(task: tuple) -> tuple[int, dict]:
+    index, scenario_path, seed, source, runner = task
+    return index, runner(scenario_path, seed, source)
 
 
 def _worker_init() -> None:
@@ -99,12 +99,16 @@ def map_episodes(scenario_path: str, seeds: list[int], *, source: str | None, wo
     (an address such as ``auto`` or ``ray://host:10001``; needs the ``ray`` extra).
     Stops, ending the workers, once ``stop_requested()`` turns true.
     """
-    tasks = [(i, scenario_path, seed, src) for i, (src, seed) in enumerate(
+    # The runner travels with each task (by name), so a replaced run_episode reaches the
+    # workers, which do not inherit the parent's memory.
+    tasks = [(i, scenario_path, seed, src, run_episode) for i, (src, seed) in enumerate(
         (src, seed) for src in (sources or [source]) for seed in seeds)]
     if ray is not None:
         yield from _map_on_ray(tasks, ray, stop_requested)
         return
-    context = multiprocessing.get_context("fork")
+    # Workers come from a fresh fork server, not from this process: forking a process
+    # whose threads (torch's, Drake's) hold locks can deadlock the child.
+    context = multiprocessing.get_context("forkserver")
     pool = context.Pool(processes=workers, initializer=_worker_init,
                         maxtasksperchild=max_tasks_per_child)
     try:

@@ -67,8 +67,13 @@ def _run_task(task: tuple) -> tuple[int, dict]:
     return index, runner(scenario_path, seed, source)
 
 
-def _worker_init() -> None:
-    """Workers leave Ctrl-C to the parent (no traceback per worker) and die on SIGTERM."""
+def _worker_init(environment: dict[str, str] | None = None) -> None:
+    """Workers take the caller's environment as it is now (the fork server's is as it was
+    when it started), leave Ctrl-C to the parent (no traceback per worker) and die on
+    SIGTERM."""
+    if environment is not None:
+        os.environ.clear()
+        os.environ.update(environment)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -110,6 +115,7 @@ def map_episodes(scenario_path: str, seeds: list[int], *, source: str | None, wo
     # whose threads (torch's, Drake's) hold locks can deadlock the child.
     context = multiprocessing.get_context("forkserver")
     pool = context.Pool(processes=workers, initializer=_worker_init,
+                        initargs=(dict(os.environ),),
                         maxtasksperchild=max_tasks_per_child)
     try:
         results = pool.imap_unordered(_run_task, tasks)

@@ -127,7 +127,7 @@ class OracleCandidates(LeafSystem):
     """
 
     def __init__(self, plant: MultibodyPlant, *, bodies: Sequence[RigidBody],
-                 specs: Sequence | None = None, suction: SuctionConfig,
+                 suction: SuctionConfig,
                  region: BinRegion | None = None, max_tilt_deg: float | None = None,
                  tool_clearance_m: float = 0.010, params: OracleParams = OracleParams()):
         super().__init__()

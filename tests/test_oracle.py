@@ -21,7 +21,7 @@ def scene():
     scenario.clutter.count = 4
     station = build_station(scenario)
     oracle = OracleCandidates(station.plant(), bodies=station.handles.cylinder_bodies,
-                              specs=station.handles.cylinders, suction=scenario.suction,
+                              suction=scenario.suction,
                               region=bin_region(scenario.bin))
     return station, oracle
 

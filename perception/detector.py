@@ -11,7 +11,7 @@ from pydrake.systems.framework import Context, LeafSystem, State, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from perception.candidates import SuctionCandidate
-from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode
+from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode, points_encoding
 from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_probability, select_candidates
 from perception.unet import load_weights
@@ -187,7 +187,7 @@ class SuctionPointDetector(LeafSystem):
                             image_height=rgb.shape[0])
         x, _ = encode(rgb, depth, mode=self._mode, K=self._K, X_WC=X_WC,
                       workspace_min_W=self._workspace[0], workspace_max_W=self._workspace[1],
-                      crop=crop)
+                      crop=crop, points=points_encoding(self._meta))
         if self._fast is not None:
             prob = self._fast(torch.from_numpy(x)[None])
         else:

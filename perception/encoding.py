@@ -7,12 +7,24 @@ Its 64x64 output maps back to full-image pixels through the `Crop`.
 Channels, all float32 in 0..1:
 
 - ``rgb``: R, G, B / 255.
-- ``rgbd``: R, G, B, D with D = (z - z_min) / (z_max - z_min), where z_min and
-  z_max are the nearest and farthest camera-frame depths of the workspace box
-  corners; clipped to 0..1; 0 where there is no depth.
+- ``rgbd``: R, G, B, D with D the camera-frame depth z past z_min, the depth of
+  the nearest workspace box corner, clipped to 0..1; 0 where there is no depth.
 - ``rgbpoints``: R, G, B, X, Y, Z with p_C = z K^-1 [u v 1]^T (eq. 1), then
-  p_W = X_WC p_C and each coordinate normalised to 0..1 inside the workspace
-  box; points outside the box and pixels without depth are 0 (as in the paper).
+  p_W = X_WC p_C; points outside the workspace box and pixels without depth
+  are 0 (as in the paper).
+
+How depth and points are scaled (``points``; a weights file records which it
+was trained with, see :func:`points_encoding`):
+
+- ``"metric"`` (the default): one fixed scale for every box, so an object's
+  shape and size read the same in a small tote and a large one, and a real
+  camera's workspace is no different from the simulated tote's. D = (z -
+  z_min) / SPAN_M; X = 0.5 + (x - x_c) / SPAN_M, Y = 0.5 + (y - y_c) / SPAN_M
+  about the box centre (x_c, y_c), and Z = (z - z_floor) / SPAN_M, the height
+  above the box floor; all clipped to 0..1.
+- ``"box"`` (the first shipped weights): D = (z - z_min) / (z_max - z_min) over
+  the box corners' depths, and each point coordinate normalised to 0..1 inside
+  the box on its own axis, which stretches shapes with the box.
 
 Nearest resizing (masks, labels, depth validity) uses cv2.INTER_NEAREST_EXACT:
 plain INTER_NEAREST samples floor(j * scale), up to a source pixel off the
@@ -37,6 +49,8 @@ from pydrake.math import RigidTransform
 from perception.errors import PerceptionError
 
 MODES: dict[str, int] = {"rgb": 3, "rgbd": 4, "rgbpoints": 6}
+POINT_ENCODINGS = ("metric", "box")
+SPAN_M = 0.5  # the metric encoding's scale: 1.0 in a channel is this many metres
 INPUT_SIZE = 128
 OUTPUT_SIZE = 64
 SPLITS = ("train", "val", "test")
@@ -217,14 +231,17 @@ def _resize_valid(values: np.ndarray, valid: np.ndarray, size: int) -> np.ndarra
 def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
            X_WC: RigidTransform | np.ndarray, workspace_min_W: np.ndarray,
            workspace_max_W: np.ndarray, crop: Crop | None = None,
-           size: int = INPUT_SIZE) -> tuple[np.ndarray, Crop]:
+           size: int = INPUT_SIZE, points: str = "metric") -> tuple[np.ndarray, Crop]:
     """Encodes one frame as a float32 (C, size, size) network input and its Crop.
 
     ``rgb`` is uint8 (H, W, 3|4); ``depth`` is metres (H, W) or (H, W, 1) with
-    0, NaN or inf for no depth.
+    0, NaN or inf for no depth. ``points``: "metric" or "box" (module docstring).
     """
     if mode not in MODES:
         raise ValueError(f"unknown input mode {mode!r}; expected one of {sorted(MODES)}")
+    if points not in POINT_ENCODINGS:
+        raise ValueError(f"unknown point encoding {points!r}; expected one of "
+                         f"{list(POINT_ENCODINGS)}")
     rgb = _to_uint8_rgb(rgb)
     depth = np.asarray(depth, dtype=np.float32)
     if depth.ndim == 3:
@@ -243,7 +260,8 @@ def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
     if mode == "rgbd":
         z_min, z_max = depth_range(X_WC=X_WC, workspace_min_W=workspace_min_W,
                                    workspace_max_W=workspace_max_W)
-        d = np.clip((np.where(valid, z, 0.0) - z_min) / (z_max - z_min), 0.0, 1.0)
+        span = SPAN_M if points == "metric" else z_max - z_min
+        d = np.clip((np.where(valid, z, 0.0) - z_min) / span, 0.0, 1.0)
         channels.append(_resize_valid(d, valid, size)[None])
     elif mode == "rgbpoints":
         p_C = backproject(z, K=K, u0=crop.u0, v0=crop.v0)
@@ -252,7 +270,13 @@ def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
         hi = np.asarray(workspace_max_W, dtype=float).reshape(3)
         with np.errstate(invalid="ignore"):
             inside = valid & np.all((p_W >= lo) & (p_W <= hi), axis=-1)
-        normalised = np.where(inside[..., None], (p_W - lo) / (hi - lo), 0.0)
+        if points == "metric":
+            origin = np.array([(lo[0] + hi[0]) / 2 - SPAN_M / 2, (lo[1] + hi[1]) / 2 - SPAN_M / 2,
+                               lo[2]])
+            scaled = np.clip((p_W - origin) / SPAN_M, 0.0, 1.0)
+        else:
+            scaled = (p_W - lo) / (hi - lo)
+        normalised = np.where(inside[..., None], scaled, 0.0)
         channels.append(_resize_valid(normalised, inside, size).transpose(2, 0, 1))
     x = np.concatenate(channels, axis=0).astype(np.float32)
     return np.ascontiguousarray(x), crop
@@ -310,10 +334,17 @@ def load_scene(data_dir: str | Path, entry: dict) -> dict[str, np.ndarray]:
     return scene
 
 
-def encode_scene(scene: dict[str, np.ndarray], mode: str) -> tuple[np.ndarray, np.ndarray, Crop]:
+def points_encoding(meta: dict) -> str:
+    """The point encoding a weights file's meta records ("box" for files from before
+    there was a choice)."""
+    return str(meta.get("points", "box"))
+
+
+def encode_scene(scene: dict[str, np.ndarray], mode: str, *,
+                 points: str = "metric") -> tuple[np.ndarray, np.ndarray, Crop]:
     """(input (C, 128, 128), target mask (64, 64) uint8, crop) for one scene."""
     x, crop = encode(scene["rgb"], scene["depth"], mode=mode, K=scene["K"], X_WC=scene["X_WC"],
                      workspace_min_W=scene["workspace_min_W"],
-                     workspace_max_W=scene["workspace_max_W"])
+                     workspace_max_W=scene["workspace_max_W"], points=points)
     target = (encode_mask(scene["mask"].astype(np.uint8), crop) > 0).astype(np.uint8)
     return x, target, crop

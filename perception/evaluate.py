@@ -1,6 +1,8 @@
 """Evaluates suction U-nets on a dataset's test split, as in Shao & Hu's Tables 2 and 3.
 
-    python -m perception.evaluate --data DIR --weights FILE [FILE ...] --out DIR
+    python -m perception.evaluate --data DIR [DIR ...] --weights FILE [FILE ...] --out DIR
+
+With several dataset directories, their test splits are pooled.
 
 Writes ``metrics.json``, ``metrics.md`` and ``pr_curves.png`` (the paper's
 Figs. 3-4: precision-recall without and with the Gaussian) to DIR.
@@ -22,6 +24,13 @@ the headline number), and also pooled over all pixels of all images
 precision (is the map's best pixel on a graspable label; the mask is not
 dilated) and top-1% precision (the fraction of the best 1% of pixels that
 are graspable), each without and with the Gaussian.
+
+Per object family (from each scene's ``objects_json``), with the Gaussian:
+``top1_within`` is the top-1 precision of the map restricted to that family's
+pixels, over the images where the family has graspable pixels (would the best
+point on a box be a good one?), and ``top1_landing`` is the precision of the
+images whose overall top-1 lands on that family (how often an offer on that
+family fails), with the number of images each rests on.
 """
 
 import argparse
@@ -33,7 +42,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.encoding import PerceptionError, encode_scene, load_scene, split_entries
+from perception.encoding import (
+    PerceptionError,
+    encode_mask,
+    encode_scene,
+    load_scene,
+    points_encoding,
+    split_entries,
+)
 from perception.errors import cli_entry
 from perception.postprocess import suction_map
 from perception.unet import SuctionUNet, load_weights
@@ -119,28 +135,79 @@ def score_maps(prob: np.ndarray, masks: np.ndarray) -> dict:
     return result
 
 
-def _load_test(data_dir: str, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    entries = split_entries(data_dir, "test")
-    if not entries:
-        raise PerceptionError("expected at least one scene with split 'test'",
-                              path=str(Path(data_dir) / "index.json"))
-    pairs = [encode_scene(load_scene(data_dir, entry), mode)[:2] for entry in entries]
-    return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+def family_map(scene: dict[str, np.ndarray], crop) -> tuple[np.ndarray, list[str]]:
+    """(64x64 int map of each pixel's object family index, -1 off objects; family names)."""
+    label = encode_mask(scene["label"].astype(np.int32), crop)
+    out = np.full(label.shape, -1, dtype=np.int32)
+    if "objects_json" not in scene:
+        return out, []
+    specs = json.loads(str(scene["objects_json"]))
+    bodies = scene["object_specs"][:, 3].astype(int)
+    names = sorted({s.get("family", "cylinder") for s in specs})
+    for spec, body in zip(specs, bodies, strict=True):
+        out[label == body] = names.index(spec.get("family", "cylinder"))
+    return out, names
 
 
-def evaluate(*, data: str, weights: list[str], out: str, batch_size: int = 8) -> dict:
+def _load_test(data_dirs: list[str], mode: str,
+               points: str) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Encoded test inputs, 64x64 targets, and per-image 64x64 family-name maps."""
+    xs, masks, families = [], [], []
+    for data_dir in data_dirs:
+        entries = split_entries(data_dir, "test")
+        if not entries:
+            raise PerceptionError("expected at least one scene with split 'test'",
+                                  path=str(Path(data_dir) / "index.json"))
+        for entry in entries:
+            scene = load_scene(data_dir, entry)
+            x, target, crop = encode_scene(scene, mode, points=points)
+            index_map, names = family_map(scene, crop)
+            xs.append(x)
+            masks.append(target)
+            families.append(np.array([""] + names, dtype=object)[index_map + 1])
+    return np.stack(xs), np.stack(masks), families
+
+
+def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray]) -> dict:
+    """Per family: top-1 within its pixels and the precision of top-1s landing on it."""
+    names = sorted({str(n) for f in families for n in np.unique(f) if n})
+    result = {}
+    for name in names:
+        within, landing = [], []
+        for prob, mask, family in zip(maps, masks, families, strict=True):
+            mine = family == name
+            if np.any(mine & (mask > 0)):
+                best = np.argmax(np.where(mine, prob, -np.inf))
+                within.append(bool(mask.ravel()[best] > 0))
+            top = np.argmax(prob)
+            if mine.ravel()[top]:
+                landing.append(bool(mask.ravel()[top] > 0))
+        result[name] = {"top1_within": float(np.mean(within)) if within else None,
+                        "images_within": len(within),
+                        "top1_landing": float(np.mean(landing)) if landing else None,
+                        "images_landing": len(landing)}
+    return result
+
+
+def evaluate(*, data: str | list[str], weights: list[str], out: str,
+             batch_size: int = 8) -> dict:
     """Scores every weights file on the test split and writes the reports; returns the JSON."""
-    cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    data_dirs = [data] if isinstance(data, str | Path) else list(data)
+    cache: dict[tuple[str, str], tuple] = {}
     models = []
     for path in weights:
         model, mode, meta = load_weights(path)
-        if mode not in cache:
-            cache[mode] = _load_test(data, mode)
-        x, masks = cache[mode]
+        key = (mode, points_encoding(meta))
+        if key not in cache:
+            cache[key] = _load_test(data_dirs, *key)
+        x, masks, families = cache[key]
         prob = predict(model, x, batch_size=batch_size)
+        gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
         models.append({"weights": str(path), "name": Path(path).name, "mode": mode,
-                       "width": model.width, "meta": meta, "images": len(x),
-                       **score_maps(prob, masks)})
+                       "width": model.width, "points": key[1], "meta": meta,
+                       "images": len(x), **score_maps(prob, masks),
+                       "families": family_scores(gaussian_maps, masks, families)})
+    data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "test", "thresholds": list(THRESHOLDS),
               "definition": "precision = #(pred >= t AND label = 1) / #(pred >= t) on the "
                             "min-max-normalised 64x64 map; per_image = mean over images that "
@@ -188,6 +255,22 @@ def markdown_report(report: dict) -> str:
     for head, m in zip(heads, models, strict=True):
         lines.append(f"| {head} | {m['raw']['top1']:.4f} | {m['gaussian']['top1']:.4f} | "
                      f"{m['raw']['top1pct']:.4f} | {m['gaussian']['top1pct']:.4f} |")
+    names = sorted({f for m in models for f in m.get("families", {})})
+    if names:
+        lines += ["", "## Per object family (with the Gaussian)", "",
+                  "top-1 within: the best pixel on that family's objects is graspable, over "
+                  "the images where it has graspable pixels; top-1 landing: the image's best "
+                  "pixel is graspable, over the images where it lands on that family. "
+                  "Images in brackets.", "",
+                  "| model | " + " | ".join(f"{n} within | {n} landing" for n in names) + " |",
+                  "|---" * (1 + 2 * len(names)) + "|"]
+        for head, m in zip(heads, models, strict=True):
+            cells = []
+            for n in names:
+                f = m["families"].get(n, {})
+                cells.append(f"{_fmt(f.get('top1_within'))} ({f.get('images_within', 0)})")
+                cells.append(f"{_fmt(f.get('top1_landing'))} ({f.get('images_landing', 0)})")
+            lines.append(f"| {head} | " + " | ".join(cells) + " |")
     lines += ["", "Precision-recall curves: `pr_curves.png`.", ""]
     return "\n".join(lines)
 
@@ -226,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; a user error prints one line and returns 2."""
     parser = argparse.ArgumentParser(prog="python -m perception.evaluate",
                                      description="Tables 2 and 3 on the test split.")
-    parser.add_argument("--data", required=True, help="dataset directory (index.json)")
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="dataset directories (index.json); their test splits are pooled")
     parser.add_argument("--weights", required=True, nargs="+", help="weights files")
     parser.add_argument("--out", required=True, help="directory for the reports")
     parser.add_argument("--batch-size", type=int, default=8)

@@ -206,7 +206,7 @@ def compare_precisions(model: SuctionUNet, x: np.ndarray, masks: np.ndarray | No
 
 def main(argv: list[str] | None = None) -> int:
     """Prints how bf16 agrees with float32 on a dataset's splits (JSON)."""
-    from perception.encoding import encode_scene, load_scene, split_entries
+    from perception.encoding import encode_scene, load_scene, points_encoding, split_entries
     from perception.unet import load_weights
 
     parser = argparse.ArgumentParser(
@@ -218,9 +218,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    model, mode, _ = load_weights(args.weights)
+    model, mode, meta = load_weights(args.weights)
     entries = [e for split in args.splits for e in split_entries(args.data, split)]
-    pairs = [encode_scene(load_scene(args.data, e), mode)[:2] for e in entries]
+    pairs = [encode_scene(load_scene(args.data, e), mode, points=points_encoding(meta))[:2]
+             for e in entries]
     if not pairs:
         raise SystemExit(f"error: no scenes in splits {args.splits} of {args.data}")
     x = np.stack([p[0] for p in pairs])

@@ -27,7 +27,14 @@ import numpy as np
 import torch
 
 from perception.candidates import SuctionCandidate
-from perception.encoding import Crop, backproject, compute_crop, encode, valid_depth
+from perception.encoding import (
+    Crop,
+    backproject,
+    compute_crop,
+    encode,
+    points_encoding,
+    valid_depth,
+)
 from perception.errors import PerceptionError, cli_entry
 from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_probability, select_candidates
@@ -162,7 +169,7 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     if not np.all(hi > lo):
         raise PerceptionError(f"expected workspace min < max, got {lo.tolist()} "
                               f"{hi.tolist()}", key="--workspace")
-    model, mode, _ = load_weights(weights or shipped_weights_path(mode), mode=None)
+    model, mode, meta = load_weights(weights or shipped_weights_path(mode), mode=None)
     fast = prepare_for_inference(model, precision)
     notes.append(f"precision: {fast.precision}")
     try:
@@ -171,7 +178,7 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     except ValueError as error:
         raise PerceptionError(str(error), key="--workspace") from None
     x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_WC, workspace_min_W=lo,
-                  workspace_max_W=hi, crop=crop)
+                  workspace_max_W=hi, crop=crop, points=points_encoding(meta))
     prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
     candidates = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_WC,
                                    cup_radius_m=cup_radius_m, k=top_k,

@@ -1,8 +1,10 @@
 """Trains the suction U-net (Shao & Hu, eq. 2) on a dataset directory.
 
-    python -m perception.train --data DIR --mode rgb|rgbd|rgbpoints --out FILE
+    python -m perception.train --data DIR [DIR ...] --mode rgb|rgbd|rgbpoints --out FILE
         [--epochs N --batch-size B --width W --seed S --workers 0 --resume]
-        [--precision auto|float32|bfloat16]
+        [--precision auto|float32|bfloat16] [--points metric|box]
+
+Several dataset directories train as one (their train and val splits pooled).
 
 Loss: eq. 2's weighted cross-entropy, alpha y (-log p) - (1 - y) log(1 - p),
 computed on the logits (``binary_cross_entropy_with_logits`` with
@@ -11,7 +13,12 @@ paper's 5 / 4 / 2 for rgb / rgbd / rgbpoints. Eq. 2's beta w^2 term is Adam's
 (coupled L2) ``weight_decay`` = 1e-4. The paper gives "learning rate 0.001
 with a decay 0.8" and no optimiser; we use Adam at lr 1e-3 decayed by 0.8
 per epoch (ExponentialLR). Augmentation: random horizontal / vertical flips
-and 90-degree rotations, the same for input and target.
+and 90-degree rotations, the same for input and target; and, on the colour
+channels only, a random brightness, contrast, white balance, sometimes grey,
+and pixel noise, so the network leans on geometry where colour misleads.
+``--points`` picks the depth and point scaling (:mod:`perception.encoding`;
+"metric", the default, does not tie the network to one box size) and is
+recorded in the weights' meta, which the detector and evaluation read.
 
 All train and val scenes are encoded once, up front, and held in memory
 (about 0.4 MB per scene for rgbpoints); ``--workers`` processes encode them.
@@ -44,7 +51,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from perception.encoding import MODES, PerceptionError, encode_scene, load_scene, split_entries
+from perception.encoding import (
+    MODES,
+    POINT_ENCODINGS,
+    PerceptionError,
+    encode_scene,
+    load_scene,
+    split_entries,
+)
 from perception.errors import cli_entry
 from perception.inference import PRECISIONS, resolve_precision
 from perception.unet import SuctionUNet, atomic_torch_save, count_parameters, save_weights
@@ -57,7 +71,7 @@ OPTIMISER = "Adam (fused) lr {lr:g}, ExponentialLR gamma {decay:g} per epoch, we
 class TrainConfig:
     """Everything that defines a training run."""
 
-    data: str
+    data: list[str]
     mode: str
     out: str
     epochs: int = 20
@@ -73,6 +87,8 @@ class TrainConfig:
     threads: int = 2
     quiet: bool = False
     precision: str = "auto"
+    points: str = "metric"
+    color_jitter: bool = True
 
     def positive_weight(self) -> float:
         return float(ALPHA[self.mode] if self.alpha is None else self.alpha)
@@ -104,16 +120,36 @@ def augment(x: torch.Tensor, y: torch.Tensor,
     return torch.stack(xs), torch.stack(ys)
 
 
-def _encode_entry(args: tuple[str, dict, str]) -> tuple[np.ndarray, np.ndarray]:
-    data_dir, entry, mode = args
-    x, target, _ = encode_scene(load_scene(data_dir, entry), mode)
+def jitter_colors(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Random brightness, contrast and white balance, sometimes grey, and pixel noise, on
+    the first three (RGB) channels of each sample; the other channels are kept."""
+    n = x.shape[0]
+
+    def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(n, *shape, generator=generator)
+
+    rgb = x[:, :3]
+    mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
+    rgb = (rgb - mean) * uniform(0.7, 1.3, 1, 1, 1) + mean  # contrast
+    rgb = rgb * uniform(0.7, 1.3, 1, 1, 1) * uniform(0.88, 1.12, 3, 1, 1)  # light, balance
+    grey = (torch.rand(n, generator=generator) < 0.1).view(n, 1, 1, 1)
+    rgb = torch.where(grey, rgb.mean(dim=1, keepdim=True).expand_as(rgb), rgb)
+    rgb = rgb + torch.randn(rgb.shape, generator=generator) * uniform(0.0, 0.03, 1, 1, 1)
+    return torch.cat([rgb.clamp(0.0, 1.0), x[:, 3:]], dim=1)
+
+
+def _encode_entry(args: tuple[str, dict, str, str]) -> tuple[np.ndarray, np.ndarray]:
+    data_dir, entry, mode, points = args
+    x, target, _ = encode_scene(load_scene(data_dir, entry), mode, points=points)
     return x, target
 
 
-def load_split(data_dir: str | Path, split: str, mode: str, *,
-               workers: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Encoded inputs (N, C, 128, 128) and float targets (N, 1, 64, 64) of one split."""
-    jobs = [(str(data_dir), entry, mode) for entry in split_entries(data_dir, split)]
+def load_split(data_dir: str | Path | list, split: str, mode: str, *, workers: int = 0,
+               points: str = "metric") -> tuple[torch.Tensor, torch.Tensor]:
+    """Encoded inputs (N, C, 128, 128) and float targets (N, 1, 64, 64) of one split
+    (of several datasets, pooled, when given a list of directories)."""
+    dirs = [data_dir] if isinstance(data_dir, str | Path) else list(data_dir)
+    jobs = [(str(d), entry, mode, points) for d in dirs for entry in split_entries(d, split)]
     if workers > 0 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             pairs = list(pool.map(_encode_entry, jobs, chunksize=4))
@@ -165,7 +201,8 @@ def _evaluate_loss(model: SuctionUNet, x: torch.Tensor, y: torch.Tensor, *, alph
     return total / len(x)
 
 
-_RESUME_KEYS = ("mode", "width", "batch_size", "seed", "lr", "lr_decay", "weight_decay")
+_RESUME_KEYS = ("mode", "width", "batch_size", "seed", "lr", "lr_decay", "weight_decay",
+                "points", "color_jitter")
 
 
 def train(config: TrainConfig) -> dict:
@@ -175,6 +212,11 @@ def train(config: TrainConfig) -> dict:
                               key="--mode")
     if config.epochs < 1 or config.batch_size < 1 or not config.width > 0:
         raise PerceptionError("expected --epochs >= 1, --batch-size >= 1 and --width > 0")
+    if config.points not in POINT_ENCODINGS:
+        raise PerceptionError(f"expected one of {list(POINT_ENCODINGS)}, got "
+                              f"{config.points!r}", key="--points")
+    if isinstance(config.data, str | Path):
+        config.data = [str(config.data)]
     try:
         precision = resolve_precision(config.precision)
     except ValueError as error:
@@ -218,11 +260,13 @@ def train(config: TrainConfig) -> dict:
         history = list(ckpt["history"])
         start_epoch = int(ckpt["epoch"]) + 1
 
-    x_train, y_train = load_split(config.data, "train", config.mode, workers=config.workers)
-    x_val, y_val = load_split(config.data, "val", config.mode, workers=config.workers)
+    x_train, y_train = load_split(config.data, "train", config.mode, workers=config.workers,
+                                  points=config.points)
+    x_val, y_val = load_split(config.data, "val", config.mode, workers=config.workers,
+                              points=config.points)
     if len(x_train) == 0:
         raise PerceptionError("expected at least one scene with split 'train'",
-                              path=str(Path(config.data) / "index.json"))
+                              path=str(Path(config.data[0]) / "index.json"))
     n_batches = -(-len(x_train) // config.batch_size)
     for epoch in range(start_epoch, config.epochs):
         started = time.perf_counter()
@@ -235,6 +279,8 @@ def train(config: TrainConfig) -> dict:
         for b in range(n_batches):
             idx = order[b * config.batch_size:(b + 1) * config.batch_size]
             xb, yb = augment(x_train[idx], y_train[idx], generator)
+            if config.color_jitter:
+                xb = jitter_colors(xb, generator)
             with torch.autocast("cpu", dtype=torch.bfloat16,
                                 enabled=precision == "bfloat16"):
                 logits = model.logits(_channels_last(xb))
@@ -260,7 +306,8 @@ def train(config: TrainConfig) -> dict:
 
     last = history[-1] if history else {}
     meta = {"epochs": config.epochs, "alpha": alpha, "seed": config.seed,
-            "data": str(config.data), "n_train": len(x_train), "n_val": len(x_val),
+            "data": [str(d) for d in config.data], "points": config.points,
+            "color_jitter": config.color_jitter, "n_train": len(x_train), "n_val": len(x_val),
             "train_loss": last.get("train_loss"), "val_loss": last.get("val_loss"),
             "optimiser": OPTIMISER.format(lr=config.lr, decay=config.lr_decay,
                                           wd=config.weight_decay),
@@ -277,7 +324,8 @@ def train(config: TrainConfig) -> dict:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m perception.train",
                                      description="Trains the suction U-net (eq. 2).")
-    parser.add_argument("--data", required=True, help="dataset directory (index.json)")
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="dataset directories (index.json); their splits are pooled")
     parser.add_argument("--mode", required=True, choices=sorted(MODES))
     parser.add_argument("--out", required=True, help="weights file to write")
     parser.add_argument("--epochs", type=int, default=20)
@@ -298,6 +346,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
                         help="bfloat16: autocast with float32 master weights; auto: "
                              "bfloat16 where the CPU supports it")
+    parser.add_argument("--points", choices=POINT_ENCODINGS, default="metric",
+                        help="depth and point scaling: metric (fixed metres, any box) or box "
+                             "(normalised in the workspace box, the first weights')")
+    parser.add_argument("--no-color-jitter", dest="color_jitter", action="store_false",
+                        help="train without the colour augmentation")
     return parser
 
 

@@ -74,7 +74,9 @@ def test_writes_an_index_and_one_npz_per_scene_with_the_format(dataset, tiny_sce
         # Noisy depth in metres with holes (0) and a proper camera pose looking down.
         assert (scene["depth"] == 0).any() and 0.3 < np.median(scene["depth"]) < 1.0
         assert np.allclose(scene["X_WC"][:3, :3] @ scene["X_WC"][:3, :3].T, np.eye(3))
-        assert scene["X_WC"][2, 2] < -0.9
+        assert scene["X_WC"][2, 2] < -np.cos(np.radians(41))  # down, tilted at most 40°
+        facts = json.loads(str(scene["render_json"]))
+        assert 0.3 < facts["camera_height_m"] < 1.0 and facts["camera_tilt_deg"] <= 41
         assert np.all(scene["workspace_min_W"] < scene["workspace_max_W"])
     masks = [read_scene(out / e["file"])["mask"].sum() for e in index["scenes"]]
     assert sum(masks) > 0
@@ -184,7 +186,7 @@ def test_a_failing_simulation_is_replaced_by_a_fresh_draw(monkeypatch, tiny_scen
     base = dataset_module.load_scenario(tiny_scenario)
     seeds = []
 
-    def settle(scenario, *, lights, labels):
+    def settle(scenario, *, lights, labels, **_):
         seeds.append(scenario.random_seed)
         if len(seeds) == 1:
             raise RuntimeError("Cannot instantiate plane from normal")
@@ -194,7 +196,7 @@ def test_a_failing_simulation_is_replaced_by_a_fresh_draw(monkeypatch, tiny_scen
     assert dataset_module.make_scene(base, seed=SEED, index=5) == {"seed": seeds[1]}
     assert len(seeds) == 2 and seeds[0] != seeds[1]
 
-    def always_fail(scenario, *, lights, labels):
+    def always_fail(scenario, *, lights, labels, **_):
         raise RuntimeError("no")
 
     monkeypatch.setattr(dataset_module, "_settle_and_capture", always_fail)

@@ -18,6 +18,7 @@ from perception.encoding import (
     INPUT_SIZE,
     MODES,
     OUTPUT_SIZE,
+    SPAN_M,
     Crop,
     PerceptionError,
     backproject,
@@ -27,6 +28,7 @@ from perception.encoding import (
     encode_mask,
     encode_scene,
     load_scene,
+    points_encoding,
     read_index,
     workspace_corners,
 )
@@ -48,9 +50,14 @@ def _encode(scene: dict, mode: str, **kwargs):
                   workspace_min_W=WORKSPACE_MIN_W, workspace_max_W=WORKSPACE_MAX_W, **kwargs)
 
 
-def _decode_points(x: np.ndarray) -> np.ndarray:
+def _decode_points(x: np.ndarray, points: str = "metric", lo=WORKSPACE_MIN_W,
+                   hi=WORKSPACE_MAX_W) -> np.ndarray:
     """Channels 3..5 back to world coordinates, (H, W, 3)."""
-    return WORKSPACE_MIN_W + x[3:6].transpose(1, 2, 0) * (WORKSPACE_MAX_W - WORKSPACE_MIN_W)
+    scaled = x[3:6].transpose(1, 2, 0)
+    if points == "box":
+        return lo + scaled * (hi - lo)
+    origin = np.array([(lo[0] + hi[0]) / 2 - SPAN_M / 2, (lo[1] + hi[1]) / 2 - SPAN_M / 2, lo[2]])
+    return origin + scaled * SPAN_M
 
 
 def test_crop_is_the_box_around_the_projected_workspace():
@@ -100,11 +107,12 @@ def test_shapes_dtype_and_rgb_channels(mode):
     np.testing.assert_allclose(x[:3], expected, atol=1e-6)
 
 
+@pytest.mark.parametrize("points", ["metric", "box"])
 @pytest.mark.parametrize("tilt", [0.0, 0.25])
-def test_points_are_world_coordinates_normalised_in_the_workspace(tilt):
+def test_points_are_world_coordinates_normalised_in_the_workspace(tilt, points):
     scene = _scene(tilt_rad=tilt)
-    x, crop = _encode(scene, "rgbpoints")
-    p_W = _decode_points(x)
+    x, crop = _encode(scene, "rgbpoints", points=points)
+    p_W = _decode_points(x, points)
     label = encode_mask(scene["label"], crop, size=INPUT_SIZE)
     disc = scene["discs"][0]
     # Linear resizing mixes disc and floor at the rim: check one pixel inside it.
@@ -117,6 +125,40 @@ def test_points_are_world_coordinates_normalised_in_the_workspace(tilt):
     # The floor is at z = 0 (the bottom of the box): normalised z is 0.
     floor = cv2.erode((label == -1).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     assert np.abs(x[5][floor]).max() < 1e-3
+
+
+@pytest.mark.parametrize("mode", ["rgbd", "rgbpoints"])
+def test_metric_encoding_does_not_depend_on_the_box_size(mode):
+    """The same surface reads the same in a small box and a large one with the same
+    floor and centre (the box encoding stretches it with the box)."""
+    scene = _scene()
+    grow = np.array([0.06, 0.08, 0.05])
+    big_lo, big_hi = WORKSPACE_MIN_W - grow * [1, 1, 0], WORKSPACE_MAX_W + grow
+    crop = compute_crop(K=scene["K"], X_WC=scene["X_WC"], workspace_min_W=WORKSPACE_MIN_W,
+                        workspace_max_W=WORKSPACE_MAX_W, image_width=640, image_height=480)
+    disc = encode_mask(scene["label"], crop, size=INPUT_SIZE) == 0
+    floor = encode_mask(scene["label"], crop, size=INPUT_SIZE) == -1
+    disc, floor = (cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                   for m in (disc, floor))
+    channels = slice(3, None)
+    for points, same in (("metric", True), ("box", False)):
+        small, _ = _encode(scene, mode, points=points, crop=crop)
+        big, _ = encode(scene["rgb"], scene["depth"], mode=mode, K=scene["K"],
+                        X_WC=scene["X_WC"], workspace_min_W=big_lo, workspace_max_W=big_hi,
+                        crop=crop, points=points)
+        if mode == "rgbd":  # the nearest corner moves with the box: compare the disc's step
+            steps = [x[3][floor].mean() - x[3][disc].mean() for x in (small, big)]
+            assert np.isclose(*steps, rtol=1e-3) == same
+        else:
+            assert np.allclose(small[channels][:, disc], big[channels][:, disc],
+                               atol=1e-5) == same
+
+
+def test_point_encoding_is_read_from_the_weights_meta():
+    assert points_encoding({}) == "box"  # weights from before the choice
+    assert points_encoding({"points": "metric"}) == "metric"
+    with pytest.raises(ValueError, match="point encoding"):
+        _encode(_scene(), "rgbpoints", points="cube")
 
 
 def test_holes_nan_inf_and_outside_points_are_zero():
@@ -140,13 +182,14 @@ def test_holes_nan_inf_and_outside_points_are_zero():
     floor = encode_mask(scene["label"], crop, size=INPUT_SIZE) == -1
     assert np.all(y[3:6][:, floor & ~holes] == 0.0)
     disc = encode_mask(scene["label"], crop, size=INPUT_SIZE) == 0
-    assert np.all(y[5][disc & ~holes] > 0.3)
+    assert np.all(y[5][disc & ~holes] > 0.05)  # (0.05 - 0.01) / SPAN_M
 
 
-def test_depth_channel_is_normalised_over_the_workspace_depth_range():
+@pytest.mark.parametrize("points", ["metric", "box"])
+def test_depth_channel_is_normalised_over_the_workspace_depth_range(points):
     scene = _scene()
     scene["depth"][230:250, 310:330] = 0.0
-    x, crop = _encode(scene, "rgbd")
+    x, crop = _encode(scene, "rgbd", points=points)
     z_min, z_max = depth_range(X_WC=scene["X_WC"], workspace_min_W=WORKSPACE_MIN_W,
                                workspace_max_W=WORKSPACE_MAX_W)
     assert z_min == pytest.approx(0.7 - 0.12) and z_max == pytest.approx(0.7)
@@ -155,7 +198,8 @@ def test_depth_channel_is_normalised_over_the_workspace_depth_range():
     inner = cv2.erode((label == 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     d = x[3][inner]
     d = d[d > 0]
-    np.testing.assert_allclose(d, (disc_z - z_min) / (z_max - z_min), atol=2e-3)
+    span = SPAN_M if points == "metric" else z_max - z_min
+    np.testing.assert_allclose(d, (disc_z - z_min) / span, atol=2e-3)
     full = np.zeros((480, 640), np.uint8)
     full[230:250, 310:330] = 1
     assert np.all(x[3][encode_mask(full, crop, size=INPUT_SIZE) > 0] == 0.0)

@@ -46,6 +46,7 @@ import json
 import math
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -56,7 +57,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.schema import Transform
 from pydrake.geometry import LightParameter, MakeRenderEngineVtk, Rgba
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import CameraConfig
 
@@ -72,6 +73,8 @@ from perception.scene_files import (
 from station.bins import workspace_box
 from station.build import StationDiagram, build_station, home_desired_state
 from station.camera import render_engine_params
+from station.datagen.appearance import randomise_appearance
+from station.datagen.depth_artifacts import degrade_depth
 from station.datagen.labels import LabelParams, SceneCylinder, graspable_mask, tote_boxes
 from station.datagen.physics_labels import label_tester, physics_mask
 from station.errors import ScenarioError
@@ -85,15 +88,28 @@ _ATTEMPTS = 3  # draws per scene before giving up on a failing simulation
 
 @dataclass(frozen=True)
 class Variation:
-    """How much each scene departs from the scenario's camera, light and colours."""
+    """How much each scene departs from the scenario's camera, light and colours.
+
+    A share of the scenes (``wide_camera_fraction``) sees the tote from a camera drawn
+    afresh: its height above the tote floor, its tilt from straight down, its heading
+    and roll, and its field of view, aimed near the tote's centre. The others see it
+    from the scenario's camera, jittered a little.
+    """
 
     camera_xy_m: float = 0.015  # standard deviation of the camera's x, y offset
     camera_z_m: float = 0.04  # half range of its height offset
     camera_tilt_deg: float = 3.0  # standard deviation of roll and pitch
     camera_yaw_deg: float = 5.0  # half range of yaw about the optical axis
-    light_tilt_deg: float = 35.0  # largest angle of the key light from straight down
-    light_intensity: tuple[float, float] = (0.55, 1.25)
+    wide_camera_fraction: float = 0.7
+    camera_height_m: tuple[float, float] = (0.4, 0.9)  # above the tote's inner floor
+    camera_tilt_range_deg: tuple[float, float] = (0.0, 40.0)  # from straight down
+    camera_fov_y_deg: tuple[float, float] = (40.0, 58.0)
+    camera_aim_m: float = 0.03  # standard deviation of the aim point about the tote centre
+    lights: tuple[int, int] = (1, 3)  # key lights from above
+    light_tilt_deg: float = 50.0  # largest angle of a key light from straight down
+    light_intensity: tuple[float, float] = (0.45, 1.3)  # of all key lights together
     fill_intensity: tuple[float, float] = (0.0, 0.45)
+    light_warmth: float = 0.25  # colour temperature: red-blue tint, either way
     tote_color_jitter: float = 0.08
 
 
@@ -127,14 +143,13 @@ def vary_scenario(base: Scenario, rng: np.random.Generator, *,
         family.colors = []
     scenario.bin.color = [float(np.clip(c + rng.uniform(-1, 1) * variation.tote_color_jitter,
                                         0.0, 1.0)) for c in base.bin.color[:3]] + [1.0]
-    X_WB = base.camera.config.X_PB.GetDeterministicValue()
+    wide = rng.random() < variation.wide_camera_fraction
     for _ in range(20):
-        offset = np.array([*rng.normal(0.0, variation.camera_xy_m, 2),
-                           rng.uniform(-variation.camera_z_m, variation.camera_z_m)])
-        tilt = np.radians([*rng.normal(0.0, variation.camera_tilt_deg, 2),
-                           rng.uniform(-variation.camera_yaw_deg, variation.camera_yaw_deg)])
-        candidate = RigidTransform(X_WB.translation() + offset) @ RigidTransform(
-            X_WB.rotation() @ RollPitchYaw(tilt).ToRotationMatrix(), np.zeros(3))
+        if wide:
+            candidate, fov_y = _wide_camera_pose(rng, base, variation)
+            scenario.camera.config.focal = CameraConfig.FovDegrees(y=fov_y)
+        else:
+            candidate = _jittered_camera_pose(rng, base, variation)
         scenario.camera.config.X_PB = Transform(candidate)
         try:
             validate_scenario(scenario)
@@ -143,7 +158,49 @@ def vary_scenario(base: Scenario, rng: np.random.Generator, *,
             continue
     else:
         scenario.camera.config.X_PB = copy.deepcopy(base.camera.config.X_PB)
+        scenario.camera.config.focal = copy.deepcopy(base.camera.config.focal)
     return scenario, _random_lights(rng, variation)
+
+
+def _jittered_camera_pose(rng: np.random.Generator, base: Scenario,
+                          variation: Variation) -> RigidTransform:
+    """The scenario's camera pose, moved and turned a little."""
+    X_WB = base.camera.config.X_PB.GetDeterministicValue()
+    offset = np.array([*rng.normal(0.0, variation.camera_xy_m, 2),
+                       rng.uniform(-variation.camera_z_m, variation.camera_z_m)])
+    tilt = np.radians([*rng.normal(0.0, variation.camera_tilt_deg, 2),
+                       rng.uniform(-variation.camera_yaw_deg, variation.camera_yaw_deg)])
+    return RigidTransform(X_WB.translation() + offset) @ RigidTransform(
+        X_WB.rotation() @ RollPitchYaw(tilt).ToRotationMatrix(), np.zeros(3))
+
+
+def _wide_camera_pose(rng: np.random.Generator, base: Scenario,
+                      variation: Variation) -> tuple[RigidTransform, float]:
+    """A camera (Drake's frame: z forward, x right, y down) at a drawn height and tilt,
+    aimed near the tote's centre, with a drawn roll; and its vertical field of view."""
+    tote = base.bin
+    X_WT = tote.pose.GetDeterministicValue()
+    floor_z = tote.floor_thickness
+    aim_T = np.array([*rng.normal(0.0, variation.camera_aim_m, 2),
+                      floor_z + rng.uniform(0.0, 0.5) * tote.wall_height])
+    p_W_aim = X_WT @ aim_T
+    height = rng.uniform(*variation.camera_height_m)
+    tilt = math.radians(rng.uniform(*variation.camera_tilt_range_deg))
+    heading = rng.uniform(0.0, 2 * math.pi)
+    drop = height - (aim_T[2] - floor_z)  # camera height above the aim point
+    distance = drop / math.cos(tilt)
+    toward_camera_W = np.array([math.sin(tilt) * math.cos(heading),
+                                math.sin(tilt) * math.sin(heading), math.cos(tilt)])
+    p_WC = p_W_aim + distance * toward_camera_W
+    z_C = -toward_camera_W
+    reference = np.array([1.0, 0.0, 0.0]) if abs(z_C[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x_C = np.cross(reference, z_C)
+    x_C /= np.linalg.norm(x_C)
+    roll = rng.uniform(0.0, 2 * math.pi)
+    x_C = math.cos(roll) * x_C + math.sin(roll) * np.cross(z_C, x_C)
+    y_C = np.cross(z_C, x_C)
+    R_WC = RotationMatrix(np.column_stack([x_C, y_C, z_C]))
+    return RigidTransform(R_WC, p_WC), float(rng.uniform(*variation.camera_fov_y_deg))
 
 
 def _random_color(rng: np.random.Generator) -> list[float]:
@@ -155,18 +212,26 @@ def _random_color(rng: np.random.Generator) -> list[float]:
 
 
 def _random_lights(rng: np.random.Generator, variation: Variation) -> list[LightParameter]:
-    """A key light from above (tilted, tinted) and a dim fill light at the camera."""
-    tilt = math.radians(variation.light_tilt_deg) * math.sqrt(rng.random())
-    heading = rng.uniform(0, 2 * math.pi)
-    direction = [math.sin(tilt) * math.cos(heading), math.sin(tilt) * math.sin(heading),
-                 -math.cos(tilt)]
-    warmth = rng.uniform(-0.12, 0.12)
-    tint = Rgba(min(1.0, 1.0 + warmth), 1.0, min(1.0, 1.0 - warmth), 1.0)
-    key = LightParameter(type="directional", frame="world", direction=direction,
-                         intensity=float(rng.uniform(*variation.light_intensity)), color=tint)
-    fill = LightParameter(type="directional", frame="camera", direction=[0.0, 0.0, 1.0],
-                          intensity=float(rng.uniform(*variation.fill_intensity)))
-    return [key, fill]
+    """One to a few key lights from above (tilted, each tinted warm or cool) sharing a drawn
+    intensity, and a dim fill light at the camera."""
+    count = int(rng.integers(variation.lights[0], variation.lights[1] + 1))
+    total = float(rng.uniform(*variation.light_intensity))
+    shares = rng.dirichlet(np.ones(count))
+    lights = []
+    for share in shares:
+        tilt = math.radians(variation.light_tilt_deg) * math.sqrt(rng.random())
+        heading = rng.uniform(0, 2 * math.pi)
+        direction = [math.sin(tilt) * math.cos(heading), math.sin(tilt) * math.sin(heading),
+                     -math.cos(tilt)]
+        warmth = rng.uniform(-variation.light_warmth, variation.light_warmth)
+        tint = Rgba(min(1.0, 1.0 + warmth), 1.0 - abs(warmth) * 0.2, min(1.0, 1.0 - warmth),
+                    1.0)
+        lights.append(LightParameter(type="directional", frame="world", direction=direction,
+                                     intensity=total * float(share) * count ** 0.5,
+                                     color=tint))
+    lights.append(LightParameter(type="directional", frame="camera", direction=[0.0, 0.0, 1.0],
+                                 intensity=float(rng.uniform(*variation.fill_intensity))))
+    return lights
 
 
 LABEL_METHODS = ("physics", "analytic")
@@ -183,7 +248,8 @@ def make_scene(base: Scenario, *, seed: int, index: int, variation: Variation = 
         rng = np.random.default_rng([seed, index] if attempt == 0 else [seed, index, attempt])
         scenario, lights = vary_scenario(base, rng, variation=variation)
         try:
-            return _settle_and_capture(scenario, lights=lights, labels=labels)
+            return _settle_and_capture(scenario, lights=lights, labels=labels, rng=rng,
+                                       tag=f"{seed}_{index}_{attempt}")
         except RuntimeError as error:
             failure = error
             print(f"note: {scene_id(index)}: the simulation failed, drawing again "
@@ -193,7 +259,8 @@ def make_scene(base: Scenario, *, seed: int, index: int, variation: Variation = 
 
 
 def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter],
-                        labels: str = "physics") -> dict[str, np.ndarray]:
+                        labels: str = "physics", rng: np.random.Generator,
+                        tag: str) -> dict[str, np.ndarray]:
     station = build_station(scenario)
     simulator = Simulator(station)
     context = simulator.get_mutable_context()
@@ -202,7 +269,31 @@ def _settle_and_capture(scenario: Scenario, *, lights: list[LightParameter],
     _set_lights(station, context, camera=scenario.camera.config, lights=lights)
     simulator.Initialize()
     simulator.AdvanceTo(scenario.clutter.settle_time)
-    return _capture(station, context, scenario=scenario, labels=labels)
+    with tempfile.TemporaryDirectory(prefix="textures_") as texture_dir:
+        distractors = randomise_appearance(station, context, rng=rng,
+                                           texture_dir=Path(texture_dir), tag=tag,
+                                           tote=scenario.bin)
+        arrays = _capture(station, context, scenario=scenario, labels=labels)
+    arrays["depth"] = degrade_depth(arrays["depth"], truth=arrays["depth_ground_truth"],
+                                    rgb=arrays["rgb"], K=arrays["K"], rng=rng)
+    arrays["render_json"] = np.array(json.dumps(_render_facts(scenario, arrays, distractors,
+                                                              lights)))
+    return arrays
+
+
+def _render_facts(scenario: Scenario, arrays: dict, distractors: int,
+                  lights: list[LightParameter]) -> dict:
+    """How the scene was seen: camera height above the tote floor, tilt from straight
+    down, field of view, lights and distractors (for per-condition evaluation)."""
+    X_WC = arrays["X_WC"]
+    floor_z = (scenario.bin.pose.GetDeterministicValue() @ np.array(
+        [0.0, 0.0, scenario.bin.floor_thickness]))[2]
+    tilt = math.degrees(math.acos(float(np.clip(-X_WC[2, 2], -1.0, 1.0))))
+    K = arrays["K"]
+    fov_y = math.degrees(2 * math.atan(arrays["rgb"].shape[0] / 2 / K[1, 1]))
+    return {"camera_height_m": round(float(X_WC[2, 3] - floor_z), 4),
+            "camera_tilt_deg": round(tilt, 2), "fov_y_deg": round(fov_y, 2),
+            "lights": len(lights) - 1, "distractors": distractors}
 
 
 def _set_lights(station: StationDiagram, context, *, camera: CameraConfig,

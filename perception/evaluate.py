@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from perception.encoding import (
+    SPLITS,
     PerceptionError,
     encode_mask,
     encode_scene,
@@ -149,14 +150,15 @@ def family_map(scene: dict[str, np.ndarray], crop) -> tuple[np.ndarray, list[str
     return out, names
 
 
-def _load_test(data_dirs: list[str], mode: str,
-               points: str) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+def _load_test(data_dirs: list[str], mode: str, points: str,
+               splits: tuple[str, ...] = ("test",)) -> tuple[np.ndarray, np.ndarray,
+                                                              list[np.ndarray]]:
     """Encoded test inputs, 64x64 targets, and per-image 64x64 family-name maps."""
     xs, masks, families = [], [], []
     for data_dir in data_dirs:
-        entries = split_entries(data_dir, "test")
+        entries = [e for split in splits for e in split_entries(data_dir, split)]
         if not entries:
-            raise PerceptionError("expected at least one scene with split 'test'",
+            raise PerceptionError(f"expected at least one scene with split in {list(splits)}",
                                   path=str(Path(data_dir) / "index.json"))
         for entry in entries:
             scene = load_scene(data_dir, entry)
@@ -189,9 +191,11 @@ def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray
     return result
 
 
-def evaluate(*, data: str | list[str], weights: list[str], out: str,
-             batch_size: int = 8) -> dict:
-    """Scores every weights file on the test split and writes the reports; returns the JSON."""
+def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size: int = 8,
+             splits: tuple[str, ...] = ("test",)) -> dict:
+    """Scores every weights file on the test split (or ``splits``: "all" of a dataset no
+    model trained on) and writes the reports; returns the JSON."""
+    splits = SPLITS if "all" in splits else tuple(splits)
     data_dirs = [data] if isinstance(data, str | Path) else list(data)
     cache: dict[tuple[str, str], tuple] = {}
     models = []
@@ -199,7 +203,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str,
         model, mode, meta = load_weights(path)
         key = (mode, points_encoding(meta))
         if key not in cache:
-            cache[key] = _load_test(data_dirs, *key)
+            cache[key] = _load_test(data_dirs, *key, splits=splits)
         x, masks, families = cache[key]
         prob = predict(model, x, batch_size=batch_size)
         gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
@@ -208,7 +212,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str,
                        "images": len(x), **score_maps(prob, masks),
                        "families": family_scores(gaussian_maps, masks, families)})
     data = ", ".join(str(d) for d in data_dirs)
-    report = {"data": str(data), "split": "test", "thresholds": list(THRESHOLDS),
+    report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
               "definition": "precision = #(pred >= t AND label = 1) / #(pred >= t) on the "
                             "min-max-normalised 64x64 map; per_image = mean over images that "
                             "select a pixel, pooled = over all pixels",
@@ -232,7 +236,9 @@ def markdown_report(report: dict) -> str:
     models = report["models"]
     n = models[0]["images"] if models else 0
     heads = [f"{MODE_TITLES[m['mode']]} ({m['name']})" for m in models]
-    lines = [f"# Suction-region precision on the test split ({n} images)", "",
+    split = report.get("split", "test")
+    lines = [f"# Suction-region precision on the {split} split ({n} images)", "",
+             f"Data: {report.get('data')}.", "",
              "precision = #(pred >= t AND label = 1) / #(pred >= t) on each image's "
              "min-max-normalised 64x64 map, averaged over images (pooled over all pixels in "
              "brackets); the paper's eq. 4 is ambiguous, this is the standard precision.", ""]
@@ -313,11 +319,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="dataset directories (index.json); their test splits are pooled")
     parser.add_argument("--weights", required=True, nargs="+", help="weights files")
     parser.add_argument("--out", required=True, help="directory for the reports")
+    parser.add_argument("--splits", nargs="+", default=["test"],
+                        choices=[*SPLITS, "all"],
+                        help="splits to score (all: every scene, for a dataset of scenes "
+                             "no model trained on)")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size)
+    evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size,
+             splits=tuple(args.splits))
     print((Path(args.out) / "metrics.md").read_text())
     return 0
 

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from perception.bench_detector import make_red_threshold_model, write_synthetic_dataset
+from perception.encoding import Crop
 from perception.evaluate import (
     evaluate,
+    family_map,
+    family_scores,
     main,
     pr_curve,
     threshold_precision,
@@ -55,6 +58,37 @@ def test_pr_curve_is_monotone_in_recall():
     assert curve["precision"][0] == pytest.approx(masks.mean())
 
 
+def test_family_scores_within_and_landing():
+    box, cyl = np.array("box", dtype=object), np.array("cylinder", dtype=object)
+    families = []
+    for _ in range(2):
+        f = np.full((4, 4), "", dtype=object)
+        f[0, :2], f[3, 2:] = box, cyl
+        families.append(f)
+    masks = np.zeros((2, 4, 4), int)
+    masks[:, 0, 1] = 1  # the box's right pixel seals; the cylinder never does
+    maps = np.zeros((2, 4, 4))
+    maps[0, 0, 1], maps[0, 3, 3] = 0.5, 0.9  # image 0: best is on the cylinder (a bad offer)
+    maps[1, 0, 0], maps[1, 3, 3] = 0.9, 0.1  # image 1: best is the box's wrong pixel
+    scores = family_scores(maps, masks, families)
+    assert scores["box"] == {"top1_within": 0.5, "images_within": 2, "top1_landing": 0.0,
+                             "images_landing": 1}
+    assert scores["cylinder"]["top1_within"] is None  # no graspable cylinder pixels
+    assert scores["cylinder"]["top1_landing"] == 0.0 and scores["cylinder"]["images_landing"] == 1
+
+
+def test_family_map_reads_the_objects_of_a_scene():
+    label = np.full((64, 64), -1, np.int32)
+    label[:32], label[32:, :32] = 7, 9
+    scene = {"label": label, "object_specs": np.array([[np.nan, np.nan, 0.1, 7],
+                                                       [0.02, 0.05, 0.1, 9]]),
+             "objects_json": np.array(json.dumps([{"family": "box"}, {"family": "cylinder"}]))}
+    index_map, names = family_map(scene, Crop(0, 0, 64, 64, 64, 64))
+    assert names == ["box", "cylinder"]
+    assert (index_map[:32] == 0).all() and (index_map[32:, :32] == 1).all()
+    assert (index_map[32:, 32:] == -1).all()
+
+
 def test_reports_for_two_models(tmp_path):
     data = write_synthetic_dataset(tmp_path / "data", n_scenes=3, seed=2,
                                    splits=["train", "test", "test"])
@@ -83,6 +117,11 @@ def test_reports_for_two_models(tmp_path):
     assert "RGB-Points (red.pt)" in md and "RGB (grey.pt)" in md
     png = (out / "pr_curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    # --splits all scores every scene (a dataset no model trained on).
+    assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
+                 "--splits", "all"]) == 0
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["models"][0]["images"] == 3 and report["split"] == "train+val+test"
 
 
 def test_errors_are_one_line(tmp_path, capsys):
@@ -91,7 +130,7 @@ def test_errors_are_one_line(tmp_path, capsys):
     weights = tmp_path / "w.pt"
     save_weights(SuctionUNet(3, width=0.25), weights, mode="rgb")
     assert main(["--data", str(data), "--weights", str(weights), "--out", str(tmp_path)]) == 2
-    assert "split 'test'" in capsys.readouterr().err
+    assert "split in ['test']" in capsys.readouterr().err
     assert main(["--data", str(data), "--weights", str(tmp_path / "none.pt"),
                  "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()

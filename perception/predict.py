@@ -43,6 +43,7 @@ from perception.unet import load_weights
 
 # Points this far above the support plane (m) count as objects or walls, not the plane.
 ABOVE_PLANE_M = (0.005, 0.30)
+FLOOR_MARGIN_M = 0.002
 
 
 @dataclass
@@ -128,7 +129,10 @@ def workspace_from_points(points_W: np.ndarray, *, floor_z: float) -> tuple[np.n
         raise PerceptionError("nothing stands above the support plane: give --workspace")
     lo = np.percentile(above, 1, axis=0)
     hi = np.percentile(above, 99, axis=0)
-    lo[2] = floor_z - 0.01
+    # The floor of the box is the plane itself (a hair below, for depth noise), as the
+    # simulated tote's workspace starts at its inner floor: the metric encoding's heights
+    # then mean the same in both.
+    lo[2] = floor_z - FLOOR_MARGIN_M
     hi[2] = max(hi[2], floor_z + 0.05) + 0.02
     return lo, hi
 

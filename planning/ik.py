@@ -16,18 +16,35 @@ are never constrained, and the target object is exempt.
 
 Every answer is verified independently (forward kinematics, joint limits,
 signed distance) before it is reported as solved.
+
+:meth:`SuctionIk.solve_near` is the fast path for a target next to a known
+posture (the samples of a straight line): a few Gauss-Newton steps from that
+posture (the least joint motion that meets the target), verified the same way,
+and the full solve only when that answer does not pass.
 """
 
 import math
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from pydrake.geometry import GeometryId, QueryObject, SignedDistancePair
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Convex,
+    Cylinder,
+    Ellipsoid,
+    GeometryId,
+    Mesh,
+    QueryObject,
+    Role,
+    SignedDistancePair,
+    Sphere,
+)
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import Frame, ModelInstanceIndex, RigidBody
+from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceIndex, RigidBody
 from pydrake.solvers import SnoptSolver, Solve, SolverOptions
 from pydrake.systems.framework import Context
 
@@ -56,6 +73,10 @@ _SOLVER_SHARE = 0.9
 _LIMIT_SLACK = 1e-6
 _DISTANCE_SLACK_M = 1e-4
 _ANGLE_SLACK_DEG = 1e-3
+# Gauss-Newton steps of solve_near, and the residual (m, and the sine of the axis angle)
+# at which it stops: far inside the tolerances, reached in 2-4 steps from a nearby seed.
+_NEWTON_STEPS = 8
+_NEWTON_RESIDUAL = 1e-9
 
 
 @dataclass
@@ -130,6 +151,16 @@ def robot_positions_indices(plant: MultibodyPlant, robot: ModelInstanceIndex) ->
     return np.array(sorted(indices), dtype=int)
 
 
+def robot_velocity_indices(plant: MultibodyPlant, robot: ModelInstanceIndex) -> np.ndarray:
+    """Indices of the robot's generalized velocities in the plant's v."""
+    indices = []
+    for joint_index in plant.GetJointIndices(robot):
+        joint = plant.get_joint(joint_index)
+        start = joint.velocity_start()
+        indices.extend(range(start, start + joint.num_velocities()))
+    return np.array(sorted(indices), dtype=int)
+
+
 def collision_geometries(plant: MultibodyPlant, bodies: Iterable[RigidBody]) -> set[GeometryId]:
     """The collision geometries of some bodies."""
     return {gid for body in bodies for gid in plant.GetCollisionGeometriesForBody(body)}
@@ -160,6 +191,148 @@ def robot_distance_pairs(query: QueryObject, *, robot_geometries: set[GeometryId
     return result
 
 
+class RobotDistances:
+    """The signed-distance pairs of :func:`robot_distance_pairs`, computed pair by pair.
+
+    SceneGraph's all-pairs query also works out every contact among the resting
+    objects, which the planner never needs. This asks only for the pairs that
+    involve the robot (or a body it holds) and whose bounding spheres come within
+    the distance of interest, so it returns the same pairs for a fraction of the
+    cost. The unfiltered pairs of proximity geometries are listed once per
+    geometry version of the SceneGraph.
+
+    ``attached_geometries`` (a held object's) count as robot geometries against
+    the rest, and their pairs with the robot itself are dropped (the cup holds
+    the object); ``ignore_geometries`` drop every pair they are in.
+    """
+
+    def __init__(self, plant: MultibodyPlant, robot: ModelInstanceIndex):
+        self._robot = robot_geometries(plant, robot)
+        self._version = None
+        self._ids: list[GeometryId] = []
+        self._a = self._b = np.zeros(0, dtype=int)
+        self._radius = np.zeros(0)
+        self._half = np.zeros((0, 3))
+        self._selections: dict = {}
+
+    def pairs(self, query: QueryObject, *, max_distance: float,
+              ignore_geometries: set[GeometryId] = frozenset(),
+              attached_geometries: set[GeometryId] = frozenset()
+              ) -> list[tuple[SignedDistancePair, bool]]:
+        """Pairs within max_distance (m) that involve the robot or an attached
+        geometry, with an is-self flag (robot against robot)."""
+        self._index(query.inspector())
+        ids = self._ids
+        a, b, is_self = self._selection(frozenset(ignore_geometries),
+                                        frozenset(attached_geometries))
+        poses = [query.GetPoseInWorld(g) for g in ids]
+        p_W = np.array([X.translation() for X in poses])
+        R_W = np.array([X.rotation().matrix() for X in poses])
+        # Lower bounds on each pair's distance: sphere to sphere, and each one's sphere
+        # to the other's box; the largest of them decides.
+        d_W = p_W[b] - p_W[a]
+        gap = np.maximum.reduce([
+            np.sqrt(np.einsum("ki,ki->k", d_W, d_W)) - self._radius[a] - self._radius[b],
+            _to_box(np.einsum("kji,kj->ki", R_W[b], -d_W), self._half[b]) - self._radius[a],
+            _to_box(np.einsum("kji,kj->ki", R_W[a], d_W), self._half[a]) - self._radius[b]])
+        result = []
+        try:
+            for k in np.flatnonzero(gap <= max_distance):
+                pair = query.ComputeSignedDistancePairClosestPoints(ids[a[k]], ids[b[k]])
+                if pair.distance <= max_distance:
+                    result.append((pair, bool(is_self[k])))
+        except RuntimeError:  # A shape pair without a pairwise query: ask for all pairs.
+            attached_ids = set(attached_geometries) - self._robot
+            moving_ids = self._robot | attached_ids
+            result = []
+            for pair in query.ComputeSignedDistancePairwiseClosestPoints(max_distance):
+                ends = {pair.id_A, pair.id_B}
+                if (not ends & moving_ids or ends & set(ignore_geometries)
+                        or (ends & attached_ids and len(ends & moving_ids) == 2)):
+                    continue
+                result.append((pair, ends <= self._robot))
+        return result
+
+    def _selection(self, ignore: frozenset, attached: frozenset
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(first, second, is-self) of the listed pairs that count, per ignored and
+        attached set (kept for the few sets a planner uses)."""
+        key = (ignore, attached)
+        if key not in self._selections:
+            if len(self._selections) > 64:
+                self._selections.clear()
+            ids = self._ids
+            robot = np.array([g in self._robot for g in ids], dtype=bool)
+            held = np.array([g in attached and g not in self._robot for g in ids], dtype=bool)
+            ignored = np.array([g in ignore for g in ids], dtype=bool)
+            a, b = self._a, self._b
+            moving = robot | held
+            keep = ((moving[a] | moving[b]) & ~ignored[a] & ~ignored[b]
+                    & ~(held[a] & moving[b]) & ~(held[b] & moving[a]))
+            self._selections[key] = (a[keep], b[keep], (robot[a] & robot[b])[keep])
+        return self._selections[key]
+
+    def _index(self, inspector) -> None:
+        version = inspector.geometry_version()
+        if self._version is not None and version.IsSameAs(self._version, Role.kProximity):
+            return
+        ids = sorted(inspector.GetAllGeometryIds(Role.kProximity), key=lambda g: g.get_value())
+        self._radius = np.array([_bounding_radius(inspector, g) for g in ids])
+        self._half = np.array([_bounding_half(inspector.GetShape(g)) for g in ids])
+        a, b = [], []
+        for i in range(len(ids)):
+            for j in range(i + 1, len(ids)):
+                if not inspector.CollisionFiltered(ids[i], ids[j]):
+                    a.append(i)
+                    b.append(j)
+        self._ids, self._a, self._b = ids, np.array(a, dtype=int), np.array(b, dtype=int)
+        self._selections = {}
+        self._version = version
+
+
+def _to_box(p_B: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Distances of points (rows, in a box's frame) to the box of those half extents."""
+    outside = np.maximum(np.abs(p_B) - half, 0.0)
+    return np.sqrt(np.einsum("ki,ki->k", outside, outside))
+
+
+def _bounding_half(shape) -> np.ndarray:
+    """Half extents of a box centred on the shape's frame that holds it (m);
+    infinite for shapes without a bound here."""
+    if isinstance(shape, Box):
+        return 0.5 * np.asarray(shape.size(), dtype=float)
+    if isinstance(shape, Cylinder):
+        return np.array([shape.radius(), shape.radius(), shape.length() / 2])
+    if isinstance(shape, Capsule):
+        return np.array([shape.radius(), shape.radius(), shape.length() / 2 + shape.radius()])
+    if isinstance(shape, Sphere):
+        return np.full(3, shape.radius())
+    if isinstance(shape, Ellipsoid):
+        return np.array([shape.a(), shape.b(), shape.c()])
+    return np.full(3, math.inf)
+
+
+def _bounding_radius(inspector, geometry: GeometryId) -> float:
+    """The radius of a sphere about the geometry's frame origin that holds it (m);
+    infinite for shapes without a bound here (a half space)."""
+    shape = inspector.GetShape(geometry)
+    if isinstance(shape, Sphere):
+        return shape.radius()
+    if isinstance(shape, Box):
+        return 0.5 * float(np.linalg.norm(shape.size()))
+    if isinstance(shape, Cylinder):
+        return math.hypot(shape.radius(), shape.length() / 2)
+    if isinstance(shape, Capsule):
+        return shape.radius() + shape.length() / 2
+    if isinstance(shape, Ellipsoid):
+        return max(shape.a(), shape.b(), shape.c())
+    obb = inspector.GetObbInGeometryFrame(geometry) if isinstance(shape, Mesh | Convex) else None
+    if obb is not None:
+        return float(np.linalg.norm(obb.pose().translation())
+                     + np.linalg.norm(obb.half_width()))
+    return math.inf
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float).reshape(3)
     norm = float(np.linalg.norm(v))
@@ -184,8 +357,10 @@ class SuctionIk:
         self._tip = tip_frame
         self._options = options or IkOptions()
         self._robot_q = robot_positions_indices(plant, robot)
+        self._robot_v = robot_velocity_indices(plant, robot)
         self._nominal = np.asarray(nominal_q, dtype=float).reshape(len(self._robot_q))
         self._robot_geometries = robot_geometries(plant, robot)
+        self._distances = RobotDistances(plant, robot)
         self._lower = plant.GetPositionLowerLimits()[self._robot_q]
         self._upper = plant.GetPositionUpperLimits()[self._robot_q]
         self._others = np.setdiff1d(np.arange(plant.num_positions()), self._robot_q)
@@ -210,6 +385,11 @@ class SuctionIk:
     @property
     def tip_frame(self) -> Frame:
         return self._tip
+
+    @property
+    def distances(self) -> RobotDistances:
+        """The robot's distance query (shared with trajectory checks)."""
+        return self._distances
 
     @property
     def nominal_q(self) -> np.ndarray:
@@ -257,6 +437,64 @@ class SuctionIk:
                               elapsed)
         return IkSolution(False, None, "infeasible" if problem.reachable else "unreachable",
                           check.tip_error_m, check.axis_error_deg, elapsed)
+
+    def solve_near(self, plant_context: Context, *, p_WS: np.ndarray, z_W: np.ndarray,
+                   q_seed: np.ndarray, ignore_bodies: Sequence[RigidBody] = (),
+                   check_collisions: bool = True) -> IkSolution:
+        """:meth:`solve` for a target near the tip pose at q_seed, fast.
+
+        Gauss-Newton steps from q_seed (each the least joint motion that removes the
+        linearized tip position and axis errors) give an answer, which is verified
+        as :meth:`solve`'s are; if it does not pass, :meth:`solve` itself runs. The
+        answer moves the joints as little as possible from q_seed rather than toward
+        the nominal posture: along a line of close targets, a continuous path.
+        """
+        start = time.perf_counter()
+        z = _unit(z_W)
+        p_WT = np.asarray(p_WS, dtype=float).reshape(3)
+        plant = self._plant
+        q_saved = plant.GetPositions(plant_context).copy()
+        problem = _Problem(context=plant_context, q_saved=q_saved, p_WT=p_WT, z=z,
+                           ignore=collision_geometries(plant, ignore_bodies),
+                           check_collisions=check_collisions)
+        try:
+            q = self._newton(plant_context, p_WT=p_WT, z=z,
+                             q=np.asarray(q_seed, dtype=float).reshape(len(self._robot_q)))
+            check = None if q is None else self._check(problem, q)
+        finally:
+            plant.SetPositions(plant_context, q_saved)
+        if check is not None and check.kinematic_ok and check.clearance_ok:
+            return IkSolution(True, check.q, "solved", check.tip_error_m, check.axis_error_deg,
+                              time.perf_counter() - start)
+        solution = self.solve(plant_context, p_WS=p_WT, z_W=z, q_seed=q_seed,
+                              ignore_bodies=ignore_bodies, check_collisions=check_collisions)
+        return replace(solution, solve_time_s=time.perf_counter() - start)
+
+    def _newton(self, context: Context, *, p_WT: np.ndarray, z: np.ndarray,
+                q: np.ndarray) -> np.ndarray | None:
+        """Gauss-Newton on the tip position and axis from q (within the joint limits);
+        None if it does not converge."""
+        plant, world = self._plant, self._plant.world_frame()
+        q = np.clip(q, self._lower, self._upper)
+        for _ in range(_NEWTON_STEPS):
+            plant.SetPositions(context, self._robot, q)
+            X_WT = self._tip.CalcPoseInWorld(context)
+            z_T = X_WT.rotation().matrix()[:, 2]
+            x_T = X_WT.rotation().matrix()[:, 0]
+            y_T = X_WT.rotation().matrix()[:, 1]
+            error_p = p_WT - X_WT.translation()
+            error_w = np.cross(z_T, z)  # turning z_T about it moves z_T toward z
+            if max(float(np.abs(error_p).max()), float(np.abs(error_w).max()),
+                   0.0 if z_T @ z > 0 else 1.0) < _NEWTON_RESIDUAL:
+                return q
+            J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, self._tip,
+                                                  np.zeros(3), world, world)[:, self._robot_v]
+            # The turn about the cup's own axis does not matter (the cup is symmetric).
+            A = np.vstack([x_T @ J[:3], y_T @ J[:3], J[3:]])
+            r = np.concatenate([[x_T @ error_w, y_T @ error_w], error_p])
+            step = np.linalg.lstsq(A, r, rcond=None)[0]
+            q = np.clip(q + step, self._lower, self._upper)
+        return None
 
     def _search(self, problem: "_Problem", seeds: list[np.ndarray]) -> _Check:
         """Seeds in turn: a kinematic solve, a roll scan, then collision rounds.
@@ -382,9 +620,8 @@ class SuctionIk:
                        kinematic_ok=kinematic_ok)
         if problem.check_collisions and kinematic_ok:
             query = plant.get_geometry_query_input_port().Eval(context)
-            for pair, is_self in robot_distance_pairs(
-                    query, robot_geometries=self._robot_geometries,
-                    ignore_geometries=problem.ignore,
+            for pair, is_self in self._distances.pairs(
+                    query, ignore_geometries=problem.ignore,
                     max_distance=options.min_distance_m + _ACTIVE_MARGIN_M):
                 bound = SELF_MIN_DISTANCE_M if is_self else options.min_distance_m
                 check.close_pairs.append(pair)

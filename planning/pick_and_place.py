@@ -667,7 +667,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         samples = max(10, int(trajectory.end_time() / 0.02))
         return first_collision(self._plant, self._planning_context, trajectory,
                                robot=self._robot, samples=samples,
-                               ignore_bodies=ignore) is not None
+                               ignore_bodies=ignore, distances=self._ik.distances) is not None
 
     def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
         """A straight lift, up or along the cup axis (``lift_direction`` first); if the

@@ -16,8 +16,8 @@
   that and the stop-at-every-via move of :func:`plan_joint_move`.
 - :func:`retime_toppra`: Toppra retiming of any joint path q(s), resampled as
   a cubic Hermite trajectory whose limits are then checked exactly.
-- :func:`first_collision`: the first sampled time at which the robot is in
-  collision.
+- :func:`first_collision`: the first sampled time at which the robot (with
+  the object it holds, :class:`Attached`) is in collision.
 
 All trajectories are ``PiecewisePolynomial`` of degree at most three starting
 at t = 0, at rest at both ends; their ``derivative()`` is exact, and the
@@ -29,9 +29,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.math import RigidTransform
 from pydrake.multibody.optimization import Toppra
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
+    Frame,
     ModelInstanceIndex,
     RevoluteJoint,
     RigidBody,
@@ -43,10 +45,9 @@ from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
 from planning.ik import (
     SELF_MIN_DISTANCE_M,
+    RobotDistances,
     SuctionIk,
     collision_geometries,
-    robot_distance_pairs,
-    robot_geometries,
 )
 
 # A move shorter than this (rad, every joint) is a hold of this duration (s).
@@ -264,8 +265,9 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     """The tip along the straight line p_start_W -> p_end_W, cup along z_W, rest to rest.
 
     IK at ``samples`` evenly spaced points (both ends included; the first is
-    q_start), each warm-started from the one before and kept clear of everything
-    but ignore_bodies. With ``z_end_W`` the cup turns evenly (slerp) from z_W at
+    q_start), each solved near the one before (:meth:`SuctionIk.solve_near`: the
+    least joint motion from it, the full solve if that fails its check) and kept
+    clear of everything but ignore_bodies. With ``z_end_W`` the cup turns evenly (slerp) from z_W at
     the start to z_end_W at the end. Returns None if any sample has no solution,
     or if the tip strays from the line between samples. The trajectory starts at
     q_start as given (it should put the tip at p_start_W).
@@ -283,11 +285,16 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     _check_size([q_start], limits)
     count = max(int(samples), 2)
     s_knots = np.linspace(0.0, 1.0, count)
+    # The samples run from where q_start really puts the tip (within the IK tolerances
+    # of p_start_W and z_W) so that its small error fades out evenly along the line
+    # instead of being taken back in the first segment (a kink that slows the timing).
+    p_from, z_from = _tip_at(ik, plant_context, q_start)
+    z_to = z_W if z_end_W is None else z_end_W
     qs = [q_start]
     for s in s_knots[1:]:
-        axis = z_W if z_end_W is None else slerp_axis(z_W, z_end_W, s)
-        solution = ik.solve(plant_context, p_WS=(1 - s) * p_start + s * p_end, z_W=axis,
-                            q_seed=qs[-1], ignore_bodies=ignore_bodies)
+        solution = ik.solve_near(plant_context, p_WS=(1 - s) * p_from + s * p_end,
+                                 z_W=slerp_axis(z_from, z_to, s), q_seed=qs[-1],
+                                 ignore_bodies=ignore_bodies)
         if not solution.success:
             return None
         qs.append(solution.q)
@@ -316,6 +323,19 @@ def slerp_axis(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     if angle < 1e-9:
         return a
     return (math.sin((1 - s) * angle) * a + math.sin(s * angle) * b) / math.sin(angle)
+
+
+def _tip_at(ik: SuctionIk, plant_context: Context, q: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(p_WT, z_W of the tip) at robot positions q; the context is left as it was."""
+    plant, robot = ik.plant, ik.robot
+    q_saved = plant.GetPositions(plant_context, robot).copy()
+    try:
+        plant.SetPositions(plant_context, robot, q)
+        X_WT = ik.tip_frame.CalcPoseInWorld(plant_context)
+    finally:
+        plant.SetPositions(plant_context, robot, q_saved)
+    return X_WT.translation().copy(), X_WT.rotation().matrix()[:, 2].copy()
 
 
 def _line_deviation(ik: SuctionIk, plant_context: Context, path: PiecewisePolynomial, *,
@@ -460,30 +480,51 @@ def max_rates(trajectory: PiecewisePolynomial) -> tuple[np.ndarray, np.ndarray]:
     return peak_v, peak_a
 
 
+@dataclass(frozen=True)
+class Attached:
+    """A body that moves with the robot (a held object): at X_FB in the robot's frame F."""
+
+    body: RigidBody
+    frame: Frame
+    X_FB: RigidTransform
+
+
 def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: Trajectory, *,
                     robot: ModelInstanceIndex, samples: int,
-                    ignore_bodies: Sequence[RigidBody] = (), min_distance: float = 0.0
-                    ) -> float | None:
+                    ignore_bodies: Sequence[RigidBody] = (), min_distance: float = 0.0,
+                    attached: Sequence[Attached] = (),
+                    distances: RobotDistances | None = None) -> float | None:
     """The first of ``samples`` evenly spaced times at which the robot is in collision.
 
     In collision: closer than min_distance to the environment or an object (other
     than ignore_bodies), or penetrating itself (non-adjacent links). Pairs that do
-    not involve the robot are not considered. The context's robot positions are
-    restored afterwards. Returns None when every sample is clear.
+    not involve the robot are not considered. An ``attached`` body (the object on
+    the cup) is carried along, placed at each sample from the robot's pose, and
+    checked as part of the robot against everything but the robot. The context's
+    robot positions (and attached bodies' poses) are restored afterwards. Returns
+    None when every sample is clear. ``distances``: a :class:`RobotDistances` to
+    reuse (its list of pairs is made once).
     """
-    robot_ids = robot_geometries(plant, robot)
+    distances = distances or RobotDistances(plant, robot)
     ignore = collision_geometries(plant, ignore_bodies)
+    held = collision_geometries(plant, (a.body for a in attached))
     q_saved = plant.GetPositions(plant_context, robot).copy()
+    X_saved = [plant.GetFreeBodyPose(plant_context, a.body) for a in attached]
     max_distance = max(min_distance, SELF_MIN_DISTANCE_M)
     try:
         for t in np.linspace(trajectory.start_time(), trajectory.end_time(), max(samples, 2)):
             plant.SetPositions(plant_context, robot, trajectory.value(t).ravel())
+            for item in attached:
+                plant.SetFreeBodyPose(plant_context, item.body,
+                                      item.frame.CalcPoseInWorld(plant_context) @ item.X_FB)
             query = plant.get_geometry_query_input_port().Eval(plant_context)
-            for pair, is_self in robot_distance_pairs(query, robot_geometries=robot_ids,
-                                                      max_distance=max_distance,
-                                                      ignore_geometries=ignore):
+            for pair, is_self in distances.pairs(query, max_distance=max_distance,
+                                                 ignore_geometries=ignore,
+                                                 attached_geometries=held):
                 if pair.distance < (SELF_MIN_DISTANCE_M if is_self else min_distance):
                     return float(t)
     finally:
         plant.SetPositions(plant_context, robot, q_saved)
+        for item, X_WB in zip(attached, X_saved, strict=True):
+            plant.SetFreeBodyPose(plant_context, item.body, X_WB)
     return None

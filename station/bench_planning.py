@@ -114,7 +114,7 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
     step = time.perf_counter()
     carry = plan_joint_move(lift.value(lift.end_time()).ravel(), q_drop, limits=limits)
     clear = first_collision(plant, plant_context, carry, robot=robot, samples=40,
-                            ignore_bodies=ignore) is None
+                            ignore_bodies=ignore, distances=ik.distances) is None
     timing.carry = time.perf_counter() - step
     timing.total = time.perf_counter() - start
     timing.success = clear

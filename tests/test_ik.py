@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 
-from planning.ik import IkOptions, SuctionIk
+from planning.ik import (
+    IkOptions,
+    RobotDistances,
+    SuctionIk,
+    collision_geometries,
+    robot_distance_pairs,
+)
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
 from tests.conftest import CYLINDERS
@@ -179,3 +185,65 @@ def test_options_tighten_the_tolerances(scene):
     solution = tight.solve(scene.plant_context, p_WS=np.array([0.30, 0.05, 0.05]), z_W=DOWN)
     assert solution.success
     assert solution.tip_error_m <= 1e-4 + 1e-6 and solution.axis_error_deg <= 0.2 + 1e-3
+
+
+def test_solve_near_moves_little_from_its_seed_and_passes_the_same_check(scene):
+    p_WS = np.array([0.30, 0.02, 0.08])
+    seed = scene.ik.solve(scene.plant_context, p_WS=p_WS, z_W=DOWN)
+    assert seed.success
+    near = scene.ik.solve_near(scene.plant_context, p_WS=p_WS + [0.0, 0.0, -0.007], z_W=DOWN,
+                               q_seed=seed.q)
+    assert near.success
+    assert near.tip_error_m <= 1e-6 and near.axis_error_deg <= 1e-3
+    assert np.max(np.abs(near.q - seed.q)) < 0.05
+    full = scene.ik.solve(scene.plant_context, p_WS=p_WS + [0.0, 0.0, -0.007], z_W=DOWN,
+                          q_seed=seed.q)
+    # The least motion from the seed: no more than the full solve's (which pulls to nominal).
+    assert np.linalg.norm(near.q - seed.q) <= np.linalg.norm(full.q - seed.q) + 1e-6
+    assert scene.min_robot_distance(near.q) >= 0.004 - 2e-4
+
+
+def test_solve_near_falls_back_to_the_full_solve(scene):
+    # A seed far from the target (home) and a target near a wall: still solved and clear,
+    # and an unreachable target still unreachable.
+    p_WS = np.array([0.30, 0.15 - WALL_MARGIN, 0.03])
+    near = scene.ik.solve_near(scene.plant_context, p_WS=p_WS, z_W=DOWN, q_seed=scene.home_q)
+    assert near.success
+    assert scene.min_robot_distance(near.q) >= 0.004 - 2e-4
+    far = scene.ik.solve_near(scene.plant_context, p_WS=np.array([1.5, 0.0, 0.1]), z_W=DOWN,
+                              q_seed=scene.home_q)
+    assert not far.success and far.reason == "unreachable"
+
+
+def test_robot_distances_give_the_pairs_of_the_all_pairs_query(scene):
+    # Cylinders heaped in the tote (touching each other and the floor), the arm anywhere.
+    for i, body in enumerate(scene.cylinders):
+        scene.plant.SetFreeBodyPose(scene.plant_context, body, RigidTransform(
+            [0.26 + 0.03 * (i % 3), -0.08 + 0.04 * (i // 3), 0.04 + 0.01 * (i % 2)]))
+    ignore = collision_geometries(scene.plant, [scene.cylinders[0]])
+    rng = np.random.default_rng(1)
+    lower = scene.plant.GetPositionLowerLimits()[:6]
+    upper = scene.plant.GetPositionUpperLimits()[:6]
+    distances = RobotDistances(scene.plant, scene.robot)
+    compared = 0
+    for _ in range(60):
+        q = np.clip(scene.home_q + rng.normal(0.0, 0.7, 6), lower, upper)
+        scene.plant.SetPositions(scene.plant_context, scene.robot, q)
+        query = scene.plant.get_geometry_query_input_port().Eval(scene.plant_context)
+        for max_distance in (0.0, 0.019, 0.05):
+            def key(pairs):
+                return sorted((tuple(sorted((p.id_A.get_value(), p.id_B.get_value()))),
+                               round(p.distance, 9), is_self) for p, is_self in pairs)
+            expected = key(robot_distance_pairs(query, robot_geometries=scene.robot_geometries,
+                                                max_distance=max_distance,
+                                                ignore_geometries=ignore))
+            assert key(distances.pairs(query, max_distance=max_distance,
+                                       ignore_geometries=ignore)) == expected
+            compared += len(expected)
+    assert compared > 50  # Some postures came close to something.
+    # An attached object counts against the rest but not against the robot.
+    held = collision_geometries(scene.plant, [scene.cylinders[1]])
+    pairs = distances.pairs(query, max_distance=0.05, attached_geometries=held)
+    assert any({p.id_A, p.id_B} & held for p, _ in pairs)
+    assert not any({p.id_A, p.id_B} & held and {p.id_A, p.id_B} & scene.robot_geometries
+                   for p, _ in pairs)

@@ -9,6 +9,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from planning.ik import SuctionIk
 from planning.trajectory import (
+    Attached,
     JointLimits,
     first_collision,
     max_rates,
@@ -294,3 +295,24 @@ def test_first_collision_ignores_the_target_and_restores_the_context(scene):
         np.testing.assert_array_equal(scene.plant.GetPositions(scene.plant_context), before)
     finally:
         scene.plant.SetFreeBodyPose(scene.plant_context, target, RigidTransform([2.0, 2.0, 0.5]))
+
+
+def test_first_collision_carries_an_attached_object_along(scene):
+    inside = scene.solve([0.30, 0.0, 0.17])
+    outside = scene.solve([0.30, 0.26, 0.17])  # over the tote's +y wall, as high
+    over_wall = plan_joint_move(inside, outside, limits=LIMITS)
+    assert first_collision(scene.plant, scene.plant_context, over_wall, robot=scene.robot,
+                           samples=60, distances=scene.ik.distances) is None
+    # The longest cylinder hanging from the cup, its top face on the cup face.
+    body, length = scene.cylinders[0], scene.specs[0].length
+    parked = scene.plant.GetFreeBodyPose(scene.plant_context, body)
+    held = Attached(body=body, frame=scene.tip, X_FB=RigidTransform([0.0, 0.0, length / 2]))
+    t = first_collision(scene.plant, scene.plant_context, over_wall, robot=scene.robot,
+                        samples=60, attached=[held], distances=scene.ik.distances)
+    assert t is not None and 0.0 < t < over_wall.end_time()
+    # Where the move is high enough for the object too, it is clear.
+    high = plan_joint_move(scene.solve([0.30, 0.0, 0.24]), scene.solve([0.30, 0.26, 0.24]),
+                           limits=LIMITS)
+    assert first_collision(scene.plant, scene.plant_context, high, robot=scene.robot,
+                           samples=60, attached=[held]) is None
+    assert scene.plant.GetFreeBodyPose(scene.plant_context, body).IsExactlyEqualTo(parked)

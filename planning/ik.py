@@ -387,6 +387,16 @@ class SuctionIk:
         return self._tip
 
     @property
+    def lower(self) -> np.ndarray:
+        """The robot's joint position lower limits."""
+        return self._lower.copy()
+
+    @property
+    def upper(self) -> np.ndarray:
+        """The robot's joint position upper limits."""
+        return self._upper.copy()
+
+    @property
     def distances(self) -> RobotDistances:
         """The robot's distance query (shared with trajectory checks)."""
         return self._distances

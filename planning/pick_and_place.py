@@ -12,7 +12,10 @@ next frame is taken and the next pick planned from the drop pose, so after the
 release the arm goes straight on to the next pre-grasp; the delivery is judged
 ``release_wait_s`` after the release, while the arm is on its way. Moves
 through via points are one smooth Toppra-timed trajectory each
-(:func:`plan_smooth_move`), falling back to stopping at the via points.
+(:func:`plan_smooth_move`), or with ``move_planner: kto`` one optimised by
+Drake's KinematicTrajectoryOptimization (:func:`plan_optimised_move`), checked
+for collisions (the carry with the held object on the cup) and falling back to
+the Toppra move and then to stopping at the via points.
 """
 
 import dataclasses
@@ -34,10 +37,12 @@ from planning.camera_view import CameraView, bounding_half_extents, box_corners
 from planning.ik import IkOptions, SuctionIk
 from planning.regions import BinRegion
 from planning.trajectory import (
+    Attached,
     JointLimits,
     SmoothMove,
     first_collision,
     plan_joint_move,
+    plan_optimised_move,
     plan_smooth_move,
     plan_straight_line,
     slerp_axis,
@@ -46,6 +51,10 @@ from planning.trajectory import (
 _DOWN = np.array([0.0, 0.0, -1.0])
 # Where the planning model keeps the object being carried away while it plans the next pick.
 _PARKED = RigidTransform([5.0, 5.0, -5.0])
+# How much higher than the lift's end a carry goes when the direct one would hit something (m).
+_HIGHER_CARRY_M = 0.08
+# A held object counts as on the cup when its surface is this close to the tip (m).
+_ON_CUP_M = 0.02
 
 
 def _tilt_deg(z_W: np.ndarray) -> float:
@@ -99,6 +108,17 @@ class PlannerConfig:
     descend_retime: str = "toppra"
     # Moves through via points without stopping (Toppra); False: stop at each via.
     smooth_moves: bool = True
+    # Planner of the moves through free space (carry, return to the next pre-grasp):
+    # "toppra" (a C2 spline through the via points, Toppra-timed) or "kto" (Drake's
+    # KinematicTrajectoryOptimization: a B-spline minimising duration and path length
+    # under the joint limits, then Toppra-retimed; on cylinders it plans slower and
+    # moves no faster, so it is not the default). Either is checked for collisions
+    # with the held object; a KTO plan that fails, collides or overruns
+    # kto_time_budget_s gives way to the Toppra move (counted in planner_fallbacks).
+    move_planner: str = "toppra"
+    kto_time_budget_s: float = 0.1  # wall time per KTO solve (s); past it, the Toppra move
+    kto_max_iterations: int = 100  # SNOPT major iterations per KTO solve
+    kto_control_points: int = 10  # B-spline control points of a KTO move
     max_candidates_tried: int = 6  # per capture, best first
     update_period_s: float = 0.01
     velocity_limit: float = math.pi  # rad/s, every joint
@@ -191,6 +211,9 @@ class PickAndPlaceSupervisor(LeafSystem):
             if value not in ("toppra", "trapezoid", "fastest"):
                 raise ValueError(f"PlannerConfig.{key}: expected toppra, trapezoid or "
                                  f"fastest, got {value!r}")
+        if (config or PlannerConfig()).move_planner not in ("toppra", "kto"):
+            raise ValueError(f"PlannerConfig.move_planner: expected toppra or kto, got "
+                             f"{(config or PlannerConfig()).move_planner!r}")
         self._camera = camera
         self._plant = plant
         self._robot = robot
@@ -369,7 +392,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             plan = dataclasses.replace(plan, lost=True, attempt=attempt)
         if plan.mode == "lift" and finished:
             start = time.perf_counter()
-            carry = self._plan_carry(self._hold_q(plan, t), ignore=self._ignored(plan))
+            held = None if plan.lost else plan.target_body
+            carry = self._plan_carry(context, self._hold_q(plan, t), held=held)
             plan = self._timed(plan, start, move=carry)
             return self._begin(plan, t, mode="carry", trajectory=carry.trajectory,
                                prepared=None, prepare_tried=False)
@@ -398,9 +422,6 @@ class PickAndPlaceSupervisor(LeafSystem):
         return dataclasses.replace(
             plan, planning_times=plan.planning_times + (time.perf_counter() - start,),
             fallbacks=plan.fallbacks + fallback)
-
-    def _ignored(self, plan: _Plan) -> tuple:
-        return () if plan.target_body is None else (self._objects[plan.target_body],)
 
     def _begin(self, plan: _Plan, t: float, *, mode: str, trajectory: Trajectory,
                **changes) -> _Plan:
@@ -647,27 +668,46 @@ class PickAndPlaceSupervisor(LeafSystem):
         return self._move(q_start, q_goal, via=[high.q], ignore=ignore)
 
     def _move(self, q_start: np.ndarray, q_goal: np.ndarray, *, via: list | None,
-              ignore: tuple | None) -> SmoothMove | None:
-        """One smooth move through the via points (``smooth_moves``), else or if that
-        collides the move that stops at them; None if that collides too. With
-        ``ignore`` None nothing is checked."""
-        if self._config.smooth_moves:
+              ignore: tuple | None, attached: Sequence[Attached] = ()) -> SmoothMove | None:
+        """One move through the via points by the ``move_planner`` (a Toppra-timed
+        spline, or KinematicTrajectoryOptimization), checked for collisions (with the
+        ``attached`` held object); if that fails, collides or (KTO) overruns its time
+        budget, the Toppra move, then the move that stops at the via points (both
+        ``fallback``); None if that collides too. With ``ignore`` None nothing is
+        checked."""
+        config = self._config
+
+        def collides(trajectory: Trajectory) -> bool:
+            return ignore is not None and self._collides(trajectory, ignore, attached)
+
+        fell_back = False
+        if config.move_planner == "kto":
+            move = plan_optimised_move(
+                q_start, q_goal, limits=self._limits, lower=self._ik.lower, upper=self._ik.upper,
+                via=via, control_points=config.kto_control_points,
+                max_iterations=config.kto_max_iterations,
+                time_budget_s=config.kto_time_budget_s)
+            if move is not None and not collides(move.trajectory):
+                return move
+            fell_back = True
+        if config.smooth_moves:
             move = plan_smooth_move(q_start, q_goal, limits=self._limits, via=via)
         else:
             move = SmoothMove(plan_joint_move(q_start, q_goal, limits=self._limits, via=via),
                               "stops")
-        if ignore is None or not self._collides(move.trajectory, ignore):
-            return move
+        if not collides(move.trajectory):
+            return SmoothMove(move.trajectory, "fallback") if fell_back else move
         if move.method != "toppra":
             return None
         stopping = plan_joint_move(q_start, q_goal, limits=self._limits, via=via)
-        return None if self._collides(stopping, ignore) else SmoothMove(stopping, "fallback")
+        return None if collides(stopping) else SmoothMove(stopping, "fallback")
 
-    def _collides(self, trajectory: Trajectory, ignore: tuple) -> bool:
+    def _collides(self, trajectory: Trajectory, ignore: tuple,
+                  attached: Sequence[Attached] = ()) -> bool:
         samples = max(10, int(trajectory.end_time() / 0.02))
         return first_collision(self._plant, self._planning_context, trajectory,
-                               robot=self._robot, samples=samples,
-                               ignore_bodies=ignore, distances=self._ik.distances) is not None
+                               robot=self._robot, samples=samples, ignore_bodies=ignore,
+                               attached=attached, distances=self._ik.distances) is not None
 
     def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
         """A straight lift, up or along the cup axis (``lift_direction`` first); if the
@@ -711,12 +751,14 @@ class PickAndPlaceSupervisor(LeafSystem):
                 break
         return lift
 
-    def _plan_carry(self, q_lifted: np.ndarray, *, ignore: tuple) -> SmoothMove:
+    def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,
+                    held: int | None) -> SmoothMove:
         """The joint move to the drop pose; through an upright cup first if it is tilted.
 
-        A smooth move that would hit something (the held object ignored) gives way
-        to the move that stops at the upright pose, which is not checked (it is the
-        move of old, over the clutter and the walls).
+        Checked for collisions with the held object on the cup (as it hangs now); if
+        it would hit something, through a pose higher above the lift's end; if that
+        collides too, the move that stops at the upright pose, unchecked (the move of
+        old, over the clutter and the walls), counted as a fallback.
         """
         via = []
         X_WT = self._tip_pose(q_lifted)
@@ -726,11 +768,34 @@ class PickAndPlaceSupervisor(LeafSystem):
                                      z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
             if upright.success:
                 via = [upright.q]
-        move = self._move(q_lifted, self._drop_q, via=via, ignore=ignore if via else None)
+        self._sync_planning_context(context, self._poses.Eval(context))
+        attached = self._attached(context, held)
+        move = self._move(q_lifted, self._drop_q, via=via, ignore=(), attached=attached)
+        if move is None:
+            higher = self._ik.solve(self._planning_context,
+                                    p_WS=X_WT.translation() + [0.0, 0.0, _HIGHER_CARRY_M],
+                                    z_W=_DOWN, q_seed=via[-1] if via else q_lifted,
+                                    check_collisions=False)
+            if higher.success:
+                move = self._move(q_lifted, self._drop_q, via=[*via, higher.q], ignore=(),
+                                  attached=attached)
         if move is None:
             move = SmoothMove(plan_joint_move(q_lifted, self._drop_q, limits=self._limits,
                                               via=via), "fallback")
         return move
+
+    def _attached(self, context: Context, held: int | None) -> list[Attached]:
+        """The held object as it hangs from the cup now (measured arm and object poses),
+        in the planning model's tip frame; none if nothing is held."""
+        if held not in self._objects:
+            return []
+        q = np.asarray(self._robot_state.Eval(context))[:self._nq]
+        body = self._objects[held]
+        X_WT = self._tip_pose(q)
+        if self._body_near(X_WT.translation(), _ON_CUP_M) != held:
+            return []  # Not on the cup as measured (nothing to carry along).
+        X_TB = X_WT.inverse() @ self._plant.GetFreeBodyPose(self._planning_context, body)
+        return [Attached(body=body, frame=self._tip_frame, X_FB=X_TB)]
 
     def _seated(self, context: Context) -> bool:
         """Whether the sealed object rests against the cup face (within seated_gap_m)."""
@@ -743,10 +808,14 @@ class PickAndPlaceSupervisor(LeafSystem):
 
     def _body_at(self, p_W: np.ndarray) -> int | None:
         """The object whose surface is nearest the point (within 1 cm), from the model."""
+        return self._body_near(p_W, 0.01)
+
+    def _body_near(self, p_W: np.ndarray, within_m: float) -> int | None:
+        """The object whose surface is nearest the point (within within_m), from the model."""
         query = self._plant.get_geometry_query_input_port().Eval(self._planning_context)
-        best, best_distance = None, 0.01
+        best, best_distance = None, within_m
         inspector = query.inspector()
-        for result in query.ComputeSignedDistanceToPoint(p_W, 0.01):
+        for result in query.ComputeSignedDistanceToPoint(p_W, within_m):
             body = self._plant.GetBodyFromFrameId(inspector.GetFrameId(result.id_G))
             index = int(body.index())
             if index in self._objects and abs(result.distance) < best_distance:

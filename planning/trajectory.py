@@ -14,6 +14,9 @@
   stopping at them: a C2 spline path through the points, retimed time-optimally
   along the path by Drake's ``Toppra`` within the joint limits; the faster of
   that and the stop-at-every-via move of :func:`plan_joint_move`.
+- :func:`plan_optimised_move`: a rest-to-rest move (through via points) by
+  Drake's ``KinematicTrajectoryOptimization``: a cubic B-spline minimising
+  duration and path length under the joint limits, then retimed by Toppra.
 - :func:`retime_toppra`: Toppra retiming of any joint path q(s), resampled as
   a cubic Hermite trajectory whose limits are then checked exactly.
 - :func:`first_collision`: the first sampled time at which the robot (with
@@ -25,6 +28,7 @@ limits are checked on the polynomial coefficients, not on samples.
 """
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -174,8 +178,9 @@ class SmoothMove:
     """A move of :func:`plan_smooth_move` and how it was timed.
 
     ``method``: "direct" (no via points: the synchronized trapezoid), "toppra"
-    (one smooth path), "stops" (stopping at the via points was faster) or
-    "fallback" (Toppra found no timing; the stopping move).
+    (one smooth path), "stops" (stopping at the via points was faster),
+    "kto" (:func:`plan_optimised_move`) or "fallback" (the optimisation failed,
+    was too slow or collided; the stopping move).
     """
 
     trajectory: PiecewisePolynomial
@@ -206,6 +211,87 @@ def plan_smooth_move(q_start: np.ndarray, q_goal: np.ndarray, *, limits: JointLi
     if smooth.end_time() >= stopping.end_time():
         return SmoothMove(stopping, "stops")
     return SmoothMove(smooth, "toppra")
+
+
+def plan_optimised_move(q_start: np.ndarray, q_goal: np.ndarray, *, limits: JointLimits,
+                        lower: np.ndarray, upper: np.ndarray,
+                        via: Sequence[np.ndarray] | None = None, control_points: int = 10,
+                        max_iterations: int = 100, time_budget_s: float = math.inf
+                        ) -> SmoothMove | None:
+    """A rest-to-rest move by Drake's ``KinematicTrajectoryOptimization``, or None.
+
+    A cubic B-spline of ``control_points`` (through the via points, at their
+    chord-length fractions of the path) minimising duration plus path length
+    under the position bounds lower/upper and the joint velocity and
+    acceleration limits (on the B-spline's control points, so everywhere), from
+    an initial guess along the straight segments. The optimum is then retimed by
+    Toppra along its own path, the faster of the two kept, and its exact peak
+    rates checked (:func:`_enforce_limits`). None when SNOPT finds no solution
+    within ``max_iterations`` or the solve takes longer than ``time_budget_s``
+    of wall time (the caller falls back to :func:`plan_smooth_move`).
+    Collisions are not in the problem: the caller checks the result.
+    """
+    from pydrake.math import BsplineBasis
+    from pydrake.planning import KinematicTrajectoryOptimization
+    from pydrake.solvers import SnoptSolver, Solve, SolverOptions
+    from pydrake.trajectories import BsplineTrajectory
+
+    start = time.perf_counter()
+    points = [np.asarray(q, dtype=float).ravel() for q in (q_start, *(via or ()), q_goal)]
+    _check_size(points, limits)
+    n, order = points[0].size, 4
+    count = max(int(control_points), order + 1)
+    chords = np.array([float(np.max(np.abs(b - a))) for a, b in zip(points[:-1], points[1:],
+                                                                     strict=True)])
+    if chords.sum() <= _STILL_RAD:
+        return SmoothMove(plan_joint_move(q_start, q_goal, limits=limits), "direct")
+    fractions = np.concatenate([[0.0], np.cumsum(chords)]) / chords.sum()
+    reference = plan_joint_move(q_start, q_goal, limits=limits, via=via).end_time()
+    kto = KinematicTrajectoryOptimization(n, count, order, reference)
+    kto.AddDurationCost(1.0)
+    kto.AddPathLengthCost(1.0)
+    kto.AddPositionBounds(np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
+    kto.AddVelocityBounds(-limits.velocity, limits.velocity)
+    kto.AddAccelerationBounds(-limits.acceleration, limits.acceleration)
+    kto.AddDurationConstraint(1e-2, max(10.0, 4 * reference))
+    rest = np.zeros(n)
+    for q, s in zip(points, fractions, strict=True):
+        kto.AddPathPositionConstraint(q, q, float(s))
+    kto.AddPathVelocityConstraint(rest, rest, 0.0)
+    kto.AddPathVelocityConstraint(rest, rest, 1.0)
+    # The initial guess: control points along the segments, doubled at the ends (at rest).
+    along = np.linspace(0.0, 1.0, count - 2)
+    guess = [points[0]] + [_along_polyline(points, fractions, s) for s in along] + [points[-1]]
+    knots = [k * reference for k in kto.basis().knots()]
+    kto.SetInitialGuess(BsplineTrajectory(BsplineBasis(order, knots),
+                                          [q.reshape(-1, 1) for q in guess]))
+    options = SolverOptions()
+    options.SetOption(SnoptSolver.id(), "Major iterations limit", int(max_iterations))
+    if math.isfinite(time_budget_s):
+        options.SetOption(SnoptSolver.id(), "Time limit", float(time_budget_s))
+    result = Solve(kto.prog(), solver_options=options)
+    if not result.is_success() or time.perf_counter() - start > time_budget_s:
+        return None
+    spline = kto.ReconstructTrajectory(result)
+    breaks = np.unique(np.asarray(spline.basis().knots()))
+    values = [spline.value(t).ravel() for t in breaks]
+    rates = [spline.EvalDerivative(t, 1).ravel() for t in breaks]
+    values[0], values[-1] = points[0], points[-1]
+    rates[0], rates[-1] = rest, rest
+    # Exact for a cubic B-spline: each knot span is the cubic with these end values and rates.
+    optimised = _enforce_limits(_hermite(list(breaks - breaks[0]), values, rates), limits)
+    retimed = retime_toppra(optimised, limits)
+    if retimed is not None and retimed.end_time() < optimised.end_time():
+        return SmoothMove(retimed, "kto")
+    return SmoothMove(optimised, "kto")
+
+
+def _along_polyline(points: list[np.ndarray], fractions: np.ndarray, s: float) -> np.ndarray:
+    """The point a fraction s of the way along the polyline (vertices at ``fractions``)."""
+    k = int(np.clip(np.searchsorted(fractions, s, side="right") - 1, 0, len(points) - 2))
+    span = fractions[k + 1] - fractions[k]
+    u = 0.0 if span <= 0 else (s - fractions[k]) / span
+    return (1 - u) * points[k] + u * points[k + 1]
 
 
 def retime_toppra(path: PiecewisePolynomial, limits: JointLimits, *,

@@ -39,6 +39,10 @@ MAX_SIMULATION_DURATION_S = 3600.0
 MAX_REPLAY_FPS = 240.0
 MAX_TASK_ATTEMPTS = 1000
 MAX_CANDIDATES_TRIED = 100
+# Planner KTO bounds: SNOPT iterations, B-spline control points, wall time per solve (s).
+MAX_KTO_ITERATIONS = 10_000
+MIN_KTO_CONTROL_POINTS, MAX_KTO_CONTROL_POINTS = 5, 100
+MAX_KTO_TIME_BUDGET_S = 10.0
 
 # Horizontal reach of the WidowX 250 (published working range 650 mm), less
 # the suction tool hanging down for a vertical approach.
@@ -352,6 +356,18 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
     for key in ("line_retime", "descend_retime"):
         one_of(key, getattr(planner, key), ("toppra", "trapezoid", "fastest"))
     non_negative("view_margin_m", planner.view_margin_m)
+    one_of("move_planner", planner.move_planner, ("toppra", "kto"))
+    positive("kto_time_budget_s", planner.kto_time_budget_s)
+    _at_most("kto_time_budget_s", planner.kto_time_budget_s, MAX_KTO_TIME_BUDGET_S,
+             why="a plan that slow would stall the arm")
+    at_least_one("kto_max_iterations", planner.kto_max_iterations)
+    _at_most("kto_max_iterations", planner.kto_max_iterations, MAX_KTO_ITERATIONS,
+             why="SNOPT converges in far fewer or not at all")
+    if not MIN_KTO_CONTROL_POINTS <= planner.kto_control_points <= MAX_KTO_CONTROL_POINTS:
+        raise ConfigProblem("kto_control_points",
+                            f"expected {MIN_KTO_CONTROL_POINTS} to {MAX_KTO_CONTROL_POINTS} "
+                            f"(a cubic B-spline needs 5 to pass a via point; more only "
+                            f"slows the solve), got {planner.kto_control_points}")
     if not 0 <= planner.let_go_s <= planner.release_wait_s:
         raise ConfigProblem("let_go_s", f"expected 0 <= let_go_s <= release_wait_s "
                             f"({planner.release_wait_s}), got {planner.let_go_s}")

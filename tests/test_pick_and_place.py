@@ -1,5 +1,6 @@
 """PickAndPlaceSupervisor alone: its transitions with fixed inputs and forced updates."""
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +11,8 @@ from pydrake.systems.framework import DiagramBuilder
 
 from perception.candidates import SuctionCandidate
 from planning.camera_view import CameraView
-from planning.pick_and_place import PickAndPlaceSupervisor, TaskConfig
+from planning.pick_and_place import PickAndPlaceSupervisor, PlannerConfig, TaskConfig
+from planning.trajectory import first_collision, max_rates, plan_joint_move
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
@@ -35,8 +37,8 @@ def rig():
     return scenario, station
 
 
-def _make_supervisor(rig, *, task: TaskConfig | None = None,
-                     camera: CameraView | None = None) -> PickAndPlaceSupervisor:
+def _make_supervisor(rig, *, task: TaskConfig | None = None, camera: CameraView | None = None,
+                     config: PlannerConfig | None = None) -> PickAndPlaceSupervisor:
     scenario, station = rig
     plant = station.plant()
     handles = station.handles
@@ -45,7 +47,8 @@ def _make_supervisor(rig, *, task: TaskConfig | None = None,
         robot=handles.robot, tip_frame=plant.GetFrameByName(TIP_FRAME, handles.robot),
         object_bodies=handles.cylinder_bodies, tote=bin_region(scenario.bin),
         drop_bin=bin_region(scenario.drop_bin), home_q=scenario.robot.home_positions,
-        start_time_s=START, config=scenario.planner, task=task or scenario.task, camera=camera)
+        start_time_s=START, config=config or scenario.planner, task=task or scenario.task,
+        camera=camera)
 
 
 def _fix_inputs(supervisor, context) -> None:
@@ -444,3 +447,72 @@ def test_an_object_lost_in_the_carry_does_not_hold_up_the_capture(rig):
     assert plan.lost
     assert plan.prepared is not None
     assert plan.prepared["body"] == int(station.handles.cylinder_bodies[1].index())
+
+
+def _hanging_from_the_cup(rig, supervisor, context, *, tip_z: float):
+    """The arm over the tote centre with its tip at tip_z, and cylinder 0 (0.11 m long)
+    hanging from the cup, top face on the cup face; returns (q, held body index)."""
+    _, station = rig
+    plant, handles = station.plant(), station.handles
+    q = supervisor._ik.solve(supervisor._planning_context, p_WS=np.array([0.30, 0.0, tip_z]),
+                             z_W=np.array([0.0, 0.0, -1.0]), check_collisions=False).q
+    X_WT = supervisor._tip_pose(q)
+    plant_context = plant.CreateDefaultContext()
+    spec = handles.cylinders[0]
+    plant.SetFreeBodyPose(plant_context, handles.cylinder_bodies[0],
+                          X_WT @ RigidTransform([0.0, 0.0, spec.length / 2 + 0.001]))
+    plant.SetFreeBodyPose(plant_context, handles.cylinder_bodies[1], RigidTransform([2, 2, 0.5]))
+    supervisor.body_poses_input_port().FixValue(
+        context, plant.get_body_poses_output_port().Eval(plant_context))
+    supervisor.robot_state_input_port().FixValue(context, np.concatenate([q, np.zeros(6)]))
+    return q, int(handles.cylinder_bodies[0].index())
+
+
+def test_the_carry_keeps_the_held_object_clear_of_the_walls(rig):
+    _, station = rig
+    supervisor, context = _make(rig)
+    # A short lift: the tip 5 cm above the rim, the object hanging 6 cm below it.
+    q, held = _hanging_from_the_cup(rig, supervisor, context, tip_z=0.16)
+    supervisor._sync_planning_context(context, supervisor.body_poses_input_port().Eval(context))
+    attached = supervisor._attached(context, held)
+    assert len(attached) == 1
+    plant, robot = station.plant(), station.handles.robot
+
+    def collides(trajectory) -> bool:
+        return first_collision(plant, supervisor._planning_context, trajectory, robot=robot,
+                               samples=200, attached=attached) is not None
+
+    direct = plan_joint_move(q, supervisor.drop_q(), limits=supervisor._limits)
+    assert collides(direct)  # The object would clip the tote wall.
+    assert not first_collision(plant, supervisor._planning_context, direct, robot=robot,
+                               samples=200)  # The arm alone would not.
+    carry = supervisor._plan_carry(context, q, held=held)
+    assert carry.method != "fallback"
+    assert not collides(carry.trajectory)
+    np.testing.assert_allclose(carry.trajectory.value(carry.trajectory.end_time()).ravel(),
+                               supervisor.drop_q(), atol=1e-9)
+    # Nothing on the cup: the direct move.
+    assert supervisor._plan_carry(context, q, held=None).method == "direct"
+
+
+def test_the_kto_planner_plans_the_moves_or_falls_back_and_counts_it(rig):
+    scenario, _ = rig
+    planner = dataclasses.replace(scenario.planner, move_planner="kto")
+    supervisor = _make_supervisor(rig, config=planner)
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
+    q, held = _hanging_from_the_cup(rig, supervisor, context, tip_z=0.16)
+    supervisor._sync_planning_context(context, supervisor.body_poses_input_port().Eval(context))
+    carry = supervisor._plan_carry(context, q, held=held)
+    assert carry.method in ("kto", "fallback")
+    peak_v, peak_a = max_rates(carry.trajectory)
+    assert np.all(peak_v <= supervisor._limits.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= supervisor._limits.acceleration * (1 + 1e-6))
+    free = supervisor._move(supervisor.drop_q(), q, via=None, ignore=())
+    assert free is not None and free.method == "kto"
+    # A budget no solve meets: every move is the Toppra one, counted as a fallback.
+    tight = dataclasses.replace(planner, kto_time_budget_s=1e-9)
+    supervisor = _make_supervisor(rig, config=tight)
+    assert supervisor._move(supervisor.drop_q(), q, via=None, ignore=()).method == "fallback"
+    with pytest.raises(ValueError, match="move_planner"):
+        _make_supervisor(rig, config=dataclasses.replace(planner, move_planner="gcs"))

@@ -5,10 +5,12 @@
 Prints Markdown: IK solve times over random tote points (vertical approach, the
 clutter parked out of the way), then the planning time of a full pick of every
 settled object from above (pre-grasp IK, grasp IK, descend line, lift line,
-drop-pose IK, carry move and its collision check), and the motion time of the
-descend and lift lines under each retiming (trapezoid, Toppra) and of a return
-over a high waypoint (stopping there, or one smooth Toppra move). Wall-clock on
-this machine.
+drop-pose IK, carry move and its collision check with the held object on the
+cup), the motion time of the descend and lift lines under each retiming
+(trapezoid, Toppra), of the carry (the direct joint move, or by
+KinematicTrajectoryOptimization) and of a return over a high waypoint
+(stopping there, one smooth Toppra move, or KinematicTrajectoryOptimization).
+Wall-clock on this machine.
 
 The planning package itself does not depend on the station; this entry point
 does (it needs a plant to plan on), so it imports the station inside main().
@@ -28,9 +30,12 @@ from pydrake.systems.framework import Context
 
 from planning.ik import SuctionIk
 from planning.trajectory import (
+    Attached,
     JointLimits,
+    SmoothMove,
     first_collision,
     plan_joint_move,
+    plan_optimised_move,
     plan_smooth_move,
     plan_straight_line,
 )
@@ -40,7 +45,8 @@ from station.scenario import load_scenario
 
 DOWN = np.array([0.0, 0.0, -1.0])
 STANDOFF_M = 0.06
-LIFT_M = 0.08
+LIFT_M = 0.08  # at least; up to CARRY_CLEARANCE_M above the tote's rim, as the supervisor
+CARRY_CLEARANCE_M = 0.16  # planner.carry_clearance_m's default
 # Objects whose axis is within this of vertical are picked on their end face.
 _END_FACE_TILT_DEG = 30.0
 _WALL_MARGIN_M = 0.025
@@ -59,6 +65,8 @@ class PickTiming:
     success: bool = False
     # Motion time (s) of the descend and lift lines by retiming method.
     line_durations: dict | None = None
+    # (motion time, planning time with the collision check) of the carry by planner (s).
+    carries: dict | None = None
 
 
 def tote_points(count: int, *, centre: np.ndarray, half: np.ndarray, floor_z: float,
@@ -82,9 +90,12 @@ def top_point(X_WO: RigidTransform, *, radius: float, length: float) -> np.ndarr
 
 def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
               robot, target: RigidBody, p_WS: np.ndarray, q_now: np.ndarray,
-              q_drop: np.ndarray, limits: JointLimits) -> PickTiming:
-    """Times each step of planning one vertical pick of target at p_WS."""
+              q_drop: np.ndarray, limits: JointLimits, rim_z: float = -math.inf
+              ) -> PickTiming:
+    """Times each step of planning one vertical pick of target at p_WS; the lift rises
+    LIFT_M, or until the tip is CARRY_CLEARANCE_M above rim_z, as the supervisor's."""
     start = time.perf_counter()
+    lift_m = max(LIFT_M, rim_z + CARRY_CLEARANCE_M - float(p_WS[2]))
     ignore = (target,)
     pre = ik.solve(plant_context, p_WS=p_WS, z_W=DOWN, standoff_m=STANDOFF_M, q_seed=q_now,
                    ignore_bodies=ignore)
@@ -105,19 +116,43 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
         return timing
     step = time.perf_counter()
     q_grasped = descend.value(descend.end_time()).ravel()
-    lift = plan_straight_line(ik, plant_context, p_start_W=p_WS, p_end_W=p_WS - LIFT_M * DOWN,
-                              z_W=DOWN, q_start=q_grasped, limits=limits, ignore_bodies=ignore)
+    for rise in dict.fromkeys((lift_m, LIFT_M)):  # The shorter lift if the arm can no more.
+        lift = plan_straight_line(ik, plant_context, p_start_W=p_WS, p_end_W=p_WS - rise * DOWN,
+                                  z_W=DOWN, q_start=q_grasped, limits=limits,
+                                  ignore_bodies=ignore)
+        if lift is not None:
+            lift_m = rise
+            break
     timing.lift = time.perf_counter() - step
     if lift is None:
         timing.total = time.perf_counter() - start
         return timing
     step = time.perf_counter()
-    carry = plan_joint_move(lift.value(lift.end_time()).ravel(), q_drop, limits=limits)
-    clear = first_collision(plant, plant_context, carry, robot=robot, samples=40,
-                            ignore_bodies=ignore, distances=ik.distances) is None
+    q_lifted = lift.value(lift.end_time()).ravel()
+    held = _held(ik, plant, plant_context, target=target, q_grasped=q_grasped)
+    carry = plan_joint_move(q_lifted, q_drop, limits=limits)
+    clear = _clear(ik, plant, plant_context, carry, held=held)
+    if not clear:  # As the supervisor does: through a pose higher above the lift's end.
+        carry = _higher_carry(ik, plant_context, q_lifted, q_drop, limits=limits)
+        clear = carry is not None and _clear(ik, plant, plant_context, carry, held=held)
     timing.carry = time.perf_counter() - step
     timing.total = time.perf_counter() - start
     timing.success = clear
+    if not clear:
+        return timing
+    timing.carries = {"Toppra (the supervisor's)": (carry.end_time(), timing.carry)}
+    step = time.perf_counter()
+    optimised = plan_optimised_move(q_lifted, q_drop, limits=limits, lower=ik.lower,
+                                    upper=ik.upper)
+    if optimised is not None and not _clear(ik, plant, plant_context, optimised.trajectory,
+                                            held=held):
+        higher = _higher_carry(ik, plant_context, q_lifted, q_drop, limits=limits,
+                               planner="kto")
+        optimised = None if higher is None else SmoothMove(higher, "kto")
+    if optimised is not None and _clear(ik, plant, plant_context, optimised.trajectory,
+                                        held=held):
+        timing.carries["KinematicTrajectoryOptimization"] = (
+            optimised.trajectory.end_time(), time.perf_counter() - step)
     timing.line_durations = {}
     for method in ("trapezoid", "toppra"):
         step = time.perf_counter()
@@ -125,12 +160,48 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
                                   p_end_W=p_WS, z_W=DOWN, q_start=pre.q, limits=limits,
                                   ignore_bodies=ignore, retime=method)
         up = plan_straight_line(ik, plant_context, p_start_W=p_WS,
-                                p_end_W=p_WS - LIFT_M * DOWN, z_W=DOWN, q_start=q_grasped,
+                                p_end_W=p_WS - lift_m * DOWN, z_W=DOWN, q_start=q_grasped,
                                 limits=limits, ignore_bodies=ignore, retime=method)
         if down is not None and up is not None:
             timing.line_durations[method] = (down.end_time(), up.end_time(),
                                              time.perf_counter() - step)
     return timing
+
+
+def _held(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *, target: RigidBody,
+          q_grasped: np.ndarray) -> list[Attached]:
+    """The target on the cup as grasped at q_grasped (where it lies now), for the carry."""
+    q_saved = plant.GetPositions(plant_context, ik.robot).copy()
+    plant.SetPositions(plant_context, ik.robot, q_grasped)
+    X_TB = ik.tip_frame.CalcPoseInWorld(plant_context).inverse() @ plant.EvalBodyPoseInWorld(
+        plant_context, target)
+    plant.SetPositions(plant_context, ik.robot, q_saved)
+    return [Attached(body=target, frame=ik.tip_frame, X_FB=X_TB)]
+
+
+def _clear(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, trajectory, *,
+           held: list[Attached]) -> bool:
+    """Whether the robot, with the held object on the cup, is clear at 40 samples."""
+    return first_collision(plant, plant_context, trajectory, robot=ik.robot, samples=40,
+                           attached=held, distances=ik.distances) is None
+
+
+def _higher_carry(ik: SuctionIk, plant_context: Context, q_lifted: np.ndarray,
+                  q_drop: np.ndarray, *, limits: JointLimits, planner: str = "toppra"):
+    """The carry through a pose 8 cm above the lift's end (the supervisor's second try)."""
+    q_saved = ik.plant.GetPositions(plant_context, ik.robot).copy()
+    ik.plant.SetPositions(plant_context, ik.robot, q_lifted)
+    p_WT = ik.tip_frame.CalcPoseInWorld(plant_context).translation()
+    ik.plant.SetPositions(plant_context, ik.robot, q_saved)
+    higher = ik.solve(plant_context, p_WS=p_WT + [0.0, 0.0, 0.08], z_W=DOWN, q_seed=q_lifted,
+                      check_collisions=False)
+    if not higher.success:
+        return None
+    if planner == "kto":
+        move = plan_optimised_move(q_lifted, q_drop, limits=limits, via=[higher.q],
+                                   lower=ik.lower, upper=ik.upper)
+        return None if move is None else move.trajectory
+    return plan_smooth_move(q_lifted, q_drop, limits=limits, via=[higher.q]).trajectory
 
 
 def _ms(values: list[float]) -> str:
@@ -190,12 +261,14 @@ def main(argv: list[str] | None = None) -> int:
     if not drop.success:
         print(f"the drop pose above {np.round(p_drop, 3)} has no IK solution", file=sys.stderr)
         return 1
+    rim_z = floor_z + scenario.bin.wall_height
     picks = []
     for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
         X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
         p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
         picks.append(plan_pick(ik, plant, plant_context, robot=handles.robot, target=body,
-                               p_WS=p_WS, q_now=home_q, q_drop=drop.q, limits=limits))
+                               p_WS=p_WS, q_now=home_q, q_drop=drop.q, limits=limits,
+                               rim_z=rim_z))
     planned = [p for p in picks if p.success]
 
     print(f"## IK and pick planning ({args.scenario}, seed {scenario.random_seed})\n")
@@ -213,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
     for label, name in (("pre-grasp IK", "pregrasp"), ("grasp IK", "grasp"),
                         ("descend line (10 IK samples, Toppra)", "descend"),
                         ("lift line (10 IK samples, Toppra)", "lift"),
-                        ("carry move + collision check (40 samples)", "carry")):
+                        ("carry move + collision check with the held object "
+                         "(40 samples; higher if need be)", "carry")):
         print(f"| {label} | {_ms([getattr(p, name) for p in planned])} ms |")
     timed = [p.line_durations for p in planned
              if p.line_durations and len(p.line_durations) == 2]
@@ -226,10 +300,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {method} | {np.median([d[method][0] for d in timed]):.3f} s | "
               f"{np.median([d[method][1] for d in timed]):.3f} s | {faster} / {len(timed)} | "
               f"{_ms([d[method][2] for d in timed])} ms |")
+    print("\n| carry lift end -> drop pose, checked with the held object | motion, median | "
+          "planning + check, median | planned |")
+    print("|---|---|---|---|")
+    for label in ("Toppra (the supervisor's)", "KinematicTrajectoryOptimization"):
+        rows = [p.carries[label] for p in planned if p.carries and label in p.carries]
+        if rows:
+            print(f"| {label} | {np.median([r[0] for r in rows]):.3f} s | "
+                  f"{_ms([r[1] for r in rows])} ms | {len(rows)} / {len(planned)} |")
     print("\n| return drop pose -> pre-grasp over a high waypoint | motion, median | "
           "planning, median |")
     print("|---|---|---|")
-    returns = {"stopping at the waypoint": [], "one smooth Toppra move": []}
+    returns = {"stopping at the waypoint": [], "one smooth Toppra move": [],
+               "KinematicTrajectoryOptimization": []}
     for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
         X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
         p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
@@ -239,11 +322,18 @@ def main(argv: list[str] | None = None) -> int:
                         q_seed=pre.q)
         if not (pre.success and high.success):
             continue
+        def optimised(q_start, q_goal, *, limits, via):
+            return plan_optimised_move(q_start, q_goal, limits=limits, via=via,
+                                       lower=ik.lower, upper=ik.upper)
+
         for label, plan in (("stopping at the waypoint", plan_joint_move),
-                            ("one smooth Toppra move", plan_smooth_move)):
+                            ("one smooth Toppra move", plan_smooth_move),
+                            ("KinematicTrajectoryOptimization", optimised)):
             step = time.perf_counter()
             move = plan(drop.q, pre.q, limits=limits, via=[high.q])
             spent = time.perf_counter() - step
+            if move is None:
+                continue
             move = getattr(move, "trajectory", move)
             returns[label].append((move.end_time(), spent))
     for label, rows in returns.items():

@@ -10,7 +10,10 @@ The capture of the next pick is hidden behind the carry: as soon as the arm
 and the held object are out of the camera's view (:class:`CameraView`), the
 next frame is taken and the next pick planned from the drop pose, so after the
 release the arm goes straight on to the next pre-grasp; the delivery is judged
-``release_wait_s`` after the release, while the arm is on its way. Moves
+once the object has come to rest (at the earliest ``release_wait_s`` after the
+release), while the arm is on its way: one that bounced out of the drop bin is
+``missed_drop_bin``. Each attempt records the simulated time of its phases
+(``phases_s``) and the wall time of its detection and plans. Moves
 through via points are one smooth Toppra-timed trajectory each
 (:func:`plan_smooth_move`), or with ``move_planner: kto`` one optimised by
 Drake's KinematicTrajectoryOptimization (:func:`plan_optimised_move`), checked
@@ -53,8 +56,17 @@ _DOWN = np.array([0.0, 0.0, -1.0])
 _PARKED = RigidTransform([5.0, 5.0, -5.0])
 # How much higher than the lift's end a carry goes when the direct one would hit something (m).
 _HIGHER_CARRY_M = 0.08
+# The attempt's phases by supervisor mode (simulated time spent in each, per attempt).
+_PHASES = {"approach": "approach", "descend": "descend", "seal_wait": "seal", "lift": "lift",
+           "carry": "carry", "release": "release", "retreat": "return"}
 # A held object counts as on the cup when its surface is this close to the tip (m).
 _ON_CUP_M = 0.02
+
+
+def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
+    """The attempt with ``seconds`` of wall time added to its ``<what>_wall_s``."""
+    key = f"{what}_wall_s"
+    return {**attempt, key: round(attempt.get(key, 0.0) + seconds, 5)}
 
 
 def _tilt_deg(z_W: np.ndarray) -> float:
@@ -92,9 +104,15 @@ class PlannerConfig:
     seal_wait_s: float = 0.08  # after the seal, before lifting (vacuum builds)
     no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
     recapture_wait_s: float = 0.5  # after a capture that found nothing to pick
-    release_wait_s: float = 0.35  # after vacuum off, before judging the drop
+    release_wait_s: float = 0.35  # after vacuum off, the earliest the drop is judged
+    # The drop is judged once the delivered object has come to rest (slower than
+    # rest_speed_m_s for rest_hold_s), or rest_timeout_s after vacuum off where it is
+    # by then; an object that bounced out of the drop bin is a failed delivery.
+    rest_speed_m_s: float = 0.02
+    rest_hold_s: float = 0.05
+    rest_timeout_s: float = 3.0
     # With the next pick planned during the carry, the arm leaves this long after
-    # vacuum off (once the seal is gone); the drop is still judged at release_wait_s.
+    # vacuum off (once the seal is gone); the drop is still judged at rest, as below.
     let_go_s: float = 0.1
     # Capture the next frame during the carry once the arm is out of the camera's view
     # (needs the supervisor's camera); otherwise after the release, at the drop pose.
@@ -156,7 +174,8 @@ class _Plan:
     done_reason: str | None = None
     prepared: dict | None = None  # the next pick, captured and planned during the carry
     prepare_tried: bool = False  # this carry already tried to prepare one
-    pending: dict | None = None  # a delivery let go of, judged at pending["judge_s"]
+    pending: dict | None = None  # a delivery let go of, judged at rest after its judge_s
+    watch: dict | None = None  # the released object's last position, to tell it is at rest
     planning_times: tuple = ()  # wall time of each plan (s)
     detection_times: tuple = ()  # wall time of each candidates evaluation (s)
     fallbacks: int = 0  # smooth moves whose optimisation failed (stopping moves instead)
@@ -283,7 +302,12 @@ class PickAndPlaceSupervisor(LeafSystem):
 
         ``end_s`` is when the arm was done with it (after a release planned
         ahead, when it left for the next pick); the delivery is judged
-        ``release_wait_s`` after the release either way (``judged_s``).
+        once the object is at rest, at the earliest ``release_wait_s`` after the
+        release (``judged_s``). ``phases_s``: simulated time in each phase
+        (approach, descend, seal, lift, carry, release); ``detect_wall_s`` and
+        ``plan_wall_s``: wall time of its detection and of all its plans;
+        ``captured_during_carry``: whether it was captured and planned during the
+        previous carry.
         """
         return [dict(a) for a in self._plan(self._own(context)).attempts]
 
@@ -347,12 +371,14 @@ class PickAndPlaceSupervisor(LeafSystem):
 
     def _step(self, context: Context, plan: _Plan, t: float) -> _Plan:
         config = self._config
-        if plan.pending is not None and t >= plan.pending["judge_s"] - 1e-9:
-            plan = self._judge_pending(context, plan, t)
+        if plan.pending is not None:
+            plan = self._track_pending(context, plan, t)
         elapsed = t - plan.t0
         finished = plan.trajectory is not None and elapsed >= plan.trajectory.end_time()
         if plan.mode == "done":
             return plan
+        if plan.mode == "finishing":  # Done once the last delivery is judged.
+            return plan if plan.pending is not None else dataclasses.replace(plan, mode="done")
         if plan.mode == "wait":
             if t < self._start:
                 return plan
@@ -407,8 +433,18 @@ class PickAndPlaceSupervisor(LeafSystem):
         if plan.mode == "release":
             if (plan.prepared is not None and elapsed >= config.let_go_s and sealed_on is None
                     and self._may_leave_early(plan, t)):
-                return self._leave_for_prepared(plan, t)
-            if elapsed >= config.release_wait_s:
+                return self._leave_for_prepared(context, plan, t)
+            if elapsed >= config.release_wait_s and sealed_on is None:
+                if self._may_leave_early(plan, t):  # Capture now; judge it at rest.
+                    plan = self._pend(context, plan, t)
+                    return dataclasses.replace(plan, mode="capture", attempt=None, lost=False,
+                                               target=None, prepared=None)
+                watch = self._observe(context, plan.watch, plan.target_body, t)
+                if self._rested(watch, t):
+                    outcome = self._judge_delivery(context, plan.target_body, lost=plan.lost)
+                    return self._finish_attempt(plan, t, outcome=outcome, mode="capture")
+                return dataclasses.replace(plan, watch=watch)
+            if elapsed >= config.rest_timeout_s:
                 outcome = self._judge_delivery(context, plan.target_body, lost=plan.lost)
                 return self._finish_attempt(plan, t, outcome=outcome, mode="capture")
             return plan
@@ -416,16 +452,32 @@ class PickAndPlaceSupervisor(LeafSystem):
             return dataclasses.replace(plan, mode="capture")
         return plan
 
-    def _timed(self, plan: _Plan, start: float, *, move: SmoothMove | None = None) -> _Plan:
-        """The plan with the wall time since ``start`` recorded (and a fallback counted)."""
+    def _timed(self, plan: _Plan, start: float, *, move: SmoothMove | None = None,
+               own: bool = True) -> _Plan:
+        """The plan with the wall time since ``start`` recorded (and a fallback counted);
+        with ``own`` also added to the current attempt's ``plan_wall_s``."""
         fallback = int(move is not None and move.method == "fallback")
-        return dataclasses.replace(
-            plan, planning_times=plan.planning_times + (time.perf_counter() - start,),
-            fallbacks=plan.fallbacks + fallback)
+        spent = time.perf_counter() - start
+        plan = dataclasses.replace(plan, planning_times=plan.planning_times + (spent,),
+                                   fallbacks=plan.fallbacks + fallback)
+        if own and plan.attempt is not None:
+            plan = dataclasses.replace(plan, attempt=_add_wall(plan.attempt, "plan", spent))
+        return plan
 
     def _begin(self, plan: _Plan, t: float, *, mode: str, trajectory: Trajectory,
                **changes) -> _Plan:
+        plan = self._close_phase(plan, t)
         return dataclasses.replace(plan, mode=mode, trajectory=trajectory, t0=t, **changes)
+
+    def _close_phase(self, plan: _Plan, t: float) -> _Plan:
+        """The plan with the (simulated) time spent in the current mode added to its
+        attempt's ``phases_s`` (approach, descend, seal, lift, carry, release, return)."""
+        phase = _PHASES.get(plan.mode)
+        if plan.attempt is None or phase is None:
+            return plan
+        phases = dict(plan.attempt.get("phases_s", {}))
+        phases[phase] = round(phases.get(phase, 0.0) + max(t - max(plan.t0, 0.0), 0.0), 4)
+        return dataclasses.replace(plan, attempt={**plan.attempt, "phases_s": phases})
 
     def _hold_q(self, plan: _Plan, t: float) -> np.ndarray:
         trajectory = plan.trajectory
@@ -450,13 +502,16 @@ class PickAndPlaceSupervisor(LeafSystem):
             return self._done(plan, t, "tote_empty")
 
         plan, candidates, usable = self._detect(context, plan)
-        attempt = {"start_s": round(t, 4), "candidates": len(candidates)}
+        attempt = _add_wall({"start_s": round(t, 4), "candidates": len(candidates),
+                             "captured_during_carry": False}, "detect",
+                            plan.detection_times[-1])
         if not usable:
             return self._fail_at_capture(plan, t, attempt, "no_candidate", points=[])
         start = time.perf_counter()
         self._sync_planning_context(context, poses)
         picked = self._select(usable, self._hold_q(plan, t))
-        plan = self._timed(plan, start, move=picked[1] if picked else None)
+        plan = self._timed(plan, start, move=picked[1] if picked else None, own=False)
+        attempt = _add_wall(attempt, "plan", plan.planning_times[-1])
         if picked is not None:
             candidate, approach, descend, body = picked
             attempt.update(self._target_record(candidate, descend, body))
@@ -559,11 +614,14 @@ class PickAndPlaceSupervisor(LeafSystem):
         if held in self._objects:  # On its way to the drop bin, out of every path.
             self._plant.SetFreeBodyPose(self._planning_context, self._objects[held], _PARKED)
         picked = self._select(usable, self._drop_q)
-        plan = self._timed(plan, start, move=picked[1] if picked else None)
+        plan = self._timed(plan, start, move=picked[1] if picked else None, own=False)
         if picked is None:
             return plan
         candidate, approach, descend, body = picked
         attempt = {"capture_s": round(t, 4), "candidates": len(candidates),
+                   "captured_during_carry": True,
+                   "detect_wall_s": round(plan.detection_times[-1], 5),
+                   "plan_wall_s": round(plan.planning_times[-1], 5),
                    **self._target_record(candidate, descend, body)}
         return dataclasses.replace(plan, prepared={
             "attempt": attempt, "approach": approach.trajectory, "target": candidate,
@@ -577,17 +635,58 @@ class PickAndPlaceSupervisor(LeafSystem):
                 and t - self._start < task.max_time_s
                 and plan.consecutive_failures + 1 < task.max_consecutive_failures)
 
-    def _leave_for_prepared(self, plan: _Plan, t: float) -> _Plan:
-        """Straight on to the prepared pick; this delivery is judged later."""
-        pending = {"attempt": plan.attempt, "target": plan.target,
-                   "target_body": plan.target_body, "lost": plan.lost, "end_s": t,
-                   "judge_s": plan.t0 + self._config.release_wait_s}
+    def _leave_for_prepared(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        """Straight on to the prepared pick; this delivery is judged later, at rest."""
         prepared = plan.prepared
+        plan = self._pend(context, plan, t)
         attempt = {"start_s": round(t, 4), **prepared["attempt"]}
-        plan = dataclasses.replace(plan, pending=pending, prepared=None)
+        plan = dataclasses.replace(plan, prepared=None)
         return self._begin(plan, t, mode="approach", trajectory=prepared["approach"],
                            vacuum=0.0, target=prepared["target"], target_body=prepared["body"],
                            lost=False, attempt=attempt)
+
+    def _pend(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        """The plan with this attempt's delivery left to judge at rest (an earlier one
+        still pending is judged now, where its object is)."""
+        if plan.pending is not None:
+            plan = self._judge_pending(context, plan, t)
+        plan = self._close_phase(plan, t)
+        release_s = plan.t0
+        pending = {"attempt": plan.attempt, "target": plan.target,
+                   "target_body": plan.target_body, "lost": plan.lost, "end_s": t,
+                   "judge_s": release_s + self._config.release_wait_s,
+                   "deadline_s": release_s + self._config.rest_timeout_s, "watch": None}
+        return dataclasses.replace(plan, pending=pending, watch=None)
+
+    def _track_pending(self, context: Context, plan: _Plan, t: float) -> _Plan:
+        """Judges the pending delivery once its object is at rest (or at its deadline)."""
+        pending = plan.pending
+        if t < pending["judge_s"] - 1e-9:
+            return plan
+        watch = self._observe(context, pending["watch"], pending["target_body"], t)
+        if t >= pending["deadline_s"] - 1e-9 or self._rested(watch, t):
+            return self._judge_pending(context, plan, t)
+        return dataclasses.replace(plan, pending={**pending, "watch": watch})
+
+    def _observe(self, context: Context, watch: dict | None, body: int | None,
+                 t: float) -> dict | None:
+        """The watch on a delivered object updated to now: its position and since when
+        it has moved slower than rest_speed_m_s (None: no object to watch)."""
+        if body not in self._objects:
+            return None
+        p_W = self._poses.Eval(context)[body].translation().copy()
+        if watch is None or watch["body"] != body or t <= watch["t"]:
+            return {"body": body, "p_W": p_W, "t": t, "still_since": None}
+        speed = float(np.linalg.norm(p_W - watch["p_W"])) / (t - watch["t"])
+        since = None
+        if speed < self._config.rest_speed_m_s:
+            since = watch["t"] if watch["still_since"] is None else watch["still_since"]
+        return {"body": body, "p_W": p_W, "t": t, "still_since": since}
+
+    def _rested(self, watch: dict | None, t: float) -> bool:
+        """Whether the watched object has been at rest for rest_hold_s (no object: True)."""
+        return watch is None or (watch["still_since"] is not None and
+                                 t - watch["still_since"] >= self._config.rest_hold_s - 1e-9)
 
     def _judge_pending(self, context: Context, plan: _Plan, t: float) -> _Plan:
         pending = plan.pending
@@ -870,6 +969,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                                    t0=t + self._config.recapture_wait_s)
 
     def _finish_attempt(self, plan: _Plan, t: float, *, outcome: str, mode: str) -> _Plan:
+        plan = self._close_phase(plan, t)
         plan = self._record(plan, plan.attempt, target=plan.target, outcome=outcome, end_s=t)
         return dataclasses.replace(plan, mode=mode, attempt=None, lost=False, target=None,
                                    prepared=None)
@@ -887,7 +987,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                                    consecutive_failures=failures, failed_points=failed_points)
 
     def _done(self, plan: _Plan, t: float, reason: str) -> _Plan:
-        return dataclasses.replace(plan, mode="done", done_reason=reason,
+        """Done, or finishing while a delivery is still to be judged."""
+        mode = "done" if plan.pending is None else "finishing"
+        return dataclasses.replace(plan, mode=mode, done_reason=reason,
                                    trajectory=self._hold(plan, t), t0=t, vacuum=0.0)
 
     def _solve_drop_pose(self) -> np.ndarray:

@@ -204,7 +204,40 @@ def aggregate(summaries: list[dict]) -> dict:
         "seal_lost_in": dict(Counter(a["seal_lost_in"] for a in attempts
                                      if "seal_lost_in" in a)),
         "stopped": dict(Counter(s["stopped"] for s in summaries)),
+        "planner_fallbacks": sum(s.get("planner_fallbacks", 0) for s in summaries),
+        "left_drop_bin": sum(len(s.get("left_drop_bin", ())) for s in summaries),
+        "deliveries_kept_rate": (1 - sum(len(s.get("left_drop_bin", ())) for s in summaries)
+                                 / successes if successes else None),
+        "cycle_phases_s": cycle_phases([a for a in real if a["outcome"] == "success"]),
+        "wall_per_pick_s": wall_per_pick([a for a in real if a["outcome"] == "success"]),
     }
+
+
+# The phases of a pick cycle, in order (simulated time; the approach is the return from
+# the drop bin, or from wherever the arm was, to the next pre-grasp).
+CYCLE_PHASES = ("approach", "descend", "seal", "lift", "carry", "release", "return")
+
+
+def cycle_phases(attempts: list[dict]) -> dict[str, float]:
+    """Mean simulated time per phase over the attempts that record their phases (s)."""
+    timed = [a["phases_s"] for a in attempts if "phases_s" in a]
+    if not timed:
+        return {}
+    return {phase: round(statistics.fmean(p.get(phase, 0.0) for p in timed), 4)
+            for phase in CYCLE_PHASES if any(phase in p for p in timed)}
+
+
+def wall_per_pick(attempts: list[dict]) -> dict:
+    """Wall time of detection and planning per pick (median, s), and the share of picks
+    captured and planned during the previous carry (hidden behind it)."""
+    picks = [a for a in attempts if "plan_wall_s" in a]
+    if not picks:
+        return {}
+    return {"detect_median": round(statistics.median(a.get("detect_wall_s", 0.0)
+                                                     for a in picks), 5),
+            "plan_median": round(statistics.median(a["plan_wall_s"] for a in picks), 5),
+            "captured_during_carry": round(
+                sum(bool(a.get("captured_during_carry")) for a in picks) / len(picks), 4)}
 
 
 def _outcomes_by_family(summaries: list[dict]) -> dict[str, dict[str, int]]:
@@ -240,6 +273,18 @@ def markdown(result: dict, *, title: str) -> str:
         ("picks per hour (simulated time)", fmt(result["picks_per_hour_sim"], 0)),
         ("mean cycle time of a successful pick (s)", fmt(result["mean_cycle_time_s"], 2)),
         ("median planning time per plan (s)", fmt(result["median_planning_time_s"], 4)),
+        ("median planning time per pick, all its plans (s, wall)",
+         fmt(result.get("wall_per_pick_s", {}).get("plan_median"), 4)),
+        ("picks captured and planned during the previous carry",
+         fmt(result.get("wall_per_pick_s", {}).get("captured_during_carry"))),
+        ("cycle phases of a successful pick, mean (s, simulated)",
+         ", ".join(f"{k} {v:.3f}" for k, v in result.get("cycle_phases_s", {}).items())
+         or "-"),
+        ("planner fallbacks (moves not by the configured planner)",
+         fmt(result.get("planner_fallbacks"))),
+        ("delivered objects that later left the drop bin",
+         fmt(result.get("left_drop_bin"))),
+        ("deliveries kept in the drop bin", fmt(result.get("deliveries_kept_rate"))),
         ("median detection time (s)", fmt(result["median_detection_time_s"], 4)),
         ("simulation real-time factor (median)", fmt(result["realtime_factor"], 2)),
         ("outcomes", ", ".join(f"{k}: {v}" for k, v in sorted(result["outcomes"].items()))),
@@ -322,6 +367,8 @@ def _episode_row(summary: dict) -> dict:
                                    and o["location"] == "drop_bin"
                                    for o in summary["objects"]),
             "outcomes": dict(Counter(a["outcome"] for a in summary["attempts"])),
+            "planner_fallbacks": summary.get("planner_fallbacks", 0),
+            "left_drop_bin": len(summary.get("left_drop_bin", ())),
             "wall_time_s": summary["wall_time_s"], "worker": summary.get("worker", {})}
 
 

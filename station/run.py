@@ -250,11 +250,21 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "planning_time_s": _stats(supervisor.planning_times_s(supervisor_context)),
         "detection_time_s": _stats(supervisor.detection_times_s(supervisor_context)),
         "planner_fallbacks": supervisor.planner_fallbacks(supervisor_context),
+        "left_drop_bin": left_drop_bin(attempts, objects),
         "events": event_log.events(event_log.GetMyContextFromRoot(simulator.get_context())),
         "objects": objects,
     }
     write_atomically(out / files["summary"], (json.dumps(summary, indent=2) + "\n").encode())
     return summary
+
+
+def left_drop_bin(attempts: list[dict], objects: list[dict]) -> list[str]:
+    """The objects of successful deliveries (judged at rest in the drop bin) that are not
+    in the drop bin at the end of the run: knocked or bounced out later, failed
+    deliveries after all."""
+    delivered = {a.get("object") for a in attempts if a["outcome"] == "success"}
+    return [o["name"] for o in objects if o["name"] in delivered
+            and o["location"] != "drop_bin"]
 
 
 def _check_frame(station: StationDiagram, context, *, scenario_path: str

@@ -43,6 +43,8 @@ MAX_CANDIDATES_TRIED = 100
 MAX_KTO_ITERATIONS = 10_000
 MIN_KTO_CONTROL_POINTS, MAX_KTO_CONTROL_POINTS = 5, 100
 MAX_KTO_TIME_BUDGET_S = 10.0
+# Longest wait for a released object to come to rest before its drop is judged (s).
+MAX_REST_TIMEOUT_S = 30.0
 
 # Horizontal reach of the WidowX 250 (published working range 650 mm), less
 # the suction tool hanging down for a vertical approach.
@@ -356,6 +358,13 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
     for key in ("line_retime", "descend_retime"):
         one_of(key, getattr(planner, key), ("toppra", "trapezoid", "fastest"))
     non_negative("view_margin_m", planner.view_margin_m)
+    positive("rest_speed_m_s", planner.rest_speed_m_s)
+    non_negative("rest_hold_s", planner.rest_hold_s)
+    if not planner.release_wait_s <= planner.rest_timeout_s <= MAX_REST_TIMEOUT_S:
+        raise ConfigProblem("rest_timeout_s", f"expected release_wait_s "
+                            f"({planner.release_wait_s}) <= rest_timeout_s <= "
+                            f"{MAX_REST_TIMEOUT_S:g} (a dropped object is at rest long "
+                            f"before), got {planner.rest_timeout_s}")
     one_of("move_planner", planner.move_planner, ("toppra", "kto"))
     positive("kto_time_budget_s", planner.kto_time_budget_s)
     _at_most("kto_time_budget_s", planner.kto_time_budget_s, MAX_KTO_TIME_BUDGET_S,

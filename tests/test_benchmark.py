@@ -10,7 +10,7 @@ from station.benchmark import aggregate, main, wilson_interval
 from tests.conftest import CYLINDERS
 
 WALL_KEYS = {"wall_time_s", "realtime_factor", "median_planning_time_s",
-             "median_detection_time_s", "worker", "worker_memory"}
+             "median_detection_time_s", "worker", "worker_memory", "wall_per_pick_s"}
 
 
 def test_wilson_interval_matches_the_formula():
@@ -38,6 +38,35 @@ def test_aggregate_counts_attempts_and_clearance():
     assert result["outcomes"] == {"success": 4, "no_seal": 1, "no_candidate": 1, "dropped": 1}
     assert result["seal_lost_in"] == {"carry": 1}
     assert result["picks_per_hour_sim"] == pytest.approx(3600 * 4 / 30.0)
+
+
+def test_aggregate_breaks_the_cycle_into_phases_and_counts_fallbacks_and_lost_deliveries():
+    first = _summary(["success", "success", "no_seal"], 2)
+    first["attempts"][0].update(phases_s={"approach": 1.0, "descend": 0.4, "carry": 1.2},
+                                plan_wall_s=0.05, detect_wall_s=0.02,
+                                captured_during_carry=False)
+    first["attempts"][1].update(phases_s={"approach": 0.8, "descend": 0.2, "carry": 1.0,
+                                          "release": 0.1},
+                                plan_wall_s=0.03, detect_wall_s=0.04,
+                                captured_during_carry=True)
+    first["attempts"][2].update(phases_s={"approach": 9.0, "return": 9.0}, plan_wall_s=9.0)
+    first.update(planner_fallbacks=2, left_drop_bin=["cylinder_01"])
+    second = _summary(["success", "success"], 2)
+    second["planner_fallbacks"] = 1
+    result = aggregate([first, second])
+    # Successful attempts only, phases in cycle order, a missing phase counting 0.
+    assert list(result["cycle_phases_s"]) == ["approach", "descend", "carry", "release"]
+    assert result["cycle_phases_s"]["approach"] == pytest.approx(0.9)
+    assert result["cycle_phases_s"]["release"] == pytest.approx(0.05)
+    assert result["wall_per_pick_s"] == {"detect_median": 0.03, "plan_median": 0.04,
+                                         "captured_during_carry": 0.5}
+    assert result["planner_fallbacks"] == 3
+    assert result["left_drop_bin"] == 1
+    assert result["deliveries_kept_rate"] == pytest.approx(3 / 4)
+    text = benchmark.markdown(result, title="t")
+    assert "approach 0.900, descend 0.300, carry 1.100, release 0.050" in text
+    assert "| planner fallbacks (moves not by the configured planner) | 3 |" in text
+    assert "| deliveries kept in the drop bin | 0.750 |" in text
 
 
 def _strip(report: dict) -> dict:

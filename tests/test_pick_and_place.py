@@ -110,6 +110,18 @@ def _step_until(supervisor, context, modes: set[str], *, limit_s: float = 10.0,
     raise AssertionError(f"never reached {modes}; stuck in {supervisor.status(context)}")
 
 
+def _step_until_judged(supervisor, context, count: int, *, limit_s: float = 10.0) -> float:
+    """Runs the supervisor's update every period until ``count`` attempts are logged."""
+    t = context.get_time()
+    end = t + limit_s
+    while len(supervisor.attempts(context)) < count:
+        assert t < end, f"only {len(supervisor.attempts(context))} attempts judged"
+        t = round(t + 0.01, 6)
+        context.SetTime(t)
+        supervisor.ExecuteForcedEvents(context)
+    return t
+
+
 def _tip(rig, q: np.ndarray) -> np.ndarray:
     _, station = rig
     plant = station.plant()
@@ -176,6 +188,7 @@ def test_object_lost_on_the_way_is_dropped(rig):
     _step_until(supervisor, context, {"lift"})
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())  # Seal lost.
     _step_until(supervisor, context, {"capture", "approach"})
+    _step_until_judged(supervisor, context, 1)  # Once the fallen object is at rest.
     (attempt,) = supervisor.attempts(context)
     assert attempt["outcome"] == "dropped"
     assert attempt["seal_lost_in"] == "lift"
@@ -385,8 +398,9 @@ def test_the_next_pick_is_captured_in_the_carry_once_the_arm_is_out_of_view(rig)
     (first,) = supervisor.attempts(context)  # but judged at the usual time.
     assert first["outcome"] == "success"
     assert first["end_s"] == pytest.approx(left)
-    assert first["judged_s"] == pytest.approx(released + supervisor._config.release_wait_s,
-                                              abs=0.015)
+    config = supervisor._config  # At rest (the fixed pose) from the first look.
+    assert first["judged_s"] == pytest.approx(released + config.release_wait_s
+                                              + config.rest_hold_s, abs=0.015)
     second = supervisor._plan(context).attempt
     assert second["start_s"] == pytest.approx(left)
     assert second["capture_s"] == pytest.approx(captured_at)
@@ -516,3 +530,47 @@ def test_the_kto_planner_plans_the_moves_or_falls_back_and_counts_it(rig):
     assert supervisor._move(supervisor.drop_q(), q, via=None, ignore=()).method == "fallback"
     with pytest.raises(ValueError, match="move_planner"):
         _make_supervisor(rig, config=dataclasses.replace(planner, move_planner="gcs"))
+
+
+def test_a_delivery_is_judged_at_rest_and_one_that_bounces_out_fails(rig):
+    scenario, _ = rig
+    supervisor, context = _sealed_on_the_standing_cylinder(rig)
+    for mode in ("seal_wait", "lift", "carry", "release"):
+        _step_until(supervisor, context, {mode})
+    released = context.get_time()
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
+    outside = drop + [0.0, 0.30, -0.05]  # Beside the drop bin, on the table.
+    # Bouncing in the drop bin for 0.8 s (well past release_wait_s), then out of it at rest.
+    t = released
+    while t < released + 2.0 and not supervisor.attempts(context):
+        t = round(t + 0.01, 6)
+        bouncing = t < released + 0.8
+        p = drop + [0.0, 0.0, 0.03 * abs(np.sin(20 * t))] if bouncing else outside
+        supervisor.body_poses_input_port().FixValue(context, _poses(rig, [p, [2, 2, 0.5]]))
+        context.SetTime(t)
+        supervisor.ExecuteForcedEvents(context)
+    (attempt,) = supervisor.attempts(context)
+    assert attempt["outcome"] == "missed_drop_bin"
+    assert attempt["judged_s"] >= released + 0.8 + supervisor._config.rest_hold_s - 1e-6
+    assert supervisor.status(context)[0] == "done"
+
+
+def test_an_attempt_records_the_time_of_each_phase(rig):
+    scenario, _ = rig
+    supervisor, context = _sealed_on_the_standing_cylinder(rig)
+    for mode in ("seal_wait", "lift", "carry", "release"):
+        _step_until(supervisor, context, {mode})
+    drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [drop, [2, 2, 0.5]]))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    _step_until(supervisor, context, {"done"})
+    (attempt,) = supervisor.attempts(context)
+    phases = attempt["phases_s"]
+    assert set(phases) == {"approach", "descend", "seal", "lift", "carry", "release"}
+    assert all(v > 0 for v in phases.values())
+    assert sum(phases.values()) == pytest.approx(attempt["end_s"] - attempt["start_s"],
+                                                 abs=1e-3)
+    assert phases["release"] == pytest.approx(supervisor._config.release_wait_s, abs=0.015)
+    assert attempt["plan_wall_s"] > 0 and attempt["detect_wall_s"] >= 0  # A fixed input.
+    assert attempt["captured_during_carry"] is False

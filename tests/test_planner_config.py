@@ -1,4 +1,5 @@
-"""The scenario's planner keys of the free-space move planner: loaded, checked, one-line errors."""
+"""The scenario's planner keys of the move planner and of judging a drop at rest:
+loaded, checked, one-line errors."""
 
 import pytest
 
@@ -23,6 +24,10 @@ def test_the_move_planner_loads_and_defaults_to_toppra(write_scenario):
     ("planner:\n  kto_max_iterations: 1000000\n", "planner.kto_max_iterations", "at most"),
     ("planner:\n  kto_control_points: 4\n", "planner.kto_control_points", "5 to 100"),
     ("planner:\n  kto_control_points: 1000\n", "planner.kto_control_points", "5 to 100"),
+    ("planner:\n  rest_speed_m_s: 0\n", "planner.rest_speed_m_s", "positive"),
+    ("planner:\n  rest_hold_s: -1\n", "planner.rest_hold_s", ">= 0"),
+    ("planner:\n  rest_timeout_s: 0.1\n", "planner.rest_timeout_s", "release_wait_s"),
+    ("planner:\n  rest_timeout_s: 100\n", "planner.rest_timeout_s", "<= 30"),
 ])
 def test_bad_move_planner_keys_are_one_line_errors(write_scenario, text, key, words):
     path = write_scenario(text)

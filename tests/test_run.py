@@ -183,3 +183,11 @@ def test_an_empty_tote_runs_cleanly_and_says_so(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["stopped"] == "tote_empty" and summary["objects"] == []
     assert summary["attempts"] == []
+
+
+def test_a_delivery_that_leaves_the_drop_bin_later_is_listed():
+    attempts = [{"outcome": "success", "object": "a"}, {"outcome": "success", "object": "b"},
+                {"outcome": "dropped", "object": "c"}]
+    objects = [{"name": "a", "location": "drop_bin"}, {"name": "b", "location": "elsewhere"},
+               {"name": "c", "location": "elsewhere"}, {"name": "d", "location": "tote"}]
+    assert run_module.left_drop_bin(attempts, objects) == ["b"]

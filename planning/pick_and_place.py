@@ -655,7 +655,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         pending = {"attempt": plan.attempt, "target": plan.target,
                    "target_body": plan.target_body, "lost": plan.lost, "end_s": t,
                    "judge_s": release_s + self._config.release_wait_s,
-                   "deadline_s": release_s + self._config.rest_timeout_s, "watch": None}
+                   "deadline_s": release_s + self._config.rest_timeout_s, "watch": None,
+                   "logged": len(plan.attempts)}
         return dataclasses.replace(plan, pending=pending, watch=None)
 
     def _track_pending(self, context: Context, plan: _Plan, t: float) -> _Plan:
@@ -694,7 +695,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         attempt = dict(pending["attempt"] or {}, judged_s=round(t, 4))
         plan = dataclasses.replace(plan, pending=None)
         return self._record(plan, attempt, target=pending["target"], outcome=outcome,
-                            end_s=pending["end_s"])
+                            end_s=pending["end_s"], at=pending["logged"])
 
     def _suppressed(self, plan: _Plan, p_W: np.ndarray) -> bool:
         radius = self._config.suppress_radius_m
@@ -975,16 +976,28 @@ class PickAndPlaceSupervisor(LeafSystem):
                                    prepared=None)
 
     def _record(self, plan: _Plan, attempt: dict | None, *, target: SuctionCandidate | None,
-                outcome: str, end_s: float) -> _Plan:
-        """The plan with one more attempt logged, and its failure counted."""
+                outcome: str, end_s: float, at: int | None = None) -> _Plan:
+        """The plan with one more attempt logged, and its failure counted.
+
+        ``at``: where it goes in the log (a delivery judged late goes before the
+        attempts that ended after it); the run of consecutive failures is counted
+        in that order.
+        """
         attempt = {k: v for k, v in (attempt or {}).items() if not k.startswith("_")}
         attempt.update(end_s=round(end_s, 4), outcome=outcome)
-        failures = 0 if outcome == "success" else plan.consecutive_failures + 1
+        at = len(plan.attempts) if at is None else at
+        later = len(plan.attempts) - at  # Attempts logged since, which ended after it.
+        failures = plan.consecutive_failures
+        if outcome == "success":
+            failures = min(failures, later)
+        elif failures >= later:  # The failures since, if any, continue its run.
+            failures += 1
         failed_points = plan.failed_points
         if outcome in ("dropped", "missed_drop_bin") and target is not None:
             failed_points = failed_points + (target.p_W,)
-        return dataclasses.replace(plan, attempts=plan.attempts + (attempt,),
-                                   consecutive_failures=failures, failed_points=failed_points)
+        attempts = plan.attempts[:at] + (attempt,) + plan.attempts[at:]
+        return dataclasses.replace(plan, attempts=attempts, consecutive_failures=failures,
+                                   failed_points=failed_points)
 
     def _done(self, plan: _Plan, t: float, reason: str) -> _Plan:
         """Done, or finishing while a delivery is still to be judged."""

@@ -574,3 +574,32 @@ def test_an_attempt_records_the_time_of_each_phase(rig):
     assert phases["release"] == pytest.approx(supervisor._config.release_wait_s, abs=0.015)
     assert attempt["plan_wall_s"] > 0 and attempt["detect_wall_s"] >= 0  # A fixed input.
     assert attempt["captured_during_carry"] is False
+
+
+def test_a_delivery_judged_late_is_logged_in_order_and_counted_so(rig):
+    scenario, station = rig
+    supervisor, context = _sealed_on_the_standing_cylinder(rig)
+    for mode in ("seal_wait", "lift", "carry", "release"):
+        _step_until(supervisor, context, {mode})
+    released = context.get_time()
+    spec1 = station.handles.cylinders[1]
+    drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+    supervisor.candidates_input_port().FixValue(context, [])  # The next capture: nothing.
+    # The delivered object bounces in the drop bin for 1 s; cylinder 1 stays in the tote.
+    t = released
+    while not any(a["outcome"] == "success" for a in supervisor.attempts(context)):
+        assert t < released + 5.0
+        t = round(t + 0.01, 6)
+        bounce = 0.02 * abs(np.sin(30 * t)) if t < released + 1.0 else 0.0
+        supervisor.body_poses_input_port().FixValue(context, _poses(
+            rig, [drop + [0.0, 0.0, bounce], [0.30, 0.08, FLOOR_Z + spec1.length / 2]]))
+        context.SetTime(t)
+        supervisor.ExecuteForcedEvents(context)
+    # The empty captures were logged first, then the delivery before them, judged at
+    # rest: the log is in the order the attempts ended, and the run of failures goes on.
+    first, *empty = supervisor.attempts(context)
+    assert first["outcome"] == "success" and first["judged_s"] >= released + 1.0
+    assert empty and all(a["outcome"] == "no_candidate" for a in empty)
+    assert first["end_s"] <= empty[0]["end_s"] and empty[-1]["end_s"] < first["judged_s"]
+    assert supervisor._plan(context).consecutive_failures == len(empty)

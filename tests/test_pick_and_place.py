@@ -511,14 +511,15 @@ def test_the_carry_keeps_the_held_object_clear_of_the_walls(rig):
 
 def test_the_kto_planner_plans_the_moves_or_falls_back_and_counts_it(rig):
     scenario, _ = rig
-    planner = dataclasses.replace(scenario.planner, move_planner="kto")
+    # A generous budget: a loaded machine must not turn the KTO moves into fallbacks.
+    planner = dataclasses.replace(scenario.planner, move_planner="kto", kto_time_budget_s=5.0)
     supervisor = _make_supervisor(rig, config=planner)
     context = supervisor.CreateDefaultContext()
     _fix_inputs(supervisor, context)
     q, held = _hanging_from_the_cup(rig, supervisor, context, tip_z=0.16)
     supervisor._sync_planning_context(context, supervisor.body_poses_input_port().Eval(context))
     carry = supervisor._plan_carry(context, q, held=held)
-    assert carry.method in ("kto", "fallback")
+    assert carry.method == "kto"
     peak_v, peak_a = max_rates(carry.trajectory)
     assert np.all(peak_v <= supervisor._limits.velocity * (1 + 1e-6))
     assert np.all(peak_a <= supervisor._limits.acceleration * (1 + 1e-6))

@@ -13,6 +13,7 @@ from perception.train import (
     ALPHA,
     TrainConfig,
     augment,
+    jitter_colors,
     load_split,
     main,
     train,
@@ -63,12 +64,38 @@ def test_load_split_encodes_scenes(dataset):
     torch.testing.assert_close(x, x2)
 
 
+def test_several_datasets_pool_their_splits(dataset, tmp_path):
+    other = write_synthetic_dataset(tmp_path / "other", n_scenes=6, seed=4)
+    x, y = load_split([dataset, other], "train", "rgb")
+    x1, _ = load_split(dataset, "train", "rgb")
+    assert len(x) == 8 and len(y) == 8
+    torch.testing.assert_close(x[:4], x1)
+
+
+def test_color_jitter_changes_only_the_colour_channels():
+    generator = torch.Generator().manual_seed(0)
+    x = torch.rand(6, 6, 16, 16)
+    jittered = jitter_colors(x, generator)
+    assert jittered.shape == x.shape
+    torch.testing.assert_close(jittered[:, 3:], x[:, 3:])  # the points are kept
+    assert (jittered[:, :3] - x[:, :3]).abs().mean() > 0.01
+    assert jittered.min() >= 0.0 and jittered.max() <= 1.0
+    again = jitter_colors(x, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(jittered, again)  # from the generator alone
+
+
+def test_bad_point_encoding_is_a_user_error(dataset, tmp_path):
+    with pytest.raises(PerceptionError, match="--points"):
+        train(_config(dataset, tmp_path / "w.pt", points="cube"))
+
+
 def test_train_writes_weights_log_and_checkpoint(dataset, tmp_path):
     out = tmp_path / "w.pt"
     log = train(_config(dataset, out))
     model, mode, meta = load_weights(out, mode="rgbpoints")
     assert mode == "rgbpoints" and model.width == 0.25 and meta["alpha"] == 2.0
     assert meta["n_train"] == 4 and meta["n_val"] == 1
+    assert meta["points"] == "metric" and meta["color_jitter"] is True
     on_disk = json.loads((tmp_path / "w.pt.log.json").read_text())
     assert [h["epoch"] for h in on_disk["history"]] == [1, 2] == [h["epoch"]
                                                                    for h in log["history"]]

@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,3 +203,21 @@ def test_a_failing_simulation_is_replaced_by_a_fresh_draw(monkeypatch, tiny_scen
     monkeypatch.setattr(dataset_module, "_settle_and_capture", always_fail)
     with pytest.raises(RuntimeError, match="scene_00005"):
         dataset_module.make_scene(base, seed=SEED, index=5)
+
+
+def test_the_snapshot_keeps_relative_mesh_files_found(tmp_path):
+    """A scenario's relative mesh file travels with the dataset, so a resumed run (which
+    loads the dataset's snapshot) finds it even when the scenario's folder is gone."""
+    folder = tmp_path / "user"
+    (folder / "meshes").mkdir(parents=True)
+    shutil.copy(REPO / "scenarios" / "meshes" / "widget.obj", folder / "meshes" / "widget.obj")
+    scenario_path = folder / "parts.yaml"
+    scenario_path.write_text((REPO / "scenarios" / "mesh_parts.yaml").read_text())
+    out = tmp_path / "data"
+    out.mkdir()
+    base = dataset_module.load_scenario(scenario_path)
+    dataset_module._copy_mesh_files(base, scenario_path=scenario_path, out=out)
+    (out / "scenario.yaml").write_text(scenario_path.read_text())
+    shutil.rmtree(folder)
+    snapshot = dataset_module.load_scenario(out / "scenario.yaml")
+    assert Path(snapshot.clutter.families[0].file) == (out / "meshes" / "widget.obj").resolve()

@@ -44,6 +44,8 @@ import colorsys
 import copy
 import json
 import math
+import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -430,6 +432,7 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
         if snapshot.read_text() != text and note:
             note(f"{scenario_path} changed since this dataset began; resuming with {snapshot}")
     else:
+        _copy_mesh_files(base, scenario_path=Path(scenario_path), out=out)
         write_text(snapshot, text)
     for leftover in out.glob(".*.tmp"):
         leftover.unlink(missing_ok=True)
@@ -461,6 +464,26 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
                       seed=seed, finished=finished, labels=labels)
     wall = time.perf_counter() - start
     return _summary(stats, wall=wall, workers=workers, total=len(done), requested=scenes)
+
+
+def _copy_mesh_files(scenario: Scenario, *, scenario_path: Path, out: Path) -> None:
+    """Copies the mesh files found beside the scenario into the dataset, at the same
+    relative paths, so that its snapshot (``out/scenario.yaml``) finds them when a run
+    resumes, wherever the dataset has moved. (The loader resolves a family's file to an
+    absolute path: its place under the scenario's folder gives the name the YAML used.)"""
+    folder = scenario_path.resolve().parent
+    for family in scenario.clutter.families:
+        if not family.file:
+            continue
+        source = Path(family.file).resolve()
+        if not source.is_relative_to(folder):
+            continue  # given by an absolute or working-directory path: found as given
+        target = out / source.relative_to(folder)
+        if not target.is_file():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            partial = target.with_name(f".{target.name}.tmp")
+            shutil.copyfile(source, partial)
+            os.replace(partial, target)
 
 
 def _run_pool(indices: list[int], *, workers: int, snapshot: Path, out: Path, seed: int,

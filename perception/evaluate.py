@@ -144,10 +144,20 @@ def family_map(scene: dict[str, np.ndarray], crop) -> tuple[np.ndarray, list[str
         return out, []
     specs = json.loads(str(scene["objects_json"]))
     bodies = scene["object_specs"][:, 3].astype(int)
-    names = sorted({s.get("family", "cylinder") for s in specs})
-    for spec, body in zip(specs, bodies, strict=True):
-        out[label == body] = names.index(spec.get("family", "cylinder"))
+    families = [_family_of(spec) for spec in specs]
+    names = sorted(set(families))
+    for family, body in zip(families, bodies, strict=True):
+        out[label == body] = names.index(family)
     return out, names
+
+
+def _family_of(spec: dict) -> str:
+    """An object's family from its saved spec: its "family", else its spec class's name
+    (CylinderSpec -> cylinder)."""
+    if spec.get("family"):
+        return str(spec["family"])
+    name = str(spec.get("class", "CylinderSpec"))
+    return name.removesuffix("Spec").lower() or "cylinder"
 
 
 def _load_test(data_dirs: list[str], mode: str, points: str,

@@ -9,6 +9,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
+import station.datagen.dataset as dataset_module
 from station.camera import add_rgbd_camera
 from station.datagen.dataset import generate_dataset
 from station.datagen.label_check import check_dataset
@@ -222,10 +223,14 @@ def test_cast_down_meets_the_cylinder_surface():
 
 # Physics agreement on a small generated sample (about 30 s on 2 cores). The larger
 # sample for the closing note comes from `python -m station.datagen.label_check`.
-def test_labels_agree_with_suction_physics(tmp_path, write_scenario):
+def test_labels_agree_with_suction_physics(tmp_path, write_scenario, monkeypatch):
     text = CYLINDERS.read_text().replace("count: 10", "count: 5").replace(
         "width: 640", "width: 320").replace("height: 480", "height: 240")
     path = write_scenario(text)
+    # The scenario's own camera: a drawn one up to 0.9 m away sees these 320x240 pixels
+    # 3.5 mm wide, coarser than the labels' one-pixel trim at their edges.
+    monkeypatch.setattr(dataset_module, "DEFAULT_VARIATION",
+                        dataset_module.Variation(wide_camera_fraction=0.0))
     generate_dataset(scenario_path=path, out=tmp_path / "data", scenes=3, seed=4)
     summary, results = check_dataset(tmp_path / "data", samples=20, seed=0, per_scene=8)
     assert summary["positives"] == 10 and summary["negatives"] == 10

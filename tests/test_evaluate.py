@@ -82,7 +82,8 @@ def test_family_map_reads_the_objects_of_a_scene():
     label[:32], label[32:, :32] = 7, 9
     scene = {"label": label, "object_specs": np.array([[np.nan, np.nan, 0.1, 7],
                                                        [0.02, 0.05, 0.1, 9]]),
-             "objects_json": np.array(json.dumps([{"family": "box"}, {"family": "cylinder"}]))}
+             "objects_json": np.array(json.dumps([{"class": "BoxSpec"},
+                                                  {"family": "cylinder"}]))}
     index_map, names = family_map(scene, Crop(0, 0, 64, 64, 64, 64))
     assert names == ["box", "cylinder"]
     assert (index_map[:32] == 0).all() and (index_map[32:, :32] == 1).all()

@@ -102,7 +102,7 @@ class Variation:
     camera_z_m: float = 0.04  # half range of its height offset
     camera_tilt_deg: float = 3.0  # standard deviation of roll and pitch
     camera_yaw_deg: float = 5.0  # half range of yaw about the optical axis
-    wide_camera_fraction: float = 0.7
+    wide_camera_fraction: float = 0.6
     camera_height_m: tuple[float, float] = (0.4, 0.9)  # above the tote's inner floor
     camera_tilt_range_deg: tuple[float, float] = (0.0, 40.0)  # from straight down
     camera_fov_y_deg: tuple[float, float] = (40.0, 58.0)
@@ -504,10 +504,14 @@ def _run_pool(indices: list[int], *, workers: int, snapshot: Path, out: Path, se
             raise
 
 
+DEFAULT_VARIATION = Variation()
+
+
 def _make_and_write(base: Scenario, *, out: Path, seed: int, index: int,
                     labels: str = "physics") -> SceneStats:
     start = time.perf_counter()
-    arrays = make_scene(base, seed=seed, index=index, labels=labels)
+    arrays = make_scene(base, seed=seed, index=index, labels=labels,
+                        variation=DEFAULT_VARIATION)
     size = write_npz(out / f"{scene_id(index)}.npz", arrays)
     mask, label = arrays["mask"], arrays["label"]
     objects = int((label >= 0).sum())

@@ -91,7 +91,8 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
         v0, u0 = max(vi - half, 0), max(ui - half, 0)
         cell = label[v0:vi - half + stride, u0:ui - half + stride] == body
         mask[v0:vi - half + stride, u0:ui - half + stride][cell] = 1
-    # A cell's pixels lie up to half a cell from the tested one: keep only the pixels whose
-    # neighbourhood of that size is positive too, so no label spills over an edge.
-    kernel = np.ones((stride + 1, stride + 1), np.uint8)
-    return cv2.erode(mask, kernel) if stride > 1 else mask
+    # A cell's pixels lie up to half a cell from the tested one: trim one pixel off every
+    # positive region, so that no label spills far over a face's edge, while a face only
+    # one cell wide (a small box seen from afar) keeps its core. (Eroding by a whole cell
+    # erased such faces: labels negative where the cup seals.)
+    return cv2.erode(mask, np.ones((3, 3), np.uint8)) if stride > 1 else mask

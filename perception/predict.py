@@ -44,6 +44,7 @@ from perception.unet import load_weights
 # Points this far above the support plane (m) count as objects or walls, not the plane.
 ABOVE_PLANE_M = (0.005, 0.30)
 FLOOR_MARGIN_M = 0.002
+PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
 
 
 @dataclass
@@ -120,15 +121,30 @@ def frame_from_plane(n_C: np.ndarray, d: float) -> np.ndarray:
     return np.linalg.inv(X_CW)
 
 
-def workspace_from_points(points_W: np.ndarray, *, floor_z: float) -> tuple[np.ndarray,
-                                                                            np.ndarray]:
-    """The box of the points above the support plane (at z = floor_z), from the plane up."""
+def workspace_from_points(points_W: np.ndarray, *, floor_z: float,
+                          floor_points_W: np.ndarray | None = None) -> tuple[np.ndarray,
+                                                                             np.ndarray]:
+    """The box over the support plane (at z = floor_z) that holds the points standing on it.
+
+    Its x, y extent is the plane's own (``floor_points_W``, the plane's inliers: a tote
+    floor or a table top), not that of everything higher than the plane, which in a real
+    cell takes in shelves, walls and the robot beside the tote; without the inliers, the
+    points above the plane set it."""
     height = points_W[:, 2] - floor_z
     above = points_W[(height > ABOVE_PLANE_M[0]) & (height < ABOVE_PLANE_M[1])]
+    if floor_points_W is not None and len(floor_points_W) >= 50:
+        lo_xy = np.percentile(floor_points_W[:, :2], 2, axis=0)
+        hi_xy = np.percentile(floor_points_W[:, :2], 98, axis=0)
+        inside = np.all((above[:, :2] >= lo_xy) & (above[:, :2] <= hi_xy), axis=1)
+        above = above[inside]
+    else:
+        lo_xy = hi_xy = None
     if len(above) < 50:
         raise PerceptionError("nothing stands above the support plane: give --workspace")
     lo = np.percentile(above, 1, axis=0)
     hi = np.percentile(above, 99, axis=0)
+    if lo_xy is not None:
+        lo[:2], hi[:2] = lo_xy, hi_xy
     # The floor of the box is the plane itself (a hair below, for depth noise), as the
     # simulated tote's workspace starts at its inner floor: the metric encoding's heights
     # then mean the same in both.
@@ -161,14 +177,16 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
         points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
         n_C, d = fit_support_plane(points_C)
         n_W = X_WC[:3, :3] @ n_C
-        on_plane = points_W[np.abs(points_C @ n_C + d) < 0.006]
+        on_plane = points_W[np.abs(points_C @ n_C + d) < PLANE_INLIER_M]
         floor_z = float(np.median(on_plane[:, 2]))
         notes.append(f"support plane normal in the world {np.round(n_W, 3).tolist()}, "
                      f"at z = {floor_z:.3f} m")
     if workspace_W is None:
         points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
-        workspace_W = workspace_from_points(points_W, floor_z=floor_z)
-        notes.append("workspace: the points above the support plane")
+        on_plane = np.abs(points_C @ n_C + d) < PLANE_INLIER_M
+        workspace_W = workspace_from_points(points_W, floor_z=floor_z,
+                                            floor_points_W=points_W[on_plane])
+        notes.append("workspace: over the support plane's extent, up to the points on it")
     lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in workspace_W)
     if not np.all(hi > lo):
         raise PerceptionError(f"expected workspace min < max, got {lo.tolist()} "

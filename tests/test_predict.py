@@ -85,3 +85,19 @@ def test_predict_rejects_an_image_without_depth():
     rgb, depth, K, X_WC = _capture()
     with pytest.raises(PerceptionError, match="no valid pixel"):
         predict(rgb, np.zeros_like(depth), K, X_WC=X_WC)
+
+
+def test_the_auto_workspace_spans_the_support_plane_not_everything_above_it():
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(-0.15, 0.15, 4000), rng.uniform(-0.2, 0.2, 4000),
+                             rng.normal(0.0, 0.001, 4000)])
+    objects = np.column_stack([rng.uniform(-0.1, 0.1, 500), rng.uniform(-0.1, 0.1, 500),
+                               rng.uniform(0.01, 0.08, 500)])
+    shelf = np.column_stack([rng.uniform(0.3, 0.6, 2000), rng.uniform(-0.4, 0.4, 2000),
+                             rng.uniform(0.05, 0.25, 2000)])  # beside the tote, higher
+    points = np.vstack([floor, objects, shelf])
+    lo, hi = workspace_from_points(points, floor_z=0.0, floor_points_W=floor)
+    assert hi[0] < 0.16 and lo[0] > -0.16 and hi[1] < 0.21  # the floor's extent
+    assert 0.07 < hi[2] < 0.12 and lo[2] < 0.0
+    wide_lo, wide_hi = workspace_from_points(points, floor_z=0.0)  # no inliers given
+    assert wide_hi[0] > 0.5

@@ -92,11 +92,12 @@ def box_corners(X_WG: RigidTransform, half_extents: np.ndarray) -> np.ndarray:
     return (X_WG.multiply((signs * np.asarray(half_extents, dtype=float)).T)).T
 
 
-def bounding_half_extents(shape: Shape) -> np.ndarray:
+def bounding_half_extents(shape: Shape, *, unknown_radius_m: float = 0.1) -> np.ndarray:
     """Half extents of a box about the shape's origin, along its axes, that holds it.
 
-    Shapes without a closed form here (meshes) get a 0.1 m cube's, the size of a
-    WidowX link; a caller that needs better should pass its own boxes.
+    Shapes without a closed form here (meshes) get a cube of ``unknown_radius_m``
+    (0.1 m, the size of a WidowX link); a caller that needs better should pass
+    its own boxes.
     """
     if isinstance(shape, Box):
         return 0.5 * np.asarray(shape.size(), dtype=float)
@@ -106,15 +107,15 @@ def bounding_half_extents(shape: Shape) -> np.ndarray:
         return np.array([shape.radius(), shape.radius(), shape.length() / 2 + shape.radius()])
     if isinstance(shape, Ellipsoid):
         return np.array([shape.a(), shape.b(), shape.c()])
-    radius = bounding_radius(shape)
-    return np.full(3, radius)
+    return np.full(3, bounding_radius(shape, unknown_radius_m=unknown_radius_m))
 
 
-def bounding_radius(shape: Shape) -> float:
+def bounding_radius(shape: Shape, *, unknown_radius_m: float = 0.1) -> float:
     """The radius of a sphere about the shape's origin that holds the shape.
 
-    Shapes without a closed form here (meshes) get 0.1 m, the size of a WidowX
-    link; a caller that needs better should pass its own spheres.
+    Shapes without a closed form here (meshes) get ``unknown_radius_m`` (0.1 m,
+    the size of a WidowX link); a caller that needs better should pass its own
+    spheres.
     """
     if isinstance(shape, Sphere):
         return shape.radius()
@@ -126,4 +127,4 @@ def bounding_radius(shape: Shape) -> float:
         return shape.radius() + shape.length() / 2
     if isinstance(shape, Ellipsoid):
         return max(shape.a(), shape.b(), shape.c())
-    return 0.1
+    return unknown_radius_m

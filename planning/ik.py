@@ -30,23 +30,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pydrake.geometry import (
-    Box,
-    Capsule,
     Convex,
-    Cylinder,
-    Ellipsoid,
     GeometryId,
     Mesh,
     QueryObject,
     Role,
     SignedDistancePair,
-    Sphere,
 )
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceIndex, RigidBody
 from pydrake.solvers import SnoptSolver, Solve, SolverOptions
 from pydrake.systems.framework import Context
+
+from planning.camera_view import bounding_half_extents, bounding_radius
 
 # Self-collision (robot against robot, non-adjacent links) only needs to be non-penetrating:
 # the folded home posture already has links within a few millimetres of each other.
@@ -143,21 +140,18 @@ class _Check:
 
 def robot_positions_indices(plant: MultibodyPlant, robot: ModelInstanceIndex) -> np.ndarray:
     """Indices of the robot's generalized positions in the plant's q."""
-    indices = []
-    for joint_index in plant.GetJointIndices(robot):
-        joint = plant.get_joint(joint_index)
-        start = joint.position_start()
-        indices.extend(range(start, start + joint.num_positions()))
-    return np.array(sorted(indices), dtype=int)
+    joints = [plant.get_joint(j) for j in plant.GetJointIndices(robot)]
+    return _sorted_ranges((j.position_start(), j.num_positions()) for j in joints)
 
 
 def robot_velocity_indices(plant: MultibodyPlant, robot: ModelInstanceIndex) -> np.ndarray:
     """Indices of the robot's generalized velocities in the plant's v."""
-    indices = []
-    for joint_index in plant.GetJointIndices(robot):
-        joint = plant.get_joint(joint_index)
-        start = joint.velocity_start()
-        indices.extend(range(start, start + joint.num_velocities()))
+    joints = [plant.get_joint(j) for j in plant.GetJointIndices(robot)]
+    return _sorted_ranges((j.velocity_start(), j.num_velocities()) for j in joints)
+
+
+def _sorted_ranges(starts_and_counts: Iterable[tuple[int, int]]) -> np.ndarray:
+    indices = [i for start, count in starts_and_counts for i in range(start, start + count)]
     return np.array(sorted(indices), dtype=int)
 
 
@@ -299,38 +293,18 @@ def _to_box(p_B: np.ndarray, half: np.ndarray) -> np.ndarray:
 def _bounding_half(shape) -> np.ndarray:
     """Half extents of a box centred on the shape's frame that holds it (m);
     infinite for shapes without a bound here."""
-    if isinstance(shape, Box):
-        return 0.5 * np.asarray(shape.size(), dtype=float)
-    if isinstance(shape, Cylinder):
-        return np.array([shape.radius(), shape.radius(), shape.length() / 2])
-    if isinstance(shape, Capsule):
-        return np.array([shape.radius(), shape.radius(), shape.length() / 2 + shape.radius()])
-    if isinstance(shape, Sphere):
-        return np.full(3, shape.radius())
-    if isinstance(shape, Ellipsoid):
-        return np.array([shape.a(), shape.b(), shape.c()])
-    return np.full(3, math.inf)
+    return bounding_half_extents(shape, unknown_radius_m=math.inf)
 
 
 def _bounding_radius(inspector, geometry: GeometryId) -> float:
-    """The radius of a sphere about the geometry's frame origin that holds it (m);
-    infinite for shapes without a bound here (a half space)."""
+    """The radius of a sphere about the geometry's frame origin that holds it (m): a
+    mesh's from its bounding box; infinite for shapes without a bound (a half space)."""
     shape = inspector.GetShape(geometry)
-    if isinstance(shape, Sphere):
-        return shape.radius()
-    if isinstance(shape, Box):
-        return 0.5 * float(np.linalg.norm(shape.size()))
-    if isinstance(shape, Cylinder):
-        return math.hypot(shape.radius(), shape.length() / 2)
-    if isinstance(shape, Capsule):
-        return shape.radius() + shape.length() / 2
-    if isinstance(shape, Ellipsoid):
-        return max(shape.a(), shape.b(), shape.c())
     obb = inspector.GetObbInGeometryFrame(geometry) if isinstance(shape, Mesh | Convex) else None
     if obb is not None:
         return float(np.linalg.norm(obb.pose().translation())
                      + np.linalg.norm(obb.half_width()))
-    return math.inf
+    return bounding_radius(shape, unknown_radius_m=math.inf)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

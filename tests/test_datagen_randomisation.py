@@ -106,6 +106,13 @@ def _plane_with_a_block(dark_block: bool) -> tuple[np.ndarray, np.ndarray]:
     return depth, rgb
 
 
+def _only(**strengths) -> DepthArtifacts:
+    """Artefacts that always apply, with every kind off but the ones given."""
+    off = {"clean_fraction": 0.0, "dark_dropout": (0.0, 0.0), "blobs": (0, 0),
+           "shadow_px_per_cm": (0.0, 0.0), "highlight_dropout": (0.0, 0.0)}
+    return DepthArtifacts(**{**off, **strengths})
+
+
 def test_view_angle_of_a_plane_facing_the_camera_is_small():
     depth, _ = _plane_with_a_block(False)
     angle = view_angle_deg(depth, K)
@@ -114,8 +121,7 @@ def test_view_angle_of_a_plane_facing_the_camera_is_small():
 
 def test_dark_parts_lose_depth_and_bright_ones_keep_it():
     depth, rgb = _plane_with_a_block(True)
-    artifacts = DepthArtifacts(clean_fraction=0.0, dark_dropout=(1.0, 1.0), blobs=(0, 0),
-                               shadow_px_per_cm=(0.0, 0.0), highlight_dropout=(0.0, 0.0))
+    artifacts = _only(dark_dropout=(1.0, 1.0))
     out = degrade_depth(depth, truth=depth, rgb=rgb, K=K, rng=np.random.default_rng(0),
                         artifacts=artifacts)
     assert (out[45:75, 65:95] == 0).all()
@@ -124,8 +130,7 @@ def test_dark_parts_lose_depth_and_bright_ones_keep_it():
 
 def test_shadows_fall_beside_the_near_edge_on_one_side():
     depth, rgb = _plane_with_a_block(False)
-    artifacts = DepthArtifacts(clean_fraction=0.0, dark_dropout=(0.0, 0.0), blobs=(0, 0),
-                               shadow_px_per_cm=(1.0, 1.0), highlight_dropout=(0.0, 0.0))
+    artifacts = _only(shadow_px_per_cm=(1.0, 1.0))
     out = degrade_depth(depth, truth=depth, rgb=rgb, K=K, rng=np.random.default_rng(0),
                         artifacts=artifacts)
     left = out[45:75, 50:59]  # beside the block's left edge (the far side of the jump)

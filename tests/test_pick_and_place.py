@@ -165,11 +165,17 @@ def _sealed_on_the_standing_cylinder(rig, *, top: SuctionCandidate | None = None
     return supervisor, context
 
 
-def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
-    scenario, station = rig
+def _released_over_the_drop_bin(rig):
+    """A supervisor that sealed on the standing cylinder, lifted, carried it and let go."""
     supervisor, context = _sealed_on_the_standing_cylinder(rig)
     for mode in ("seal_wait", "lift", "carry", "release"):
         _step_until(supervisor, context, {mode})
+    return supervisor, context
+
+
+def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
+    scenario, station = rig
+    supervisor, context = _released_over_the_drop_bin(rig)
     assert supervisor.vacuum_command_output_port().Eval(context)[0] == 0.0
     # The object is now in the drop bin.
     drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
@@ -535,9 +541,7 @@ def test_the_kto_planner_plans_the_moves_or_falls_back_and_counts_it(rig):
 
 def test_a_delivery_is_judged_at_rest_and_one_that_bounces_out_fails(rig):
     scenario, _ = rig
-    supervisor, context = _sealed_on_the_standing_cylinder(rig)
-    for mode in ("seal_wait", "lift", "carry", "release"):
-        _step_until(supervisor, context, {mode})
+    supervisor, context = _released_over_the_drop_bin(rig)
     released = context.get_time()
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())
     drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
@@ -559,9 +563,7 @@ def test_a_delivery_is_judged_at_rest_and_one_that_bounces_out_fails(rig):
 
 def test_an_attempt_records_the_time_of_each_phase(rig):
     scenario, _ = rig
-    supervisor, context = _sealed_on_the_standing_cylinder(rig)
-    for mode in ("seal_wait", "lift", "carry", "release"):
-        _step_until(supervisor, context, {mode})
+    supervisor, context = _released_over_the_drop_bin(rig)
     drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)
     supervisor.body_poses_input_port().FixValue(context, _poses(rig, [drop, [2, 2, 0.5]]))
     supervisor.suction_state_input_port().FixValue(context, FakeSuction())
@@ -579,9 +581,7 @@ def test_an_attempt_records_the_time_of_each_phase(rig):
 
 def test_a_delivery_judged_late_is_logged_in_order_and_counted_so(rig):
     scenario, station = rig
-    supervisor, context = _sealed_on_the_standing_cylinder(rig)
-    for mode in ("seal_wait", "lift", "carry", "release"):
-        _step_until(supervisor, context, {mode})
+    supervisor, context = _released_over_the_drop_bin(rig)
     released = context.get_time()
     spec1 = station.handles.cylinders[1]
     drop = bin_region(scenario.drop_bin).point_above_centre(-0.05)

@@ -203,7 +203,7 @@ def randomise_appearance(station, context, *, rng: np.random.Generator, texture_
 
     count = int(rng.integers(variation.distractors[0], variation.distractors[1] + 1))
     for i in range(count):
-        shape, height, X_WD = _distractor(rng, tote, variation)
+        shape, X_WD = _distractor(rng, tote, variation)
         color, texture = look(0.5, random_color(rng))
         instance = GeometryInstance(X_WD, shape, f"distractor_{i}")
         instance.set_perception_properties(_perception(RenderLabel.kDontCare, color, texture))
@@ -235,4 +235,4 @@ def _distractor(rng: np.random.Generator, tote: BinConfig,
     p_T[2] = height / 2
     X_WT = tote.pose.GetDeterministicValue()
     yaw = RotationMatrix.MakeZRotation(rng.uniform(0, 2 * np.pi))
-    return shape, height, RigidTransform(X_WT.rotation() @ yaw, X_WT @ p_T)
+    return shape, RigidTransform(X_WT.rotation() @ yaw, X_WT @ p_T)

@@ -43,11 +43,15 @@ from planning.trajectory import (
     Attached,
     JointLimits,
     SmoothMove,
+    blend_into_line,
     first_collision,
     plan_joint_move,
     plan_optimised_move,
     plan_smooth_move,
     plan_straight_line,
+    plan_straight_path,
+    retime_path,
+    retime_toppra_marking,
     slerp_axis,
 )
 
@@ -61,6 +65,19 @@ _PHASES = {"approach": "approach", "descend": "descend", "seal_wait": "seal", "l
            "carry": "carry", "release": "release", "retreat": "return"}
 # A held object counts as on the cup when its surface is this close to the tip (m).
 _ON_CUP_M = 0.02
+# The lift flows into the carry (smooth_moves) only once the held object's lowest point
+# (and the cup) is this far above the tote's rim and every other object in the tote (m):
+# the lift is a straight line until then.
+_BLEND_CLEARANCE_M = 0.02
+# Where the lift's turn joins the straight joint line from the lift's end to the drop
+# pose (the fraction of it cut short), tried in turn until one is clear of collisions:
+# the further along, the faster (on a cylinder lifted from the tote centre, lift then
+# carry 1.49 s; blended, joining at 0.05 1.48 s, 0.4 1.45 s, 0.8 1.33 s, 0.97 1.33 s).
+_BLEND_JOINS = (0.8, 0.4)
+# Toppra grid points along a blended lift and carry (one move, longer than a lift).
+_BLEND_GRID = 50
+# Collision-check samples of a blended path: one per this much joint motion (rad).
+_BLEND_SAMPLE_RAD = 0.03
 
 
 def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
@@ -179,6 +196,11 @@ class _Plan:
     planning_times: tuple = ()  # wall time of each plan (s)
     detection_times: tuple = ()  # wall time of each candidates evaluation (s)
     fallbacks: int = 0  # smooth moves whose optimisation failed (stopping moves instead)
+    # A lift blended into its carry: the lift turns into the carry this long into the
+    # trajectory (the carry's start), on the same trajectory (None: the carry is planned
+    # when the lift ends).
+    carry_at: float | None = None
+    phase_t0: float | None = None  # when the current phase began, if not at t0
 
     def __deepcopy__(self, memo: dict) -> "_Plan":
         return self  # Immutable; Drake copies state often.
@@ -251,6 +273,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
                              options=self._config.ik)
         self._drop_q = self._solve_drop_pose()
+        self._boxes_cache: dict[int, list] = {}
         fixed = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
         self._arm_boxes = [
             (body, boxes) for body in (plant.get_body(i) for i in plant.GetBodyIndices(robot))
@@ -407,15 +430,32 @@ class PickAndPlaceSupervisor(LeafSystem):
                 return self._retreat(context, plan, t, outcome="no_seal")
             start = time.perf_counter()
             lift = self._plan_lift(context, plan, t)
-            plan = self._timed(plan, start)
             if lift is None:  # Let go where it is, and back away.
+                plan = self._timed(plan, start)
                 return self._retreat(context, plan, t, outcome="unreachable")
-            return self._begin(plan, t, mode="lift", trajectory=lift)
+            blended = self._plan_lift_into_carry(context, lift, held=sealed_on)
+            if blended is None:  # The carry is planned once the lift has stopped.
+                lift = retime_path(lift, self._limits, method=config.line_retime)
+                plan = self._timed(plan, start)
+                return self._begin(plan, t, mode="lift", trajectory=lift)
+            trajectory, carry_at = blended
+            plan = self._begin(self._timed(plan, start), t, mode="lift",
+                               trajectory=trajectory, carry_at=carry_at)
+            return dataclasses.replace(plan, attempt=dict(plan.attempt or {},
+                                                          lift_into_carry=True))
         if plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost:
             # Where the seal was lost, for the attempt log.
+            in_phase = t - (plan.t0 if plan.phase_t0 is None else plan.phase_t0)
             attempt = dict(plan.attempt or {}, seal_lost_in=plan.mode,
-                           seal_lost_after_s=round(elapsed, 3))
+                           seal_lost_after_s=round(in_phase, 3))
             plan = dataclasses.replace(plan, lost=True, attempt=attempt)
+        if plan.mode == "lift" and plan.carry_at is not None:
+            if elapsed < plan.carry_at - 1e-9:
+                return plan
+            # The carry (already planned, blended into the lift) starts: the same trajectory.
+            plan = self._close_phase(plan, t)
+            return dataclasses.replace(plan, mode="carry", phase_t0=t, carry_at=None,
+                                       prepared=None, prepare_tried=False)
         if plan.mode == "lift" and finished:
             start = time.perf_counter()
             held = None if plan.lost else plan.target_body
@@ -467,6 +507,7 @@ class PickAndPlaceSupervisor(LeafSystem):
     def _begin(self, plan: _Plan, t: float, *, mode: str, trajectory: Trajectory,
                **changes) -> _Plan:
         plan = self._close_phase(plan, t)
+        changes = {"carry_at": None, "phase_t0": None, **changes}
         return dataclasses.replace(plan, mode=mode, trajectory=trajectory, t0=t, **changes)
 
     def _close_phase(self, plan: _Plan, t: float) -> _Plan:
@@ -476,7 +517,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         if plan.attempt is None or phase is None:
             return plan
         phases = dict(plan.attempt.get("phases_s", {}))
-        phases[phase] = round(phases.get(phase, 0.0) + max(t - max(plan.t0, 0.0), 0.0), 4)
+        began = plan.t0 if plan.phase_t0 is None else plan.phase_t0
+        phases[phase] = round(phases.get(phase, 0.0) + max(t - max(began, 0.0), 0.0), 4)
         return dataclasses.replace(plan, attempt={**plan.attempt, "phases_s": phases})
 
     def _hold_q(self, plan: _Plan, t: float) -> np.ndarray:
@@ -809,10 +851,11 @@ class PickAndPlaceSupervisor(LeafSystem):
                                robot=self._robot, samples=samples, ignore_bodies=ignore,
                                attached=attached, distances=self._ik.distances) is not None
 
-    def _plan_lift(self, context: Context, plan: _Plan, t: float) -> Trajectory | None:
-        """A straight lift, up or along the cup axis (``lift_direction`` first); if the
-        arm cannot keep a tilted cup's angle that far, straight up while turning the cup
-        upright."""
+    def _plan_lift(self, context: Context, plan: _Plan, t: float
+                   ) -> PiecewisePolynomial | None:
+        """The path q(s) of a straight lift (untimed), up or along the cup axis
+        (``lift_direction`` first); if the arm cannot keep a tilted cup's angle that
+        far, straight up while turning the cup upright."""
         self._sync_planning_context(context, self._poses.Eval(context))
         q_now = self._hold_q(plan, t)
         X_WT = self._tip_pose(q_now)
@@ -842,11 +885,10 @@ class PickAndPlaceSupervisor(LeafSystem):
                 options.append((direction, length, z_end))
         lift = None
         for direction, length, z_end in options:
-            lift = plan_straight_line(
+            lift = plan_straight_path(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W, z_end_W=z_end,
-                q_start=q_now, limits=self._limits, ignore_bodies=ignore,
-                retime=self._config.line_retime)
+                q_start=q_now, limits=self._limits, ignore_bodies=ignore)
             if lift is not None:
                 break
         return lift
@@ -883,6 +925,91 @@ class PickAndPlaceSupervisor(LeafSystem):
             move = SmoothMove(plan_joint_move(q_lifted, self._drop_q, limits=self._limits,
                                               via=via), "fallback")
         return move
+
+    def _plan_lift_into_carry(self, context: Context, lift: PiecewisePolynomial, *,
+                              held: int | None) -> tuple[PiecewisePolynomial, float] | None:
+        """(the lift flowing into the carry as one move, when the carry starts in it),
+        planned when the lift starts, with the held object as it sits on the cup now;
+        None where it cannot be (``smooth_moves`` off, a cup to turn upright first, an
+        object not seen on the cup, a lift that never clears the tote, a collision).
+
+        The path is the straight lift (``lift``, a path q(s)) until the held object's
+        lowest point and the cup are _BLEND_CLEARANCE_M above the tote's rim and every
+        other object in the tote; from there it turns smoothly (:func:`blend_into_line`)
+        onto the direct carry, the straight joint move from the lift's end to the drop
+        pose, and follows it. Toppra times the whole within the joint limits (checked
+        on the result), so the arm does not stop between lift and carry. The part past
+        the straight lift is checked for collisions with the held object on the cup.
+        """
+        config = self._config
+        if not config.smooth_moves or config.move_planner != "toppra":
+            return None
+        q_lifted = lift.value(lift.end_time()).ravel()
+        if (config.upright_before_carry and _tilt_deg(
+                self._tip_pose(q_lifted).rotation().matrix()[:, 2]) > config.vertical_cone_deg):
+            return None  # The carry turns the cup upright first: a via point.
+        self._sync_planning_context(context, self._poses.Eval(context))
+        attached = self._attached(context, held)
+        if held in self._objects and not attached:
+            return None  # A held object not seen on the cup cannot be followed.
+        s_clear = self._clear_of_tote_s(lift, attached, held=held)
+        if s_clear is None or s_clear >= lift.end_time():
+            return None
+        if float(np.max(np.abs(self._drop_q - q_lifted))) <= 1e-6:
+            return None
+        # Past the straight lift: one sample per _BLEND_SAMPLE_RAD of joint motion.
+        motion = float(np.max(np.abs(self._drop_q - lift.value(s_clear).ravel())))
+        samples = max(10, math.ceil(motion / _BLEND_SAMPLE_RAD) + 1)
+        for join in _BLEND_JOINS:
+            path = blend_into_line(lift, s_clear, self._drop_q, join=join)
+            if first_collision(self._plant, self._planning_context, path, robot=self._robot,
+                               samples=samples, attached=attached,
+                               distances=self._ik.distances,
+                               window=(s_clear, path.end_time())) is not None:
+                continue
+            timed = (retime_toppra_marking(path, self._limits, grid=_BLEND_GRID,
+                                           marks=[s_clear], both_sides=True)
+                     or retime_toppra_marking(path, self._limits, grid=_BLEND_GRID,
+                                              marks=[s_clear]))
+            if timed is not None:
+                trajectory, (carry_at,) = timed
+                return trajectory, carry_at
+        return None
+
+    def _clear_of_tote_s(self, lift: PiecewisePolynomial, attached: Sequence[Attached], *,
+                         held: int | None) -> float | None:
+        """The first knot of the lift path q(s) from which on the cup and the held object
+        (as attached) stay _BLEND_CLEARANCE_M above the tote's rim and the other objects
+        in the tote (the planning model's poses); None if the lift never gets there."""
+        top = self._tote.point_above_centre(0.0)[2]
+        for index, body in self._objects.items():
+            if index == held:
+                continue
+            X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
+            if not self._tote.contains(X_WB.translation()):
+                continue
+            for X_BG, half in self._cached_boxes(body):
+                top = max(top, float(np.max(box_corners(X_WB @ X_BG, half)[:, 2])))
+        top += _BLEND_CLEARANCE_M
+        held_boxes = [(a.X_FB @ X_BG, half) for a in attached
+                      for X_BG, half in self._cached_boxes(a.body)]
+        clear = None
+        for s in np.asarray(lift.get_segment_times())[::-1]:  # From the top down.
+            X_WT = self._tip_pose(lift.value(s).ravel())
+            lowest = X_WT.translation()[2]
+            for X_TG, half in held_boxes:
+                lowest = min(lowest, float(np.min(box_corners(X_WT @ X_TG, half)[:, 2])))
+            if lowest < top:
+                break
+            clear = float(s)
+        return clear
+
+    def _cached_boxes(self, body: RigidBody) -> list[tuple[RigidTransform, np.ndarray]]:
+        """:meth:`_body_boxes`, computed once per body."""
+        index = int(body.index())
+        if index not in self._boxes_cache:
+            self._boxes_cache[index] = self._body_boxes(body)
+        return self._boxes_cache[index]
 
     def _attached(self, context: Context, held: int | None) -> list[Attached]:
         """The held object as it hangs from the cup now (measured arm and object poses),

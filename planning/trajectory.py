@@ -17,6 +17,12 @@
 - :func:`plan_optimised_move`: a rest-to-rest move (through via points) by
   Drake's ``KinematicTrajectoryOptimization``: a cubic B-spline minimising
   duration and path length under the joint limits, then retimed by Toppra.
+- :func:`plan_straight_path`: the geometric path q(s) of such a line, untimed.
+- :func:`blend_into_line`: a path that follows another up to one of its knots,
+  then turns smoothly (C1) onto the straight joint line from that path's end to
+  a goal, and goes along it: a lift flowing into the carry, retimed as one move
+  by :func:`retime_toppra_marking` (which also says when a given point of the
+  path is passed).
 - :func:`retime_toppra`: Toppra retiming of any joint path q(s), resampled as
   a cubic Hermite trajectory whose limits are then checked exactly.
 - :func:`first_collision`: the first sampled time at which the robot (with
@@ -66,6 +72,8 @@ _MIN_CRUISE_S = 1e-6
 _PATH_GRID = 200
 # Toppra grid points along a path (its cost grows linearly: ~0.5 ms a point here).
 _TOPPRA_GRID = 40
+# With both_sides, the extra Toppra grid point this fraction of a piece before its knot.
+_KNOT_SIDE = 1e-3
 
 
 def _default_velocity() -> np.ndarray:
@@ -303,8 +311,27 @@ def retime_toppra(path: PiecewisePolynomial, limits: JointLimits, *,
     then checked and time stretched if they exceed the limits. None if Toppra
     finds no parameterization.
     """
+    timed = retime_toppra_marking(path, limits, grid=grid)
+    return None if timed is None else timed[0]
+
+
+def retime_toppra_marking(path: PiecewisePolynomial, limits: JointLimits, *,
+                          grid: int = _TOPPRA_GRID, marks: Sequence[float] = (),
+                          both_sides: bool = False
+                          ) -> tuple[PiecewisePolynomial, list[float]] | None:
+    """:func:`retime_toppra`, and the times at which the trajectory passes the path
+    parameters ``marks`` (s(t) interpolated between Toppra's grid times, scaled as the
+    trajectory was to keep the limits); None if Toppra finds no parameterization.
+
+    ``both_sides``: a grid point just before each of the path's knots as well, so that
+    Toppra also keeps the acceleration limit with the path's curvature on the near
+    side of a knot where it jumps (a C1 path: a turn joining a straight line)."""
     s0, s1 = path.start_time(), path.end_time()
-    gridpoints = np.union1d(np.linspace(s0, s1, grid + 1), path.get_segment_times())
+    knots = np.asarray(path.get_segment_times())
+    gridpoints = np.union1d(np.linspace(s0, s1, grid + 1), knots)
+    if both_sides:
+        before = knots[1:] - _KNOT_SIDE * (knots[1:] - knots[:-1])
+        gridpoints = np.union1d(gridpoints, before)
     toppra = Toppra(path, _toppra_plant(path.rows()), gridpoints)
     toppra.AddJointVelocityLimit(-limits.velocity, limits.velocity)
     toppra.AddJointAccelerationLimit(-limits.acceleration, limits.acceleration)
@@ -312,14 +339,57 @@ def retime_toppra(path: PiecewisePolynomial, limits: JointLimits, *,
     if s_of_t is None:
         return None
     times = np.asarray(s_of_t.get_segment_times())
-    values, rates = [], []
+    values, rates, along = [], [], []
     for t in times:
         s = min(max(float(s_of_t.value(t)[0, 0]), s0), s1)
+        along.append(s)
         values.append(path.value(s).ravel())
         rates.append(path.EvalDerivative(s, 1).ravel() * float(s_of_t.EvalDerivative(t, 1)[0, 0]))
     rates[0], rates[-1] = np.zeros_like(rates[0]), np.zeros_like(rates[-1])
     values[0], values[-1] = path.value(s0).ravel(), path.value(s1).ravel()
-    return _enforce_limits(_hermite(list(times - times[0]), values, rates), limits)
+    duration = float(times[-1] - times[0])
+    trajectory = _enforce_limits(_hermite(list(times - times[0]), values, rates), limits)
+    scale = trajectory.end_time() / duration if duration > 0 else 1.0
+    at = [float(np.interp(m, along, times - times[0])) * scale for m in marks]
+    return trajectory, at
+
+
+def blend_into_line(path: PiecewisePolynomial, s_blend: float, q_goal: np.ndarray, *,
+                    join: float) -> PiecewisePolynomial:
+    """A C1 path: ``path`` itself up to ``s_blend`` (one of its knots), then a cubic
+    Hermite turn onto the straight joint line from ``path``'s end to ``q_goal``,
+    which it joins a fraction ``join`` of the way along, then that line to q_goal.
+
+    Up to s_blend it is ``path`` exactly (same parameter, its cubic pieces rewritten
+    as Hermite pieces from their knots, which is exact). The turn and the line are
+    parameterised at the joint-space speed ||path'(s_blend)||, so that the path's
+    tangent is continuous and Toppra need not stop anywhere along it.
+    """
+    knots = np.asarray(path.get_segment_times())
+    if not np.any(np.isclose(knots, s_blend, rtol=0.0, atol=1e-12)):
+        raise ValueError(f"blend_into_line: s_blend {s_blend} is not a knot of the path")
+    if not 0.0 < join < 1.0:
+        raise ValueError(f"blend_into_line: join must be in (0, 1), got {join}")
+    q_end = path.value(path.end_time()).ravel()
+    q_goal = np.asarray(q_goal, dtype=float).ravel()
+    delta = q_goal - q_end
+    tangent = path.EvalDerivative(s_blend, 1).ravel()
+    speed = float(np.linalg.norm(tangent))
+    if speed <= _STILL_RAD or float(np.linalg.norm(delta)) <= _STILL_RAD:
+        raise ValueError("blend_into_line: the path or the line does not move")
+    kept = knots[knots <= s_blend + 1e-12]
+    breaks = list(kept)
+    values = [path.value(s).ravel() for s in kept]
+    rates = [path.EvalDerivative(s, 1).ravel() for s in kept]
+    q_join = q_end + join * delta
+    line_rate = delta / np.linalg.norm(delta) * speed
+    breaks.append(breaks[-1] + float(np.linalg.norm(q_join - values[-1])) / speed)
+    values.append(q_join)
+    rates.append(line_rate)
+    breaks.append(breaks[-1] + (1.0 - join) * float(np.linalg.norm(delta)) / speed)
+    values.append(q_goal)
+    rates.append(line_rate)
+    return _hermite(breaks, values, rates)
 
 
 _TOPPRA_PLANTS: dict[int, MultibodyPlant] = {}
@@ -365,6 +435,19 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     """
     if retime not in ("trapezoid", "toppra", "fastest"):
         raise ValueError(f"retime: expected trapezoid, toppra or fastest, got {retime!r}")
+    path = plan_straight_path(ik, plant_context, p_start_W=p_start_W, p_end_W=p_end_W,
+                              z_W=z_W, q_start=q_start, limits=limits, samples=samples,
+                              ignore_bodies=ignore_bodies, z_end_W=z_end_W)
+    return None if path is None else retime_path(path, limits, method=retime)
+
+
+def plan_straight_path(ik: SuctionIk, plant_context: Context, *, p_start_W: np.ndarray,
+                       p_end_W: np.ndarray, z_W: np.ndarray, q_start: np.ndarray,
+                       limits: JointLimits, samples: int = 10,
+                       ignore_bodies: Sequence[RigidBody] = (),
+                       z_end_W: np.ndarray | None = None) -> PiecewisePolynomial | None:
+    """The path q(s), s from 0 to 1, of :func:`plan_straight_line`, not yet timed: a C2
+    spline through the IK samples (its knots), or None."""
     p_start = np.asarray(p_start_W, dtype=float).ravel()
     p_end = np.asarray(p_end_W, dtype=float).ravel()
     q_start = np.asarray(q_start, dtype=float).ravel()
@@ -387,7 +470,7 @@ def plan_straight_line(ik: SuctionIk, plant_context: Context, *, p_start_W: np.n
     path = _spline(s_knots, qs)
     if _line_deviation(ik, plant_context, path, p_start=p_start, p_end=p_end) > _LINE_TOLERANCE_M:
         return None
-    return retime_path(path, limits, method=retime)
+    return path
 
 
 def retime_path(path: PiecewisePolynomial, limits: JointLimits, *,
@@ -579,8 +662,10 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
                     robot: ModelInstanceIndex, samples: int,
                     ignore_bodies: Sequence[RigidBody] = (), min_distance: float = 0.0,
                     attached: Sequence[Attached] = (),
-                    distances: RobotDistances | None = None) -> float | None:
-    """The first of ``samples`` evenly spaced times at which the robot is in collision.
+                    distances: RobotDistances | None = None,
+                    window: tuple[float, float] | None = None) -> float | None:
+    """The first of ``samples`` evenly spaced times at which the robot is in collision
+    (over the whole trajectory, or over the ``window`` (start, end) of its times).
 
     In collision: closer than min_distance to the environment or an object (other
     than ignore_bodies), or penetrating itself (non-adjacent links). Pairs that do
@@ -598,7 +683,8 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
     X_saved = [plant.GetFreeBodyPose(plant_context, a.body) for a in attached]
     max_distance = max(min_distance, SELF_MIN_DISTANCE_M)
     try:
-        for t in np.linspace(trajectory.start_time(), trajectory.end_time(), max(samples, 2)):
+        span = window or (trajectory.start_time(), trajectory.end_time())
+        for t in np.linspace(span[0], span[1], max(samples, 2)):
             plant.SetPositions(plant_context, robot, trajectory.value(t).ravel())
             for item in attached:
                 plant.SetFreeBodyPose(plant_context, item.body,

@@ -8,11 +8,12 @@ import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
+from pydrake.trajectories import PiecewisePolynomial
 
 from perception.candidates import SuctionCandidate
 from planning.camera_view import CameraView
 from planning.pick_and_place import PickAndPlaceSupervisor, PlannerConfig, TaskConfig
-from planning.trajectory import first_collision, max_rates, plan_joint_move
+from planning.trajectory import first_collision, max_rates, plan_joint_move, retime_path
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
@@ -248,6 +249,98 @@ def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
     # is turned upright where it is, over the tote, before it swings to the drop bin,
     np.testing.assert_allclose(tip_at(upright)[1][:2], p_start[:2], atol=0.02)
     assert max(tip_at(t)[0] for t in times if t >= upright) < 10.0  # and stays upright.
+
+
+def _sealed_on_the_cup(rig, *, config: PlannerConfig | None = None):
+    """A tracked supervisor that descended onto the standing cylinder until the cup
+    touched its top face, and sealed there."""
+    _, station = rig
+    supervisor = _make_supervisor(rig, config=config)
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, [top])
+    context.SetTime(START)
+    t = _step_until(supervisor, context, {"descend"}, track=True)
+    while _tip(rig, supervisor.desired_state_output_port().Eval(context)[:6])[2] > top.p_W[2]:
+        t = round(t + 0.01, 6)
+        context.SetTime(t)
+        supervisor.robot_state_input_port().FixValue(
+            context, supervisor.desired_state_output_port().Eval(context).copy())
+        supervisor.ExecuteForcedEvents(context)
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+    return supervisor, context, body
+
+
+def test_the_lift_flows_into_the_carry_once_the_object_is_clear_of_the_tote(rig):
+    scenario, station = rig
+    supervisor, context, body = _sealed_on_the_cup(rig)
+    lift_start = _step_until(supervisor, context, {"lift"}, track=True)
+    plan = supervisor._plan(context)
+    trajectory, carry_at = plan.trajectory, plan.carry_at
+    assert carry_at is not None and 0.0 < carry_at < trajectory.end_time()
+    assert plan.attempt["lift_into_carry"] is True
+    # One move from the grasp to the drop pose, within the limits, never stopping.
+    q_grasp = trajectory.value(0.0).ravel()
+    np.testing.assert_allclose(trajectory.value(trajectory.end_time()).ravel(),
+                               supervisor.drop_q(), atol=1e-9)
+    peak_v, peak_a = max_rates(trajectory)
+    assert np.all(peak_v <= supervisor._limits.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= supervisor._limits.acceleration * (1 + 1e-6))
+    for t in trajectory.get_segment_times()[1:-1]:
+        for order in (0, 1):
+            np.testing.assert_allclose(trajectory.EvalDerivative(t - 1e-7, order).ravel(),
+                                       trajectory.EvalDerivative(t + 1e-7, order).ravel(),
+                                       atol=1e-4)
+    speeds = [np.abs(trajectory.EvalDerivative(t, 1)).max()
+              for t in np.linspace(0.05, trajectory.end_time() - 0.05, 60)]
+    assert min(speeds) > 0.05
+    # Straight up while the held object (0.11 m, hanging from the cup) is in the tote,
+    # and clear of its rim when the carry starts.
+    spec = station.handles.cylinders[0]
+    p_grasp = _tip(rig, q_grasp)
+    for t in np.linspace(0.0, carry_at, 30):
+        tip = _tip(rig, trajectory.value(t).ravel())
+        assert np.linalg.norm(tip[:2] - p_grasp[:2]) < 2e-3
+    rim_z = bin_region(scenario.bin).point_above_centre(0.0)[2]
+    assert _tip(rig, trajectory.value(carry_at).ravel())[2] - spec.length >= rim_z + 0.019
+    # Clear of everything with the object on the cup, and faster than lift then carry.
+    attached = supervisor._attached(context, body)
+    assert attached
+    assert first_collision(station.plant(), supervisor._planning_context, trajectory,
+                           robot=station.handles.robot, samples=150, attached=attached,
+                           window=(carry_at, trajectory.end_time())) is None
+    lift = supervisor._plan_lift(context, dataclasses.replace(
+        plan, trajectory=PiecewisePolynomial(q_grasp.reshape(-1, 1))), plan.t0)
+    separate = (retime_path(lift, supervisor._limits, method="toppra").end_time()
+                + supervisor._plan_carry(context, lift.value(1.0).ravel(),
+                                         held=body).trajectory.end_time())
+    assert trajectory.end_time() < separate - 0.08
+    # The carry starts on the same trajectory at carry_at: the phases split there.
+    t_carry = _step_until(supervisor, context, {"carry"}, track=True)
+    assert t_carry == pytest.approx(lift_start + carry_at, abs=0.011)
+    assert supervisor._plan(context).trajectory is trajectory
+    t_release = _step_until(supervisor, context, {"release"}, track=True)
+    assert t_release == pytest.approx(lift_start + trajectory.end_time(), abs=0.011)
+    phases = supervisor._plan(context).attempt["phases_s"]
+    assert phases["seal"] >= supervisor._config.seal_wait_s - 1e-6
+    assert phases["lift"] == pytest.approx(t_carry - lift_start, abs=1e-6)
+    assert phases["carry"] == pytest.approx(t_release - t_carry, abs=1e-6)
+
+
+def test_without_smooth_moves_the_lift_stops_before_the_carry(rig):
+    scenario, _ = rig
+    config = dataclasses.replace(scenario.planner, smooth_moves=False)
+    supervisor, context, _ = _sealed_on_the_cup(rig, config=config)
+    lift_start = _step_until(supervisor, context, {"lift"}, track=True)
+    plan = supervisor._plan(context)
+    assert plan.carry_at is None and "lift_into_carry" not in plan.attempt
+    lift_end = lift_start + plan.trajectory.end_time()
+    np.testing.assert_allclose(plan.trajectory.EvalDerivative(
+        plan.trajectory.end_time(), 1).ravel(), 0.0, atol=1e-9)
+    assert _step_until(supervisor, context, {"carry"}, track=True) >= lift_end - 1e-9
 
 
 def test_no_seal_retreats_and_suppresses_the_point(rig):

@@ -11,12 +11,16 @@ from planning.ik import SuctionIk
 from planning.trajectory import (
     Attached,
     JointLimits,
+    blend_into_line,
     first_collision,
     max_rates,
     plan_joint_move,
     plan_smooth_move,
     plan_straight_line,
+    plan_straight_path,
+    retime_path,
     retime_toppra,
+    retime_toppra_marking,
 )
 from station.build import TIP_FRAME, build_station
 from station.scenario import load_scenario
@@ -316,3 +320,61 @@ def test_first_collision_carries_an_attached_object_along(scene):
     assert first_collision(scene.plant, scene.plant_context, high, robot=scene.robot,
                            samples=60, attached=[held]) is None
     assert scene.plant.GetFreeBodyPose(scene.plant_context, body).IsExactlyEqualTo(parked)
+
+
+def assert_continuous(trajectory, *, eps: float = 1e-7, atol: float = 1e-4) -> None:
+    """Position and velocity agree on both sides of every break (C1)."""
+    for t in trajectory.get_segment_times()[1:-1]:
+        for order in (0, 1):
+            np.testing.assert_allclose(trajectory.EvalDerivative(t - eps, order).ravel(),
+                                       trajectory.EvalDerivative(t + eps, order).ravel(),
+                                       atol=atol)
+
+
+def test_a_lift_blended_into_the_carry_is_straight_then_smooth_within_the_limits(scene):
+    p_start = np.array([0.30, 0.0, 0.05])
+    p_end = p_start + [0.0, 0.0, 0.2]
+    q_start = scene.solve(p_start)
+    q_drop = scene.solve([0.0, 0.34, 0.25])
+    lift = plan_straight_path(scene.ik, scene.plant_context, p_start_W=p_start,
+                              p_end_W=p_end, z_W=DOWN, q_start=q_start, limits=LIMITS)
+    knots = np.asarray(lift.get_segment_times())
+    s_clear = float(knots[-3])
+    path = blend_into_line(lift, s_clear, q_drop, join=0.8)
+    # The path is the lift up to s_clear, and C1 all along.
+    for s in np.linspace(0.0, s_clear, 25):
+        np.testing.assert_allclose(path.value(s).ravel(), lift.value(s).ravel(), atol=1e-9)
+    assert_continuous(path)
+    np.testing.assert_allclose(path.value(path.end_time()).ravel(), q_drop, atol=1e-9)
+    trajectory, (t_clear,) = retime_toppra_marking(path, LIMITS, grid=50, marks=[s_clear],
+                                                   both_sides=True)
+    assert_rest_to_rest(trajectory, q_start, q_drop)
+    assert_continuous(trajectory)
+    peak_v, peak_a = max_rates(trajectory)  # Exact, as the supervisor checks them.
+    assert np.all(peak_v <= LIMITS.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= LIMITS.acceleration * (1 + 1e-6))
+    assert_keeps_limits(trajectory, LIMITS)
+    # Straight up until the marked time, where the tip is at the path's s_clear.
+    tip_clear = scene.tip_position(lift.value(s_clear).ravel())
+    np.testing.assert_allclose(scene.tip_position(trajectory.value(t_clear).ravel()),
+                               tip_clear, atol=3e-3)
+    for t in np.linspace(0.0, t_clear, 40):
+        tip = scene.tip_position(trajectory.value(t).ravel())
+        assert np.linalg.norm(tip[:2] - p_start[:2]) < 2e-3
+        assert p_start[2] - 1e-3 <= tip[2] <= tip_clear[2] + 1e-3
+    # It does not stop between the lift and the carry, and it is faster than both.
+    speeds = [np.abs(trajectory.EvalDerivative(t, 1)).max()
+              for t in np.linspace(0.05, trajectory.end_time() - 0.05, 60)]
+    assert min(speeds) > 0.05
+    separate = (retime_path(lift, LIMITS, method="toppra").end_time()
+                + plan_joint_move(lift.value(1.0).ravel(), q_drop, limits=LIMITS).end_time())
+    assert trajectory.end_time() < separate - 0.05
+
+
+def test_blend_into_line_needs_a_knot_and_a_fraction(scene):
+    path = PiecewisePolynomial.FirstOrderHold([0.0, 0.5, 1.0], np.array(
+        [[0.0, 0.1, 0.2]] * 6))
+    with pytest.raises(ValueError, match="knot"):
+        blend_into_line(path, 0.3, np.ones(6), join=0.5)
+    with pytest.raises(ValueError, match="join"):
+        blend_into_line(path, 0.5, np.ones(6), join=1.0)

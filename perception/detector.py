@@ -14,6 +14,7 @@ from perception.candidates import SuctionCandidate
 from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode, points_encoding
 from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_probability, select_candidates
+from perception.seal_check import SealCheck
 from perception.unet import load_weights
 
 
@@ -73,7 +74,7 @@ class SuctionPointDetector(LeafSystem):
                  workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
                  min_score: float = 0.0, capture_log_period_s: float | None = None,
-                 precision: str = "auto"):
+                 precision: str = "auto", seal_check: SealCheck | None = None):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -97,6 +98,7 @@ class SuctionPointDetector(LeafSystem):
         self._top_k = int(top_k)
         self._nms_radius_m = float(nms_radius_m)
         self._min_score = float(min_score)
+        self._seal_check = seal_check
         self._device = torch.device(device)
         self._model, self._mode, self._meta = load_weights(weights_path, mode=mode,
                                                            device=device)
@@ -198,7 +200,7 @@ class SuctionPointDetector(LeafSystem):
         candidates = select_candidates(
             prob, crop=crop, depth=depth, K=self._K, X_WC=X_WC,
             cup_radius_m=self._cup_radius_m, k=self._top_k, nms_radius_m=self._nms_radius_m,
-            workspace=self._workspace, min_score=self._min_score)
+            workspace=self._workspace, min_score=self._min_score, seal_check=self._seal_check)
         value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates,
                                        time_s=context.get_time(),
                                        rgb=np.array(rgb[:, :, :3])))

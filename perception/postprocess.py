@@ -7,16 +7,21 @@ mapped to the full image, lifted to 3-D from depth, with a surface normal
 from a plane fit over the cup's footprint, and 3-D non-maximum suppression.
 """
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 from pydrake.math import RigidTransform
 
 from perception.candidates import SuctionCandidate
 from perception.encoding import Crop, as_matrix, valid_depth
+from perception.seal_check import SealCheck, footprint_seals
 
 GAUSSIAN_3X3 = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float32) / 16.0
 _MIN_PLANE_POINTS = 6
 _MAX_PLANE_POINTS = 600
+_MAX_SEAL_CHECKS = 300  # footprints checked per frame, at most
+_REJECT_RADIUS = 0.25  # lower pixels this near (in cup radii) a failed footprint are skipped
 
 
 def gaussian_smooth(prob: np.ndarray) -> np.ndarray:
@@ -103,7 +108,10 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
                       X_WC: RigidTransform | np.ndarray, cup_radius_m: float, k: int = 5,
                       nms_radius_m: float = 0.03,
                       workspace: tuple[np.ndarray, np.ndarray] | None = None,
-                      gaussian: bool = True, min_score: float = 0.0) -> list[SuctionCandidate]:
+                      gaussian: bool = True, min_score: float = 0.0,
+                      seal_check: SealCheck | None = None,
+                      keep_C: Callable[[np.ndarray], np.ndarray] | None = None,
+                      ) -> list[SuctionCandidate]:
     """Up to k suction candidates in the world frame, best first.
 
     Pixels are visited in order of (eq. 3 smoothed) probability, which is also
@@ -112,7 +120,10 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
     its point is outside ``workspace`` = (min_W, max_W), or if it lies within
     ``nms_radius_m`` of a better candidate. The normal comes from a plane fit
     over the points within ``cup_radius_m``; it falls back to the direction
-    toward the camera when there are too few points.
+    toward the camera when there are too few points. With ``seal_check``, a
+    pixel whose cup footprint fails it (see :mod:`perception.seal_check`) is
+    skipped too, and so are the pixels near it that score lower. ``keep_C`` maps
+    the (N, 3) camera-frame points to a boolean mask of those that may be offered.
     """
     prob = np.asarray(prob_64, dtype=np.float32).squeeze()
     depth = np.asarray(depth, dtype=np.float32)
@@ -139,17 +150,30 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
         hi = np.asarray(workspace[1], dtype=float).reshape(3)
         inside = np.all((p_W >= lo) & (p_W <= hi), axis=1)
         order, u, v, p_C, p_W = order[inside], u[inside], v[inside], p_C[inside], p_W[inside]
+    if keep_C is not None:
+        keep = np.asarray(keep_C(p_C), dtype=bool)
+        order, u, v, p_C, p_W = order[keep], u[keep], v[keep], p_C[keep], p_W[keep]
     flat_scores = scores.ravel()
     chosen: list[SuctionCandidate] = []
+    rejected: list[np.ndarray] = []  # points whose footprint failed the seal check
+    checks = 0
     for i in range(len(order)):
-        if len(chosen) >= k:
+        if len(chosen) >= k or checks >= _MAX_SEAL_CHECKS:
             break
         if any(np.linalg.norm(c.p_W - p_W[i]) < nms_radius_m for c in chosen):
+            continue
+        if any(np.linalg.norm(r - p_W[i]) < _REJECT_RADIUS * cup_radius_m for r in rejected):
             continue
         n_C = fit_normal(depth, u=int(u[i]), v=int(v[i]), p_C=p_C[i], K=K,
                          radius_m=cup_radius_m)
         if n_C is None:
             n_C = -p_C[i] / np.linalg.norm(p_C[i])
+        if seal_check is not None:
+            checks += 1
+            if not footprint_seals(depth, K=K, p_C=p_C[i], n_C=n_C, radius_m=cup_radius_m,
+                                   check=seal_check):
+                rejected.append(p_W[i])
+                continue
         chosen.append(SuctionCandidate(p_W=p_W[i], n_W=X_WC[:3, :3] @ n_C,
                                        score=float(flat_scores[order[i]]),
                                        pixel=(int(u[i]), int(v[i]))))

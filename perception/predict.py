@@ -38,6 +38,7 @@ from perception.encoding import (
 from perception.errors import PerceptionError, cli_entry
 from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_probability, select_candidates
+from perception.seal_check import SealCheck
 from perception.shipped import shipped_weights_path
 from perception.unet import load_weights
 
@@ -45,6 +46,10 @@ from perception.unet import load_weights
 ABOVE_PLANE_M = (0.005, 0.30)
 FLOOR_MARGIN_M = 0.002
 PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
+# Candidates lower than this above the support plane are on the plane itself (the tote
+# floor or the table), not on an object, and are not offered.
+MIN_OBJECT_HEIGHT_M = 0.005
+DEFAULT_SEAL_CHECK = SealCheck()  # a 20 mm cup's
 
 
 @dataclass
@@ -158,9 +163,12 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
             weights: str | Path | None = None, mode: str = "rgbpoints", top_k: int = 5,
             cup_radius_m: float = 0.01, nms_radius_m: float = 0.03,
-            precision: str = "auto") -> Prediction:
+            precision: str = "auto",
+            seal_check: SealCheck | None = DEFAULT_SEAL_CHECK) -> Prediction:
     """Runs the U-net on one capture (colour uint8 (H, W, 3), depth in metres with 0 for
-    none, 3x3 K) and returns its candidates in the world frame (see the module doc)."""
+    none, 3x3 K) and returns its candidates in the world frame (see the module doc).
+    ``seal_check`` skips candidates whose cup footprint the depth shows cannot seal
+    (None: offer the map's best pixels as they are)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
     notes = []
     valid = valid_depth(depth)
@@ -204,7 +212,9 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
     candidates = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_WC,
                                    cup_radius_m=cup_radius_m, k=top_k,
-                                   nms_radius_m=nms_radius_m, workspace=(lo, hi))
+                                   nms_radius_m=nms_radius_m, workspace=(lo, hi),
+                                   seal_check=seal_check,
+                                   keep_C=lambda p_C: p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M)
     return Prediction(prob=prob, crop=crop, candidates=candidates, X_WC=X_WC,
                       workspace_W=(lo, hi), notes=notes)
 
@@ -294,6 +304,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
+    parser.add_argument("--seal-tolerance", type=float, default=DEFAULT_SEAL_CHECK.tolerance_m,
+                        help="largest distance (m) of the surface under the cup from its "
+                        "tangent plane for a candidate to be offered (raise it for a noisy "
+                        "depth camera); the surface must also curve no tighter than the "
+                        "cup's diameter")
+    parser.add_argument("--no-seal-check", action="store_true",
+                        help="offer the map's best pixels without checking their footprint")
     parser.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
                         help="inference precision")
     parser.add_argument("--out", required=True, help="output directory")
@@ -301,6 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (np.isfinite(args.depth_scale) and args.depth_scale > 0):
         raise PerceptionError(f"expected a positive scale, got {args.depth_scale}",
                               key="--depth-scale")
+    if not (np.isfinite(args.seal_tolerance) and args.seal_tolerance > 0):
+        raise PerceptionError(f"expected a positive distance (m), got {args.seal_tolerance}",
+                              key="--seal-tolerance")
     if not 1 <= args.top_k <= 100:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
@@ -316,7 +336,10 @@ def main(argv: list[str] | None = None) -> int:
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     prediction = predict(rgb, raw.astype(np.float32) * args.depth_scale, K, X_WC=X_WC,
                          workspace_W=workspace, weights=args.weights, top_k=args.top_k,
-                         cup_radius_m=args.cup_diameter / 2, precision=args.precision)
+                         cup_radius_m=args.cup_diameter / 2, precision=args.precision,
+                         seal_check=(None if args.no_seal_check
+                                     else SealCheck(tolerance_m=args.seal_tolerance,
+                                                    min_radius_m=args.cup_diameter)))
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise PerceptionError("expected a directory", path=str(out), key="--out")

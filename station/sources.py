@@ -15,6 +15,7 @@ from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
+from perception.seal_check import SealCheck
 from perception.shipped import shipped_weights_path
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
@@ -37,7 +38,16 @@ class DetectorConfig:
     weights: str = ""
     top_k: int = 5
     nms_radius_m: float = 0.03
-    min_score: float = 0.05  # on the Gaussian-smoothed, normalised map
+    min_score: float = 0.05  # on the Gaussian-smoothed map (a U-net probability)
+    # Skip candidates whose cup footprint, seen in the depth image, is not a surface the
+    # lip can seal on (an edge, a thin side, a gap, an obstruction, or a curve tighter
+    # than suction.min_radius_of_curvature_factor cup radii).
+    seal_check: bool = True
+    # Largest distance (m) of the surface under the footprint from the candidate's
+    # tangent plane: the lip's compliance plus the depth noise.
+    seal_tolerance_m: float = 0.003
+    # Share of the footprint (where it has depth) that must lie on the plane.
+    seal_min_on_plane: float = 0.9
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.
     precision: str = "auto"
@@ -71,6 +81,12 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
                             f"capture can hold apart), got {detector.top_k}")
     if detector.nms_radius_m < 0 or not 0 <= detector.min_score <= 1:
         raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
+    if not detector.seal_tolerance_m > 0:
+        raise ConfigProblem("seal_tolerance_m", f"expected > 0 (m), got "
+                            f"{detector.seal_tolerance_m}")
+    if not 0 < detector.seal_min_on_plane <= 1:
+        raise ConfigProblem("seal_min_on_plane", f"expected in (0, 1], got "
+                            f"{detector.seal_min_on_plane}")
     weights = detector_weights_path(detector, scenario_path)
     if detector.source == "unet" and not weights.is_file():
         raise ConfigProblem("weights", f"weights file not found: {weights} (expected a file "
@@ -124,7 +140,19 @@ def _camera_settings(scenario) -> dict:
     return {"K": color_camera.core().intrinsics().intrinsic_matrix(),
             "workspace_min_W": workspace_min, "workspace_max_W": workspace_max,
             "cup_radius_m": scenario.suction.cup_diameter / 2, "top_k": config.top_k,
-            "nms_radius_m": config.nms_radius_m, "min_score": config.min_score}
+            "nms_radius_m": config.nms_radius_m, "min_score": config.min_score,
+            "seal_check": seal_check_of(config, scenario.suction)}
+
+
+def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
+    """The footprint check the detector section asks for (None when it is off), with the
+    gripper's own curvature limit."""
+    if not config.seal_check:
+        return None
+    return SealCheck(tolerance_m=config.seal_tolerance_m,
+                     min_on_plane=config.seal_min_on_plane,
+                     min_radius_m=(suction.min_radius_of_curvature_factor
+                                   * suction.cup_diameter / 2))
 
 
 def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:

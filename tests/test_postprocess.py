@@ -15,6 +15,7 @@ from perception.postprocess import (
     select_candidates,
     suction_map,
 )
+from perception.seal_check import SealCheck
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 CROP = Crop(192, 112, 448, 368, 640, 480)  # 256 x 256: 4 image px per grid px
@@ -130,6 +131,30 @@ def test_workspace_filters_points():
     ws = (np.array([-0.1, -0.1, 0.01]), np.array([0.1, 0.1, 0.2]))  # above the floor
     assert select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01,
                              workspace=ws) == []
+
+
+def test_the_seal_check_skips_a_footprint_over_an_edge():
+    # A 4 cm step: the left half of the image is 4 cm nearer. The best pixel sits on the
+    # step's upper edge, where half the cup would hang over it.
+    X_WC = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.7])
+    depth = np.full((480, 640), 0.7, np.float32)
+    depth[:, :320] = 0.66
+    prob = _blob(32, 31, 1.0) + _blob(32, 20, 0.6)  # the edge, then well inside the top
+    settings = dict(crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01, k=1)
+    unchecked = select_candidates(prob, **settings)
+    checked = select_candidates(prob, **settings, seal_check=SealCheck())
+    assert abs(unchecked[0].pixel[0] - 319) <= 4  # on the edge
+    assert checked[0].pixel[0] < 300  # on the top, away from the edge
+    assert checked[0].p_W[2] == pytest.approx(0.04, abs=1e-3)
+
+
+def test_keep_c_filters_points_in_the_camera_frame():
+    X_WC = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.7])
+    depth = np.full((480, 640), 0.7, np.float32)
+    prob = _blob(32, 32)
+    settings = dict(crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01)
+    assert select_candidates(prob, **settings, keep_C=lambda p: p[:, 2] < 0.69) == []
+    assert select_candidates(prob, **settings, keep_C=lambda p: p[:, 2] > 0.69)
 
 
 def test_overlay_is_rgba_and_only_inside_the_crop():

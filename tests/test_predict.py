@@ -49,6 +49,8 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
     for c in prediction.candidates:
         assert np.all(c.p_W >= prediction.workspace_W[0] - 1e-6)
         assert np.all(c.p_W <= prediction.workspace_W[1] + 1e-6)
+        # On a disc (3-4 cm tall), never on the floor.
+        assert c.p_W[2] > 0.02
     # The CLI on the same capture, written as a user's files.
     cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))

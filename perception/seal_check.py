@@ -1,0 +1,171 @@
+"""Will the cup seal here? A geometric check of a candidate against the depth image.
+
+The network (or heuristic) says where suction looks good; this asks the
+point cloud whether the cup's lip would find a surface. Points are sampled on
+the cup's footprint, a disc of the cup's radius on the candidate's tangent
+plane (through p_C, normal n_C): the lip circle and an inner ring. Each sample
+is projected into the depth image and compared with what the camera measured
+along that ray, as a signed distance along the normal:
+
+- within ``tolerance_m``: a surface where the lip needs one;
+- below the plane (farther from the camera): a gap or an edge, where the lip
+  leaks (a thin side, the rim of a narrow cylinder, a crack between objects);
+- above the plane: something stands in the cup's way.
+
+A candidate passes when enough of its footprint has depth and enough of that
+lies on the plane, and when the surface under it is not curved more tightly
+than the cup can follow: a quadric fitted to the points within the cup's
+radius gives the principal curvatures, and the smaller principal radius must
+be at least ``min_radius_m`` (a lying cylinder narrower than that, a small
+sphere, a handle). The fit averages over hundreds of points, so it holds under
+depth noise where the lip samples alone would not. It works in the camera
+frame only, so any camera and any object can use it.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.encoding import valid_depth
+
+_RIM_SAMPLES = 16
+_INNER_SAMPLES = 8
+_INNER_RADIUS = 0.5  # of the cup radius
+_MIN_FIT_POINTS = 12
+_MAX_FIT_POINTS = 900
+
+
+@dataclass(frozen=True)
+class SealCheck:
+    """Settings of the footprint check.
+
+    Attributes:
+        tolerance_m: the largest distance (m) of a footprint sample from the
+            tangent plane that still counts as on it (the lip's compliance plus
+            the depth noise). Valid: > 0.
+        min_on_plane: the fraction of the footprint samples with depth that must
+            be on the plane. Valid: 0 < value <= 1.
+        min_known: the fraction of the footprint samples that must have depth
+            (a footprint mostly without depth cannot be judged). Valid: 0..1.
+        min_radius_m: the smallest principal radius of curvature (m) the cup can
+            seal on (the gripper's min_radius_of_curvature_factor x cup radius);
+            0 turns the curvature test off. Valid: >= 0.
+    """
+
+    tolerance_m: float = 0.003
+    min_on_plane: float = 0.9
+    min_known: float = 0.5
+    min_radius_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not self.tolerance_m > 0 or not 0 < self.min_on_plane <= 1 \
+                or not 0 <= self.min_known <= 1 or not self.min_radius_m >= 0:
+            raise ValueError("SealCheck expects tolerance_m > 0, 0 < min_on_plane <= 1, "
+                             f"0 <= min_known <= 1 and min_radius_m >= 0, got {self}")
+
+
+def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N, 3) points of the cup's footprint in the camera frame: the lip circle and an
+    inner ring on the plane through p_C with normal n_C."""
+    a, b, _ = _tangent_frame(n_C)
+    rings = []
+    for count, scale in ((_RIM_SAMPLES, 1.0), (_INNER_SAMPLES, _INNER_RADIUS)):
+        angle = np.arange(count) * 2 * np.pi / count
+        rings.append(scale * radius_m * (np.cos(angle)[:, None] * a + np.sin(angle)[:, None] * b))
+    return np.asarray(p_C, dtype=float) + np.concatenate(rings)
+
+
+def _median_3x3(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The median valid depth in the 3x3 window of each pixel (u, v); NaN if none (it
+    evens out the sensor's noise without reaching across the footprint)."""
+    h, w = depth.shape
+    offsets = np.arange(-1, 2)
+    uu = np.clip(u[:, None, None] + offsets[None, None, :], 0, w - 1)
+    vv = np.clip(v[:, None, None] + offsets[None, :, None], 0, h - 1)
+    z = depth[vv, uu].reshape(len(u), -1).astype(np.float64)
+    z[~valid_depth(z)] = np.nan
+    out = np.full(len(u), np.nan)
+    has = ~np.all(np.isnan(z), axis=1)
+    out[has] = np.nanmedian(z[has], axis=1)
+    return out
+
+
+def footprint_distances(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
+                        n_C: np.ndarray, radius_m: float) -> np.ndarray:
+    """Signed distances (m) along n_C from the tangent plane to the measured surface at
+    each footprint sample (positive toward the camera); NaN where there is no depth."""
+    samples = footprint_samples(p_C, n_C, radius_m)
+    h, w = depth.shape
+    out = np.full(len(samples), np.nan)
+    ahead = samples[:, 2] > 1e-6
+    uvw = samples[ahead] @ np.asarray(K, dtype=float).T
+    u = np.rint(uvw[:, 0] / uvw[:, 2]).astype(int)
+    v = np.rint(uvw[:, 1] / uvw[:, 2]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    index = np.flatnonzero(ahead)[inside]
+    z = _median_3x3(depth, u[inside], v[inside])
+    has = np.isfinite(z)
+    # The measured point: the sample's pixel's ray at the measured depth (eq. 1).
+    uv1 = np.stack([u[inside][has], v[inside][has], np.ones(int(has.sum()))]).astype(float)
+    measured = (np.linalg.solve(np.asarray(K, dtype=float), uv1) * z[has][None, :]).T
+    n = np.asarray(n_C, dtype=float) / np.linalg.norm(n_C)
+    out[index[has]] = (measured - np.asarray(p_C, dtype=float)) @ n
+    return out
+
+
+def _tangent_frame(n_C: np.ndarray) -> np.ndarray:
+    """3x3 rows a, b, n: two tangent directions and the unit normal."""
+    n = np.asarray(n_C, dtype=float) / np.linalg.norm(n_C)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    a = np.cross(n, helper)
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(n, a), n])
+
+
+def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
+                               n_C: np.ndarray, radius_m: float) -> float:
+    """The smaller principal radius of curvature (m) of the measured surface within
+    ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x + f y + g fitted in
+    the tangent frame; inf for a plane, NaN with too few points."""
+    h, w = depth.shape
+    K = np.asarray(K, dtype=float)
+    p_C = np.asarray(p_C, dtype=float)
+    r_px = int(np.ceil(radius_m * max(K[0, 0], K[1, 1]) / max(p_C[2], 1e-6))) + 1
+    uvw = K @ p_C
+    u, v = int(round(uvw[0] / uvw[2])), int(round(uvw[1] / uvw[2]))
+    u0, u1, v0, v1 = max(u - r_px, 0), min(u + r_px + 1, w), max(v - r_px, 0), min(v + r_px + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return float("nan")
+    stride = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / _MAX_FIT_POINTS))))
+    uu, vv = np.meshgrid(np.arange(u0, u1, stride), np.arange(v0, v1, stride))
+    z = depth[vv, uu].astype(np.float64)
+    ok = valid_depth(z)
+    uv1 = np.stack([uu[ok], vv[ok], np.ones(int(ok.sum()))]).astype(float)
+    local = (np.linalg.solve(K, uv1) * z[ok][None, :]).T - p_C
+    local = local @ _tangent_frame(n_C).T  # x, y in the tangent plane, d along the normal
+    # The footprint only: within the radius along the plane, and not another surface far
+    # off it (a neighbour seen past an edge).
+    keep = (np.hypot(local[:, 0], local[:, 1]) <= radius_m) & (np.abs(local[:, 2]) < radius_m)
+    x, y, d = local[keep].T
+    if len(d) < _MIN_FIT_POINTS:
+        return float("nan")
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    (qa, qb, qc, *_), *_ = np.linalg.lstsq(design, d, rcond=None)
+    curvatures = np.linalg.eigvalsh(np.array([[2 * qa, qb], [qb, 2 * qc]]))
+    largest = float(np.max(np.abs(curvatures)))
+    return float("inf") if largest < 1e-9 else 1.0 / largest
+
+
+def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: np.ndarray,
+                    radius_m: float, check: SealCheck) -> bool:
+    """Whether the cup's footprint at p_C (normal n_C, camera frame) passes ``check``."""
+    d = footprint_distances(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m)
+    known = np.isfinite(d)
+    if known.mean() < check.min_known or not known.any():
+        return False
+    if float(np.mean(np.abs(d[known]) <= check.tolerance_m)) < check.min_on_plane:
+        return False
+    if check.min_radius_m > 0:
+        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m)
+        return not radius < check.min_radius_m  # NaN (too few points) passes: on-plane did
+    return True

@@ -1,0 +1,133 @@
+"""The cup-footprint seal check on synthetic depth images with known geometry."""
+
+import numpy as np
+import pytest
+
+from perception.seal_check import (
+    SealCheck,
+    footprint_curvature_radius,
+    footprint_distances,
+    footprint_seals,
+)
+
+K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+W, H = 640, 480
+RADIUS = 0.01  # a 20 mm cup
+CHECK = SealCheck(tolerance_m=0.003, min_on_plane=0.9)
+
+
+def _rays() -> np.ndarray:
+    """Unit-z rays of every pixel, (H, W, 3)."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    uv1 = np.stack([u, v, np.ones_like(u)], axis=-1).astype(float)
+    return uv1 @ np.linalg.inv(K).T
+
+
+def _render(solid) -> np.ndarray:
+    """Depth of the first solid point along each pixel ray (bisection on z; each ray
+    meets one surface between 0.3 and 0.7 m, or none)."""
+    rays = _rays()
+    lo, hi = np.full((H, W), 0.3), np.full((H, W), 0.7)
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        inside = solid(rays * mid[..., None])
+        hi, lo = np.where(inside, mid, hi), np.where(inside, lo, mid)
+    depth = ((lo + hi) / 2).astype(np.float32)
+    depth[hi >= 0.7 - 1e-6] = 0.0
+    return depth
+
+
+def _check_at(depth, u, v, n_C=(0.0, 0.0, -1.0)) -> bool:
+    p_C = np.linalg.solve(K, [u, v, 1.0]) * depth[v, u]
+    return footprint_seals(depth, K=K, p_C=p_C, n_C=np.array(n_C), radius_m=RADIUS,
+                           check=CHECK)
+
+
+def test_a_flat_face_seals_and_its_edge_does_not():
+    # A 6 cm box top 0.5 m away on a floor at 0.6 m.
+    depth = _render(lambda p: np.where((np.abs(p[..., 0]) < 0.03) & (np.abs(p[..., 1]) < 0.03),
+                                       p[..., 2] > 0.5, p[..., 2] > 0.6))
+    assert _check_at(depth, 320, 240)
+    edge_u = int(round(319.5 + 600 * 0.029 / 0.5))  # 1 mm inside the top's edge
+    assert not _check_at(depth, edge_u, 240)
+
+
+def test_a_thin_side_does_not_seal_but_a_wide_one_does():
+    # Bars 8 mm and 40 mm wide, 5 cm above the floor.
+    for half_width, seals in ((0.004, False), (0.02, True)):
+        depth = _render(lambda p, hw=half_width: np.where(np.abs(p[..., 0]) < hw,
+                                                          p[..., 2] > 0.5, p[..., 2] > 0.55))
+        assert _check_at(depth, 320, 240) is seals
+
+
+@pytest.mark.parametrize("radius, seals", [(0.012, False), (0.017, False), (0.019, False),
+                                           (0.022, True), (0.03, True), (0.045, True)])
+def test_a_lying_cylinder_seals_only_where_it_is_wide_enough(radius, seals):
+    # Axis along camera y at depth 0.5 + radius; the crest faces the camera.
+    axis_z = 0.5 + radius
+    # Solid below the upper half of the cylinder (what the camera sees), so that each ray
+    # crosses one surface.
+    depth = _render(lambda p: (((np.abs(p[..., 0]) < radius) & (
+        p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0))))
+        | (p[..., 2] > axis_z + radius)))
+    assert _check_at(depth, 320, 240) is seals
+    if abs(radius - 0.02) < 0.004:
+        return  # Too near the gripper's 20 mm limit to tell apart under noise.
+    # The same under 1.5 mm of depth noise, with p_C from a small window's median as the
+    # detector takes it.
+    noisy = depth + np.random.default_rng(0).normal(0, 0.0015, depth.shape).astype(np.float32)
+    p_C = np.linalg.solve(K, [320, 240, 1.0]) * np.median(noisy[238:243, 318:323])
+    assert footprint_seals(noisy, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
+                           radius_m=RADIUS, check=CHECK) is seals
+    radius_estimate = footprint_curvature_radius(noisy, K=K, p_C=p_C,
+                                                 n_C=np.array([0.0, 0.0, -1.0]),
+                                                 radius_m=RADIUS)
+    assert radius_estimate == pytest.approx(radius, rel=0.25)
+
+
+def test_an_obstruction_above_the_plane_fails():
+    # A flat face at 0.5 m with a neighbour standing 1 cm proud of it under a third of
+    # the lip.
+    depth = _render(lambda p: np.where(p[..., 0] > 0.006, p[..., 2] > 0.49, p[..., 2] > 0.5))
+    d = footprint_distances(depth, K=K, p_C=np.array([0.0, 0.0, 0.5]),
+                            n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS)
+    assert np.nanmax(d) == pytest.approx(0.01, abs=1e-3)
+    assert not _check_at(depth, 320, 240)
+
+
+def test_missing_depth_fails_only_when_most_of_the_footprint_is_unseen():
+    depth = _render(lambda p: p[..., 2] > 0.5)
+    holed = depth.copy()
+    holed[:, 325:] = 0.0  # the right part of the footprint has no depth
+    assert _check_at(holed, 320, 240)
+    holed[:, :] = 0.0
+    holed[240, 320] = 0.5
+    assert not _check_at(holed, 320, 240)
+
+
+def test_a_tilted_face_seals_with_its_own_normal():
+    tilt = np.radians(30)
+    n = np.array([np.sin(tilt), 0.0, -np.cos(tilt)])  # toward the camera
+    depth = _render(lambda p: (p - np.array([0.0, 0.0, 0.5])) @ n < 0)
+    assert _check_at(depth, 320, 240, n_C=n)
+    assert not _check_at(depth, 320, 240)  # the wrong normal leaves the lip off it
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="tolerance_m"):
+        SealCheck(tolerance_m=0.0)
+    with pytest.raises(ValueError, match="min_on_plane"):
+        SealCheck(min_on_plane=1.5)
+    with pytest.raises(ValueError, match="min_radius_m"):
+        SealCheck(min_radius_m=-0.01)
+
+
+def test_a_plane_has_no_curvature_and_a_sphere_its_radius():
+    plane = _render(lambda p: p[..., 2] > 0.5)
+    assert footprint_curvature_radius(plane, K=K, p_C=np.array([0.0, 0.0, 0.5]),
+                                      n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS) > 1.0
+    sphere = _render(lambda p: (np.sum((p - [0.0, 0.0, 0.53]) ** 2, axis=-1) < 0.03 ** 2)
+                     | (p[..., 2] > 0.53))
+    r = footprint_curvature_radius(sphere, K=K, p_C=np.array([0.0, 0.0, 0.5]),
+                                   n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS)
+    assert r == pytest.approx(0.03, rel=0.15)

@@ -43,15 +43,14 @@ from planning.trajectory import (
     Attached,
     JointLimits,
     SmoothMove,
-    blend_into_line,
     first_collision,
     plan_joint_move,
     plan_optimised_move,
+    plan_path_into_line,
     plan_smooth_move,
     plan_straight_line,
     plan_straight_path,
     retime_path,
-    retime_toppra_marking,
     slerp_axis,
 )
 
@@ -78,6 +77,11 @@ _BLEND_JOINS = (0.8, 0.4)
 _BLEND_GRID = 50
 # Collision-check samples of a blended path: one per this much joint motion (rad).
 _BLEND_SAMPLE_RAD = 0.03
+# The vacuum is turned off this long before the carry ends, so that the cup vents while
+# the arm comes to rest over the drop bin: at the cup's 0.03 s decay time 19% of the
+# pull (3.5 N of 18.8) is left on arrival, more than the heaviest cylinder (150 g) needs
+# against gravity and the arm's deceleration (2 N); the object lets go after arrival.
+_VENT_LEAD_S = 0.05
 
 
 def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
@@ -443,7 +447,8 @@ class PickAndPlaceSupervisor(LeafSystem):
                                trajectory=trajectory, carry_at=carry_at)
             return dataclasses.replace(plan, attempt=dict(plan.attempt or {},
                                                           lift_into_carry=True))
-        if plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost:
+        if (plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost
+                and plan.vacuum > 0.0):  # (Not once it is venting over the drop bin.)
             # Where the seal was lost, for the attempt log.
             in_phase = t - (plan.t0 if plan.phase_t0 is None else plan.phase_t0)
             attempt = dict(plan.attempt or {}, seal_lost_in=plan.mode,
@@ -469,6 +474,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             if finished:
                 return self._begin(plan, t, mode="release", trajectory=self._hold(plan, t),
                                    vacuum=0.0)
+            if plan.vacuum > 0.0 and elapsed >= plan.trajectory.end_time() - _VENT_LEAD_S:
+                return dataclasses.replace(plan, vacuum=0.0)  # Vent while arriving.
             return plan
         if plan.mode == "release":
             if (plan.prepared is not None and elapsed >= config.let_go_s and sealed_on is None
@@ -937,9 +944,10 @@ class PickAndPlaceSupervisor(LeafSystem):
         lowest point and the cup are _BLEND_CLEARANCE_M above the tote's rim and every
         other object in the tote; from there it turns smoothly (:func:`blend_into_line`)
         onto the direct carry, the straight joint move from the lift's end to the drop
-        pose, and follows it. Toppra times the whole within the joint limits (checked
-        on the result), so the arm does not stop between lift and carry. The part past
-        the straight lift is checked for collisions with the held object on the cup.
+        pose, and follows it (:func:`plan_path_into_line`). Toppra times the whole
+        within the joint limits (checked on the result), so the arm does not stop
+        between lift and carry. The part past the straight lift is checked for
+        collisions with the held object on the cup.
         """
         config = self._config
         if not config.smooth_moves or config.move_planner != "toppra":
@@ -953,28 +961,13 @@ class PickAndPlaceSupervisor(LeafSystem):
         if held in self._objects and not attached:
             return None  # A held object not seen on the cup cannot be followed.
         s_clear = self._clear_of_tote_s(lift, attached, held=held)
-        if s_clear is None or s_clear >= lift.end_time():
+        if s_clear is None:
             return None
-        if float(np.max(np.abs(self._drop_q - q_lifted))) <= 1e-6:
-            return None
-        # Past the straight lift: one sample per _BLEND_SAMPLE_RAD of joint motion.
-        motion = float(np.max(np.abs(self._drop_q - lift.value(s_clear).ravel())))
-        samples = max(10, math.ceil(motion / _BLEND_SAMPLE_RAD) + 1)
-        for join in _BLEND_JOINS:
-            path = blend_into_line(lift, s_clear, self._drop_q, join=join)
-            if first_collision(self._plant, self._planning_context, path, robot=self._robot,
-                               samples=samples, attached=attached,
-                               distances=self._ik.distances,
-                               window=(s_clear, path.end_time())) is not None:
-                continue
-            timed = (retime_toppra_marking(path, self._limits, grid=_BLEND_GRID,
-                                           marks=[s_clear], both_sides=True)
-                     or retime_toppra_marking(path, self._limits, grid=_BLEND_GRID,
-                                              marks=[s_clear]))
-            if timed is not None:
-                trajectory, (carry_at,) = timed
-                return trajectory, carry_at
-        return None
+        return plan_path_into_line(
+            self._plant, self._planning_context, lift, s_clear, self._drop_q,
+            robot=self._robot, limits=self._limits, attached=attached,
+            distances=self._ik.distances, joins=_BLEND_JOINS, grid=_BLEND_GRID,
+            sample_rad=_BLEND_SAMPLE_RAD)
 
     def _clear_of_tote_s(self, lift: PiecewisePolynomial, attached: Sequence[Attached], *,
                          held: int | None) -> float | None:

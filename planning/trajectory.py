@@ -22,7 +22,8 @@
   then turns smoothly (C1) onto the straight joint line from that path's end to
   a goal, and goes along it: a lift flowing into the carry, retimed as one move
   by :func:`retime_toppra_marking` (which also says when a given point of the
-  path is passed).
+  path is passed); :func:`plan_path_into_line` does all of it, with the collision
+  check of the turn and the line.
 - :func:`retime_toppra`: Toppra retiming of any joint path q(s), resampled as
   a cubic Hermite trajectory whose limits are then checked exactly.
 - :func:`first_collision`: the first sampled time at which the robot (with
@@ -292,6 +293,47 @@ def plan_optimised_move(q_start: np.ndarray, q_goal: np.ndarray, *, limits: Join
     if retimed is not None and retimed.end_time() < optimised.end_time():
         return SmoothMove(retimed, "kto")
     return SmoothMove(optimised, "kto")
+
+
+def plan_path_into_line(plant: MultibodyPlant, plant_context: Context,
+                        path: PiecewisePolynomial, s_blend: float, q_goal: np.ndarray, *,
+                        robot: ModelInstanceIndex, limits: JointLimits,
+                        attached: Sequence["Attached"] = (),
+                        distances: RobotDistances | None = None,
+                        joins: Sequence[float] = (0.8, 0.4), grid: int = 50,
+                        sample_rad: float = 0.03
+                        ) -> tuple[PiecewisePolynomial, float] | None:
+    """``path`` (a straight lift q(s)) up to its knot s_blend, then turning onto the
+    straight joint line from its end to q_goal (:func:`blend_into_line`, joining that
+    line at each fraction of ``joins`` in turn), as one move: (the trajectory, when it
+    passes s_blend), or None.
+
+    The part past s_blend is checked for collisions (with the ``attached`` held
+    object; one sample per ``sample_rad`` of joint motion, at least 10) before it is
+    timed; the first join that is clear is timed by Toppra as one rest-to-rest move
+    (:func:`retime_toppra_marking`, both sides of each knot on its grid, or the plain
+    grid if that fails), whose exact peak rates keep the limits.
+    """
+    q_goal = np.asarray(q_goal, dtype=float).ravel()
+    q_end = path.value(path.end_time()).ravel()
+    if not path.start_time() < s_blend < path.end_time() or float(
+            np.max(np.abs(q_goal - q_end))) <= _STILL_RAD:
+        return None
+    motion = float(np.max(np.abs(q_goal - path.value(s_blend).ravel())))
+    samples = max(10, math.ceil(motion / sample_rad) + 1)
+    for join in joins:
+        blended = blend_into_line(path, s_blend, q_goal, join=join)
+        if first_collision(plant, plant_context, blended, robot=robot, samples=samples,
+                           attached=attached, distances=distances,
+                           window=(s_blend, blended.end_time())) is not None:
+            continue
+        timed = (retime_toppra_marking(blended, limits, grid=grid, marks=[s_blend],
+                                       both_sides=True)
+                 or retime_toppra_marking(blended, limits, grid=grid, marks=[s_blend]))
+        if timed is not None:
+            trajectory, (at,) = timed
+            return trajectory, at
+    return None
 
 
 def _along_polyline(points: list[np.ndarray], fractions: np.ndarray, s: float) -> np.ndarray:

@@ -12,7 +12,12 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from perception.candidates import SuctionCandidate
 from planning.camera_view import CameraView
-from planning.pick_and_place import PickAndPlaceSupervisor, PlannerConfig, TaskConfig
+from planning.pick_and_place import (
+    _VENT_LEAD_S,
+    PickAndPlaceSupervisor,
+    PlannerConfig,
+    TaskConfig,
+)
 from planning.trajectory import first_collision, max_rates, plan_joint_move, retime_path
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
@@ -322,8 +327,18 @@ def test_the_lift_flows_into_the_carry_once_the_object_is_clear_of_the_tote(rig)
     t_carry = _step_until(supervisor, context, {"carry"}, track=True)
     assert t_carry == pytest.approx(lift_start + carry_at, abs=0.011)
     assert supervisor._plan(context).trajectory is trajectory
+    # The vacuum goes off _VENT_LEAD_S before the arm arrives over the drop bin; an
+    # object that lets go then is not a seal lost in the carry.
+    t = t_carry
+    while supervisor.vacuum_command_output_port().Eval(context)[0] > 0.0:
+        t = _step_until(supervisor, context, {"carry", "release"}, track=True)
+    assert supervisor.status(context)[0] == "carry"
+    assert t == pytest.approx(lift_start + trajectory.end_time() - _VENT_LEAD_S, abs=0.011)
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction())
     t_release = _step_until(supervisor, context, {"release"}, track=True)
     assert t_release == pytest.approx(lift_start + trajectory.end_time(), abs=0.011)
+    assert "seal_lost_in" not in supervisor._plan(context).attempt
+    assert not supervisor._plan(context).lost
     phases = supervisor._plan(context).attempt["phases_s"]
     assert phases["seal"] >= supervisor._config.seal_wait_s - 1e-6
     assert phases["lift"] == pytest.approx(t_carry - lift_start, abs=1e-6)

@@ -73,6 +73,9 @@ _BLEND_CLEARANCE_M = 0.02
 # the further along, the faster (on a cylinder lifted from the tote centre, lift then
 # carry 1.49 s; blended, joining at 0.05 1.48 s, 0.4 1.45 s, 0.8 1.33 s, 0.97 1.33 s).
 _BLEND_JOINS = (0.8, 0.4)
+# A cup still tilted at the lift's end turns upright on the way instead of stopping to:
+# the turn joins the line from the upright pose early, so the swing is upright.
+_BLEND_JOINS_UPRIGHT = (0.3, 0.15)
 # Toppra grid points along a blended lift and carry (one move, longer than a lift).
 _BLEND_GRID = 50
 # Collision-check samples of a blended path: one per this much joint motion (rad).
@@ -937,14 +940,15 @@ class PickAndPlaceSupervisor(LeafSystem):
                               held: int | None) -> tuple[PiecewisePolynomial, float] | None:
         """(the lift flowing into the carry as one move, when the carry starts in it),
         planned when the lift starts, with the held object as it sits on the cup now;
-        None where it cannot be (``smooth_moves`` off, a cup to turn upright first, an
-        object not seen on the cup, a lift that never clears the tote, a collision).
+        None where it cannot be (``smooth_moves`` off or KTO moves, an object not seen
+        on the cup, a lift that never clears the tote, a collision).
 
         The path is the straight lift (``lift``, a path q(s)) until the held object's
         lowest point and the cup are _BLEND_CLEARANCE_M above the tote's rim and every
         other object in the tote; from there it turns smoothly (:func:`blend_into_line`)
         onto the direct carry, the straight joint move from the lift's end to the drop
-        pose, and follows it (:func:`plan_path_into_line`). Toppra times the whole
+        pose (from the cup turned upright there, if it is tilted, joined early), and
+        follows it (:func:`plan_path_into_line`). Toppra times the whole
         within the joint limits (checked on the result), so the arm does not stop
         between lift and carry. The part past the straight lift is checked for
         collisions with the held object on the cup.
@@ -953,9 +957,16 @@ class PickAndPlaceSupervisor(LeafSystem):
         if not config.smooth_moves or config.move_planner != "toppra":
             return None
         q_lifted = lift.value(lift.end_time()).ravel()
-        if (config.upright_before_carry and _tilt_deg(
-                self._tip_pose(q_lifted).rotation().matrix()[:, 2]) > config.vertical_cone_deg):
-            return None  # The carry turns the cup upright first: a via point.
+        q_from, joins = q_lifted, _BLEND_JOINS
+        X_WT = self._tip_pose(q_lifted)
+        if (config.upright_before_carry
+                and _tilt_deg(X_WT.rotation().matrix()[:, 2]) > config.vertical_cone_deg):
+            # The carry's line starts from the cup turned upright where the lift ends.
+            upright = self._ik.solve(self._planning_context, p_WS=X_WT.translation(),
+                                     z_W=_DOWN, q_seed=q_lifted, check_collisions=False)
+            if not upright.success:
+                return None
+            q_from, joins = upright.q, _BLEND_JOINS_UPRIGHT
         self._sync_planning_context(context, self._poses.Eval(context))
         attached = self._attached(context, held)
         if held in self._objects and not attached:
@@ -966,8 +977,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         return plan_path_into_line(
             self._plant, self._planning_context, lift, s_clear, self._drop_q,
             robot=self._robot, limits=self._limits, attached=attached,
-            distances=self._ik.distances, joins=_BLEND_JOINS, grid=_BLEND_GRID,
-            sample_rad=_BLEND_SAMPLE_RAD)
+            distances=self._ik.distances, joins=joins, grid=_BLEND_GRID,
+            sample_rad=_BLEND_SAMPLE_RAD, q_from=q_from)
 
     def _clear_of_tote_s(self, lift: PiecewisePolynomial, attached: Sequence[Attached], *,
                          held: int | None) -> float | None:

@@ -301,12 +301,12 @@ def plan_path_into_line(plant: MultibodyPlant, plant_context: Context,
                         attached: Sequence["Attached"] = (),
                         distances: RobotDistances | None = None,
                         joins: Sequence[float] = (0.8, 0.4), grid: int = 50,
-                        sample_rad: float = 0.03
+                        sample_rad: float = 0.03, q_from: np.ndarray | None = None
                         ) -> tuple[PiecewisePolynomial, float] | None:
     """``path`` (a straight lift q(s)) up to its knot s_blend, then turning onto the
-    straight joint line from its end to q_goal (:func:`blend_into_line`, joining that
-    line at each fraction of ``joins`` in turn), as one move: (the trajectory, when it
-    passes s_blend), or None.
+    straight joint line from its end (or ``q_from``) to q_goal
+    (:func:`blend_into_line`, joining that line at each fraction of ``joins`` in
+    turn), as one move: (the trajectory, when it passes s_blend), or None.
 
     The part past s_blend is checked for collisions (with the ``attached`` held
     object; one sample per ``sample_rad`` of joint motion, at least 10) before it is
@@ -315,14 +315,14 @@ def plan_path_into_line(plant: MultibodyPlant, plant_context: Context,
     grid if that fails), whose exact peak rates keep the limits.
     """
     q_goal = np.asarray(q_goal, dtype=float).ravel()
-    q_end = path.value(path.end_time()).ravel()
+    q_end = (path.value(path.end_time()) if q_from is None else np.asarray(q_from, float)).ravel()
     if not path.start_time() < s_blend < path.end_time() or float(
             np.max(np.abs(q_goal - q_end))) <= _STILL_RAD:
         return None
     motion = float(np.max(np.abs(q_goal - path.value(s_blend).ravel())))
     samples = max(10, math.ceil(motion / sample_rad) + 1)
     for join in joins:
-        blended = blend_into_line(path, s_blend, q_goal, join=join)
+        blended = blend_into_line(path, s_blend, q_goal, join=join, q_from=q_end)
         if first_collision(plant, plant_context, blended, robot=robot, samples=samples,
                            attached=attached, distances=distances,
                            window=(s_blend, blended.end_time())) is not None:
@@ -397,10 +397,11 @@ def retime_toppra_marking(path: PiecewisePolynomial, limits: JointLimits, *,
 
 
 def blend_into_line(path: PiecewisePolynomial, s_blend: float, q_goal: np.ndarray, *,
-                    join: float) -> PiecewisePolynomial:
+                    join: float, q_from: np.ndarray | None = None) -> PiecewisePolynomial:
     """A C1 path: ``path`` itself up to ``s_blend`` (one of its knots), then a cubic
-    Hermite turn onto the straight joint line from ``path``'s end to ``q_goal``,
-    which it joins a fraction ``join`` of the way along, then that line to q_goal.
+    Hermite turn onto the straight joint line from ``q_from`` (default: ``path``'s
+    end) to ``q_goal``, which it joins a fraction ``join`` of the way along, then that
+    line to q_goal.
 
     Up to s_blend it is ``path`` exactly (same parameter, its cubic pieces rewritten
     as Hermite pieces from their knots, which is exact). The turn and the line are
@@ -412,7 +413,7 @@ def blend_into_line(path: PiecewisePolynomial, s_blend: float, q_goal: np.ndarra
         raise ValueError(f"blend_into_line: s_blend {s_blend} is not a knot of the path")
     if not 0.0 < join < 1.0:
         raise ValueError(f"blend_into_line: join must be in (0, 1), got {join}")
-    q_end = path.value(path.end_time()).ravel()
+    q_end = (path.value(path.end_time()) if q_from is None else np.asarray(q_from, float)).ravel()
     q_goal = np.asarray(q_goal, dtype=float).ravel()
     delta = q_goal - q_end
     tangent = path.EvalDerivative(s_blend, 1).ravel()

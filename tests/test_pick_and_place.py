@@ -256,14 +256,16 @@ def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
     assert max(tip_at(t)[0] for t in times if t >= upright) < 10.0  # and stays upright.
 
 
-def _sealed_on_the_cup(rig, *, config: PlannerConfig | None = None):
+def _sealed_on_the_cup(rig, *, config: PlannerConfig | None = None,
+                       top: SuctionCandidate | None = None):
     """A tracked supervisor that descended onto the standing cylinder until the cup
     touched its top face, and sealed there."""
     _, station = rig
     supervisor = _make_supervisor(rig, config=config)
     context = supervisor.CreateDefaultContext()
     _fix_inputs(supervisor, context)
-    poses, top = _standing_scene(rig)
+    poses, standing_top = _standing_scene(rig)
+    top = top or standing_top
     supervisor.body_poses_input_port().FixValue(context, poses)
     supervisor.candidates_input_port().FixValue(context, [top])
     context.SetTime(START)
@@ -343,6 +345,53 @@ def test_the_lift_flows_into_the_carry_once_the_object_is_clear_of_the_tote(rig)
     assert phases["seal"] >= supervisor._config.seal_wait_s - 1e-6
     assert phases["lift"] == pytest.approx(t_carry - lift_start, abs=1e-6)
     assert phases["carry"] == pytest.approx(t_release - t_carry, abs=1e-6)
+
+
+def test_a_tilted_grip_turns_upright_on_the_way_when_the_lift_flows_into_the_carry(rig):
+    _, station = rig
+    spec = station.handles.cylinders[0]
+    tilt = np.radians(30.0)
+    n_W = np.array([-np.sin(tilt), 0.0, np.cos(tilt)])  # Past the vertical cone: tilted.
+    top = SuctionCandidate(p_W=[0.30, 0.0, FLOOR_Z + spec.length], n_W=n_W, score=1.0)
+    supervisor, context, body = _sealed_on_the_cup(rig, top=top)
+    _step_until(supervisor, context, {"lift"}, track=True)
+    plan = supervisor._plan(context)
+    trajectory, carry_at = plan.trajectory, plan.carry_at
+    assert carry_at is not None
+    plant = station.plant()
+    plant_context = plant.CreateDefaultContext()
+    tip_frame = plant.GetFrameByName(TIP_FRAME)
+
+    def tip_at(t: float) -> tuple[float, np.ndarray]:
+        plant.SetPositions(plant_context, station.handles.robot, trajectory.value(t).ravel())
+        X_WT = tip_frame.CalcPoseInWorld(plant_context)
+        z_W = X_WT.rotation().matrix()[:, 2]
+        return float(np.degrees(np.arccos(np.clip(-z_W[2], -1.0, 1.0)))), X_WT.translation()
+
+    tilt_start, p_start = tip_at(0.0)
+    assert tilt_start > 25.0
+    for t in np.linspace(0.0, carry_at, 20):  # Straight up at the grip's angle,
+        tilt_now, p_now = tip_at(t)
+        assert abs(tilt_now - tilt_start) < 1.0
+        assert np.linalg.norm(p_now[:2] - p_start[:2]) < 2e-3
+    # then upright before it has swung 8 cm toward the drop bin, and upright on.
+    for t in np.linspace(carry_at, trajectory.end_time(), 80):
+        tilt_now, p_now = tip_at(t)
+        if np.linalg.norm(p_now[:2] - p_start[:2]) > 0.08:
+            assert tilt_now < 10.0
+    peak_v, peak_a = max_rates(trajectory)
+    assert np.all(peak_v <= supervisor._limits.velocity * (1 + 1e-6))
+    assert np.all(peak_a <= supervisor._limits.acceleration * (1 + 1e-6))
+    attached = supervisor._attached(context, body)
+    assert attached and first_collision(
+        plant, supervisor._planning_context, trajectory, robot=station.handles.robot,
+        samples=150, attached=attached, window=(carry_at, trajectory.end_time())) is None
+    lift = supervisor._plan_lift(context, dataclasses.replace(
+        plan, trajectory=PiecewisePolynomial(trajectory.value(0.0))), plan.t0)
+    separate = (retime_path(lift, supervisor._limits, method="toppra").end_time()
+                + supervisor._plan_carry(context, lift.value(1.0).ravel(),
+                                         held=body).trajectory.end_time())
+    assert trajectory.end_time() < separate - 0.08
 
 
 def test_without_smooth_moves_the_lift_stops_before_the_carry(rig):

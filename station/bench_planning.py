@@ -4,9 +4,11 @@
 
 Prints Markdown: IK solve times over random tote points (vertical approach, the
 clutter parked out of the way), then the planning time of a full pick of every
-settled object from above (pre-grasp IK, grasp IK, descend line, lift line,
-drop-pose IK, carry move and its collision check with the held object on the
-cup), the motion time of the descend and lift lines under each retiming
+settled object from above (pre-grasp IK, grasp IK, descend line, lift path, and,
+as the supervisor does, the lift flowing into the carry, checked for collisions
+with the held object on the cup and timed as one move, or where that fails the
+lift line, then the carry move and its check), the motion time of lift and carry
+blended and stopping between them, the motion time of the descend and lift lines under each retiming
 (trapezoid, Toppra), of the carry (the direct joint move, or by
 KinematicTrajectoryOptimization) and of a return over a high waypoint
 (stopping there, one smooth Toppra move, or KinematicTrajectoryOptimization).
@@ -28,6 +30,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import RigidBody
 from pydrake.systems.framework import Context
 
+from planning.camera_view import box_corners
 from planning.ik import SuctionIk
 from planning.trajectory import (
     Attached,
@@ -36,8 +39,11 @@ from planning.trajectory import (
     first_collision,
     plan_joint_move,
     plan_optimised_move,
+    plan_path_into_line,
     plan_smooth_move,
     plan_straight_line,
+    plan_straight_path,
+    retime_path,
 )
 from station.build import TIP_FRAME, build_station, home_desired_state
 from station.errors import ScenarioError
@@ -50,6 +56,12 @@ CARRY_CLEARANCE_M = 0.16  # planner.carry_clearance_m's default
 # Objects whose axis is within this of vertical are picked on their end face.
 _END_FACE_TILT_DEG = 30.0
 _WALL_MARGIN_M = 0.025
+# The supervisor's lift flows into the carry once the held object is this far above
+# the rim and the other objects (planning.pick_and_place._BLEND_CLEARANCE_M), joining
+# the carry line at these fractions in turn (_BLEND_JOINS).
+BLEND_CLEARANCE_M = 0.02
+BLEND_JOINS = (0.8, 0.4)
+CARRY_TOPPRA = "Toppra (the supervisor's where the lift does not flow into it)"
 
 
 @dataclass
@@ -67,6 +79,10 @@ class PickTiming:
     line_durations: dict | None = None
     # (motion time, planning time with the collision check) of the carry by planner (s).
     carries: dict | None = None
+    # Motion time of lift and carry (s): blended as the supervisor plans it (None where
+    # it could not be), and stopping between them.
+    lift_carry_blended: float | None = None
+    lift_carry_stopping: float | None = None
 
 
 def tote_points(count: int, *, centre: np.ndarray, half: np.ndarray, floor_z: float,
@@ -90,10 +106,13 @@ def top_point(X_WO: RigidTransform, *, radius: float, length: float) -> np.ndarr
 
 def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
               robot, target: RigidBody, p_WS: np.ndarray, q_now: np.ndarray,
-              q_drop: np.ndarray, limits: JointLimits, rim_z: float = -math.inf
+              q_drop: np.ndarray, limits: JointLimits, rim_z: float = -math.inf,
+              target_half: np.ndarray | None = None, clutter_top_z: float = -math.inf
               ) -> PickTiming:
     """Times each step of planning one vertical pick of target at p_WS; the lift rises
-    LIFT_M, or until the tip is CARRY_CLEARANCE_M above rim_z, as the supervisor's."""
+    LIFT_M, or until the tip is CARRY_CLEARANCE_M above rim_z, as the supervisor's, and
+    flows into the carry once the target (a box of half extents ``target_half`` about
+    its origin) is BLEND_CLEARANCE_M above rim_z and ``clutter_top_z``."""
     start = time.perf_counter()
     lift_m = max(LIFT_M, rim_z + CARRY_CLEARANCE_M - float(p_WS[2]))
     ignore = (target,)
@@ -117,30 +136,55 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
     step = time.perf_counter()
     q_grasped = descend.value(descend.end_time()).ravel()
     for rise in dict.fromkeys((lift_m, LIFT_M)):  # The shorter lift if the arm can no more.
-        lift = plan_straight_line(ik, plant_context, p_start_W=p_WS, p_end_W=p_WS - rise * DOWN,
-                                  z_W=DOWN, q_start=q_grasped, limits=limits,
-                                  ignore_bodies=ignore)
-        if lift is not None:
+        lift_path = plan_straight_path(ik, plant_context, p_start_W=p_WS,
+                                       p_end_W=p_WS - rise * DOWN, z_W=DOWN,
+                                       q_start=q_grasped, limits=limits, ignore_bodies=ignore)
+        if lift_path is not None:
             lift_m = rise
             break
     timing.lift = time.perf_counter() - step
-    if lift is None:
+    if lift_path is None:
         timing.total = time.perf_counter() - start
         return timing
     step = time.perf_counter()
-    q_lifted = lift.value(lift.end_time()).ravel()
+    q_lifted = lift_path.value(lift_path.end_time()).ravel()
     held = _held(ik, plant, plant_context, target=target, q_grasped=q_grasped)
-    carry = plan_joint_move(q_lifted, q_drop, limits=limits)
-    clear = _clear(ik, plant, plant_context, carry, held=held)
-    if not clear:  # As the supervisor does: through a pose higher above the lift's end.
-        carry = _higher_carry(ik, plant_context, q_lifted, q_drop, limits=limits)
-        clear = carry is not None and _clear(ik, plant, plant_context, carry, held=held)
+    blended = None
+    s_clear = _clear_knot(ik, plant, plant_context, lift_path, held=held,
+                          half=target_half, top_z=max(rim_z, clutter_top_z))
+    if s_clear is not None:
+        blended = plan_path_into_line(plant, plant_context, lift_path, s_clear, q_drop,
+                                      robot=robot, limits=limits, attached=held,
+                                      distances=ik.distances, joins=BLEND_JOINS)
+    lift = carry = None
+    clear = blended is not None
+    if not clear:  # The lift line, then the carry, as the supervisor does.
+        lift = retime_path(lift_path, limits, method="toppra")
+        carry = plan_joint_move(q_lifted, q_drop, limits=limits)
+        clear = _clear(ik, plant, plant_context, carry, held=held)
+        if not clear:  # Through a pose higher above the lift's end.
+            carry = _higher_carry(ik, plant_context, q_lifted, q_drop, limits=limits)
+            clear = carry is not None and _clear(ik, plant, plant_context, carry, held=held)
     timing.carry = time.perf_counter() - step
     timing.total = time.perf_counter() - start
     timing.success = clear
     if not clear:
         return timing
-    timing.carries = {"Toppra (the supervisor's)": (carry.end_time(), timing.carry)}
+    carry_spent = timing.carry
+    if blended is not None:  # For comparison: the lift line, a stop, the carry.
+        timing.lift_carry_blended = blended[0].end_time()
+        lift = retime_path(lift_path, limits, method="toppra")
+        step = time.perf_counter()
+        carry = plan_joint_move(q_lifted, q_drop, limits=limits)
+        if not _clear(ik, plant, plant_context, carry, held=held):
+            carry = _higher_carry(ik, plant_context, q_lifted, q_drop, limits=limits)
+        carry_spent = time.perf_counter() - step
+    if carry is not None:
+        timing.lift_carry_stopping = lift.end_time() + carry.end_time()
+    else:
+        timing.carries = {}
+        return timing
+    timing.carries = {CARRY_TOPPRA: (carry.end_time(), carry_spent)}
     step = time.perf_counter()
     optimised = plan_optimised_move(q_lifted, q_drop, limits=limits, lower=ik.lower,
                                     upper=ik.upper)
@@ -166,6 +210,29 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
             timing.line_durations[method] = (down.end_time(), up.end_time(),
                                              time.perf_counter() - step)
     return timing
+
+
+def _clear_knot(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context,
+                lift_path, *, held: list[Attached], half: np.ndarray | None,
+                top_z: float) -> float | None:
+    """The first knot of the lift path from which on the tip and the held object's box
+    stay BLEND_CLEARANCE_M above top_z (as the supervisor's), or None."""
+    if half is None or not math.isfinite(top_z):
+        return None
+    q_saved = plant.GetPositions(plant_context, ik.robot).copy()
+    clear = None
+    try:
+        for s in np.asarray(lift_path.get_segment_times())[::-1]:
+            plant.SetPositions(plant_context, ik.robot, lift_path.value(s).ravel())
+            X_WT = ik.tip_frame.CalcPoseInWorld(plant_context)
+            lowest = min(X_WT.translation()[2],
+                         float(np.min(box_corners(X_WT @ held[0].X_FB, half)[:, 2])))
+            if lowest < top_z + BLEND_CLEARANCE_M:
+                break
+            clear = float(s)
+    finally:
+        plant.SetPositions(plant_context, ik.robot, q_saved)
+    return None if clear is None or clear >= lift_path.end_time() else clear
 
 
 def _held(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *, target: RigidBody,
@@ -262,13 +329,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"the drop pose above {np.round(p_drop, 3)} has no IK solution", file=sys.stderr)
         return 1
     rim_z = floor_z + scenario.bin.wall_height
+    halves = {int(b.index()): np.array([spec.radius, spec.radius, spec.length / 2])
+              for b, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True)}
+    tops = {int(b.index()): float(np.max(box_corners(
+        plant.EvalBodyPoseInWorld(plant_context, b), halves[int(b.index())])[:, 2]))
+        for b in handles.cylinder_bodies}
     picks = []
     for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
         X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
         p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
+        others = [z for i, z in tops.items() if i != int(body.index())]
         picks.append(plan_pick(ik, plant, plant_context, robot=handles.robot, target=body,
                                p_WS=p_WS, q_now=home_q, q_drop=drop.q, limits=limits,
-                               rim_z=rim_z))
+                               rim_z=rim_z, target_half=halves[int(body.index())],
+                               clutter_top_z=max(others, default=-math.inf)))
     planned = [p for p in picks if p.success]
 
     print(f"## IK and pick planning ({args.scenario}, seed {scenario.random_seed})\n")
@@ -285,10 +359,19 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|")
     for label, name in (("pre-grasp IK", "pregrasp"), ("grasp IK", "grasp"),
                         ("descend line (10 IK samples, Toppra)", "descend"),
-                        ("lift line (10 IK samples, Toppra)", "lift"),
-                        ("carry move + collision check with the held object "
+                        ("lift path (10 IK samples)", "lift"),
+                        ("lift flowing into the carry (collision check with the held "
+                         "object, Toppra), else lift line (Toppra) + carry move + check "
                          "(40 samples; higher if need be)", "carry")):
         print(f"| {label} | {_ms([getattr(p, name) for p in planned])} ms |")
+    both = [p for p in planned if p.lift_carry_blended and p.lift_carry_stopping]
+    print("\n| lift + carry, motion (planned picks) | median |")
+    print("|---|---|")
+    print(f"| picks whose lift flows into the carry | {len(both)} / {len(planned)} |")
+    if both:
+        print(f"| stopping between them | "
+              f"{np.median([p.lift_carry_stopping for p in both]):.3f} s |")
+        print(f"| blended | {np.median([p.lift_carry_blended for p in both]):.3f} s |")
     timed = [p.line_durations for p in planned
              if p.line_durations and len(p.line_durations) == 2]
     print("\n| retiming of the lines (same paths, same limits) | descend, median | "
@@ -303,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| carry lift end -> drop pose, checked with the held object | motion, median | "
           "planning + check, median | planned |")
     print("|---|---|---|---|")
-    for label in ("Toppra (the supervisor's)", "KinematicTrajectoryOptimization"):
+    for label in (CARRY_TOPPRA, "KinematicTrajectoryOptimization"):
         rows = [p.carries[label] for p in planned if p.carries and label in p.carries]
         if rows:
             print(f"| {label} | {np.median([r[0] for r in rows]):.3f} s | "

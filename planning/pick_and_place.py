@@ -18,7 +18,13 @@ through via points are one smooth Toppra-timed trajectory each
 (:func:`plan_smooth_move`), or with ``move_planner: kto`` one optimised by
 Drake's KinematicTrajectoryOptimization (:func:`plan_optimised_move`), checked
 for collisions (the carry with the held object on the cup) and falling back to
-the Toppra move and then to stopping at the via points.
+the Toppra move and then to stopping at the via points. With ``smooth_moves``
+(and Toppra moves) the lift flows into the carry without stopping: straight up
+until the held object is clear of the tote and the clutter, then one
+Toppra-timed turn onto the direct carry, checked for collisions with the held
+object (:meth:`PickAndPlaceSupervisor._plan_lift_into_carry`); the vacuum vents
+during the carry's last _VENT_LEAD_S, so that the object lets go as the arm
+arrives.
 """
 
 import dataclasses

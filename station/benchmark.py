@@ -210,6 +210,10 @@ def aggregate(summaries: list[dict]) -> dict:
                                  / successes if successes else None),
         "cycle_phases_s": cycle_phases([a for a in real if a["outcome"] == "success"]),
         "wall_per_pick_s": wall_per_pick([a for a in real if a["outcome"] == "success"]),
+        # Successful picks whose lift flowed into the carry without stopping.
+        "lift_into_carry_rate": (sum(bool(a.get("lift_into_carry")) for a in real
+                                     if a["outcome"] == "success") / successes
+                                 if successes else None),
     }
 
 
@@ -277,6 +281,8 @@ def markdown(result: dict, *, title: str) -> str:
          fmt(result.get("wall_per_pick_s", {}).get("plan_median"), 4)),
         ("picks captured and planned during the previous carry",
          fmt(result.get("wall_per_pick_s", {}).get("captured_during_carry"))),
+        ("successful picks whose lift flowed into the carry",
+         fmt(result.get("lift_into_carry_rate"))),
         ("cycle phases of a successful pick, mean (s, simulated)",
          ", ".join(f"{k} {v:.3f}" for k, v in result.get("cycle_phases_s", {}).items())
          or "-"),

@@ -48,7 +48,7 @@ def test_aggregate_breaks_the_cycle_into_phases_and_counts_fallbacks_and_lost_de
     first["attempts"][1].update(phases_s={"approach": 0.8, "descend": 0.2, "carry": 1.0,
                                           "release": 0.1},
                                 plan_wall_s=0.03, detect_wall_s=0.04,
-                                captured_during_carry=True)
+                                captured_during_carry=True, lift_into_carry=True)
     first["attempts"][2].update(phases_s={"approach": 9.0, "return": 9.0}, plan_wall_s=9.0)
     first.update(planner_fallbacks=2, left_drop_bin=["cylinder_01"])
     second = _summary(["success", "success"], 2)
@@ -61,12 +61,14 @@ def test_aggregate_breaks_the_cycle_into_phases_and_counts_fallbacks_and_lost_de
     assert result["wall_per_pick_s"] == {"detect_median": 0.03, "plan_median": 0.04,
                                          "captured_during_carry": 0.5}
     assert result["planner_fallbacks"] == 3
+    assert result["lift_into_carry_rate"] == pytest.approx(1 / 4)
     assert result["left_drop_bin"] == 1
     assert result["deliveries_kept_rate"] == pytest.approx(3 / 4)
     text = benchmark.markdown(result, title="t")
     assert "approach 0.900, descend 0.300, carry 1.100, release 0.050" in text
     assert "| planner fallbacks (moves not by the configured planner) | 3 |" in text
     assert "| deliveries kept in the drop bin | 0.750 |" in text
+    assert "| successful picks whose lift flowed into the carry | 0.250 |" in text
 
 
 def _strip(report: dict) -> dict:

@@ -49,7 +49,8 @@ PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
 # Candidates lower than this above the support plane are on the plane itself (the tote
 # floor or the table), not on an object, and are not offered.
 MIN_OBJECT_HEIGHT_M = 0.005
-DEFAULT_SEAL_CHECK = SealCheck()  # a 20 mm cup's
+# A 20 mm bellows cup's: it follows a curve down to its own radius.
+DEFAULT_SEAL_CHECK = SealCheck(min_radius_m=0.01)
 
 
 @dataclass
@@ -307,8 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seal-tolerance", type=float, default=DEFAULT_SEAL_CHECK.tolerance_m,
                         help="largest distance (m) of the surface under the cup from its "
                         "tangent plane for a candidate to be offered (raise it for a noisy "
-                        "depth camera); the surface must also curve no tighter than the "
-                        "cup's diameter")
+                        "depth camera)")
+    parser.add_argument("--min-curvature-radius", type=float, default=None,
+                        help="smallest radius (m) of a curved surface the cup can seal on "
+                        "(default: the cup's radius, a soft bellows lip)")
     parser.add_argument("--no-seal-check", action="store_true",
                         help="offer the map's best pixels without checking their footprint")
     parser.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
@@ -321,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (np.isfinite(args.seal_tolerance) and args.seal_tolerance > 0):
         raise PerceptionError(f"expected a positive distance (m), got {args.seal_tolerance}",
                               key="--seal-tolerance")
+    if args.min_curvature_radius is not None and not args.min_curvature_radius > 0:
+        raise PerceptionError(f"expected a positive radius (m), got "
+                              f"{args.min_curvature_radius}", key="--min-curvature-radius")
     if not 1 <= args.top_k <= 100:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
@@ -339,7 +345,8 @@ def main(argv: list[str] | None = None) -> int:
                          cup_radius_m=args.cup_diameter / 2, precision=args.precision,
                          seal_check=(None if args.no_seal_check
                                      else SealCheck(tolerance_m=args.seal_tolerance,
-                                                    min_radius_m=args.cup_diameter)))
+                                                    min_radius_m=args.min_curvature_radius
+                                                    or args.cup_diameter / 2)))
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise PerceptionError("expected a directory", path=str(out), key="--out")

@@ -63,7 +63,7 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
     assert (tmp_path / "out" / "overlay.png").is_file()
 
 
-@pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular"])
+@pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular", "tolerance"])
 def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     rgb, depth, K, _ = _capture()
     cv2.imwrite(str(tmp_path / "c.png"), rgb)
@@ -75,9 +75,10 @@ def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     cv2.imwrite(str(tmp_path / "d.png"), d)
     np.savetxt(tmp_path / "K.txt", np.zeros((3, 3)) if problem == "singular" else K)
     color = "nothing.png" if problem == "missing" else "c.png"
+    extra = ["--seal-tolerance", "-0.001"] if problem == "tolerance" else []
     code = main(["--color", str(tmp_path / color), "--depth", str(tmp_path / "d.png"),
                  "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
-                 "--out", str(tmp_path / "out")])
+                 "--out", str(tmp_path / "out"), *extra])
     lines = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(lines) == 1, lines
     assert not (tmp_path / "out").exists()

@@ -24,16 +24,23 @@ def _rays() -> np.ndarray:
 
 
 def _render(solid) -> np.ndarray:
-    """Depth of the first solid point along each pixel ray (bisection on z; each ray
-    meets one surface between 0.3 and 0.7 m, or none)."""
-    rays = _rays()
-    lo, hi = np.full((H, W), 0.3), np.full((H, W), 0.7)
-    for _ in range(40):
+    """Depth of the first solid point along each pixel ray near the image centre (rows
+    140-339, columns 170-469; 0 elsewhere or where a ray meets nothing before 0.7 m):
+    2 mm steps from 0.3 m, then bisection within the step."""
+    rays = _rays()[140:340, 170:470]
+    steps = np.arange(0.3, 0.7, 0.002)
+    first = np.full(rays.shape[:2], len(steps))
+    for i in range(len(steps) - 1, -1, -1):
+        first[solid(rays * steps[i])] = i
+    hit = first < len(steps)
+    hi = steps[np.minimum(first, len(steps) - 1)]
+    lo = hi - 0.002
+    for _ in range(20):
         mid = (lo + hi) / 2
         inside = solid(rays * mid[..., None])
         hi, lo = np.where(inside, mid, hi), np.where(inside, lo, mid)
-    depth = ((lo + hi) / 2).astype(np.float32)
-    depth[hi >= 0.7 - 1e-6] = 0.0
+    depth = np.zeros((H, W), np.float32)
+    depth[140:340, 170:470] = np.where(hit, (lo + hi) / 2, 0.0)
     return depth
 
 
@@ -131,3 +138,30 @@ def test_a_plane_has_no_curvature_and_a_sphere_its_radius():
     r = footprint_curvature_radius(sphere, K=K, p_C=np.array([0.0, 0.0, 0.5]),
                                    n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS)
     assert r == pytest.approx(0.03, rel=0.15)
+
+
+def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
+    # One scene: a 6 cm box top labelled graspable, the floor around it not an object, and
+    # a bar 8 mm wide labelled not graspable.
+    import json
+
+    from perception.seal_agreement import agreement, main
+    depth = _render(lambda p: np.where((np.abs(p[..., 0] + 0.03) < 0.03)
+                                       & (np.abs(p[..., 1]) < 0.03), p[..., 2] > 0.5,
+                                       np.where(np.abs(p[..., 0] - 0.04) < 0.004,
+                                                p[..., 2] > 0.5, p[..., 2] > 0.6)))
+    label = np.full(depth.shape, -1, np.int32)
+    label[(depth > 0) & (depth < 0.55)] = 0
+    mask = np.zeros(depth.shape, np.uint8)
+    u_box = int(319.5 - 600 * 0.03 / 0.5)
+    mask[225:256, u_box - 15:u_box + 16] = 1  # the box top's centre, 2.5 cm square
+    np.savez(tmp_path / "scene_00000.npz", depth=depth, depth_ground_truth=depth,
+             label=label, mask=mask, K=K)
+    (tmp_path / "index.json").write_text(json.dumps(
+        {"version": 1, "scenario": "x", "seed": 0,
+         "scenes": [{"id": "scene_00000", "file": "scene_00000.npz", "split": "test"}]}))
+    result = agreement([tmp_path / "scene_00000.npz"], check=CHECK, cup_radius_m=RADIUS,
+                       samples=30, seed=0, depth_key="depth")
+    assert result["kept_graspable"] == 1.0
+    assert result["kept_other"] < 0.7  # the bar and the box's rim fail
+    assert main(["--data", str(tmp_path), "--samples", "5"]) == 0

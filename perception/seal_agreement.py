@@ -1,0 +1,81 @@
+"""How the seal check agrees with a dataset's physics labels.
+
+    python -m perception.seal_agreement --data data/mixed [--scenes 30] [--samples 40] [--seed 0]
+
+On the last ``--scenes`` scenes of each dataset, samples ``--samples`` object
+pixels labelled graspable and as many labelled not, and runs the footprint
+check (:mod:`perception.seal_check`) at each, with the normal fitted as the
+detector fits it. Prints, for the sensor's (degraded) depth and the clean
+depth, the share of graspable pixels it keeps and of the others it keeps.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from perception.encoding import read_index
+from perception.errors import UserError, cli_entry
+from perception.postprocess import fit_normal
+from perception.seal_check import SealCheck, footprint_seals
+
+
+def agreement(scene_files: list[Path], *, check: SealCheck, cup_radius_m: float,
+              samples: int, seed: int, depth_key: str) -> dict:
+    """{"kept_graspable", "kept_other", "pixels"} over the scenes' object pixels."""
+    rng = np.random.default_rng(seed)
+    kept = {1: [], 0: []}
+    for path in scene_files:
+        with np.load(path) as scene:
+            depth, label, mask, K = (scene[depth_key], scene["label"], scene["mask"],
+                                     scene["K"])
+        for graspable in (1, 0):
+            vs, us = np.nonzero((label >= 0) & (mask == graspable) & (depth > 0))
+            for i in rng.choice(len(vs), min(samples, len(vs)), replace=False):
+                u, v = int(us[i]), int(vs[i])
+                p_C = np.linalg.solve(K, [u, v, 1.0]) * depth[v, u]
+                n_C = fit_normal(depth, u=u, v=v, p_C=p_C, K=K, radius_m=cup_radius_m)
+                if n_C is None:
+                    n_C = -p_C / np.linalg.norm(p_C)
+                kept[graspable].append(footprint_seals(depth, K=K, p_C=p_C, n_C=n_C,
+                                                       radius_m=cup_radius_m, check=check))
+    return {"kept_graspable": float(np.mean(kept[1])) if kept[1] else None,
+            "kept_other": float(np.mean(kept[0])) if kept[0] else None,
+            "pixels": [len(kept[1]), len(kept[0])]}
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m perception.seal_agreement",
+                                     description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--data", nargs="+", required=True, help="dataset directories")
+    parser.add_argument("--scenes", type=int, default=30, help="last scenes of each dataset")
+    parser.add_argument("--samples", type=int, default=40,
+                        help="pixels of each kind per scene")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cup-diameter", type=float, default=0.02, help="(m)")
+    parser.add_argument("--min-curvature-radius", type=float, default=0.02,
+                        help="(m): the gripper's limit, 2 cup radii in the scenarios")
+    args = parser.parse_args(argv)
+    if args.scenes < 1 or args.samples < 1:
+        raise UserError("expected --scenes and --samples >= 1", key="--scenes")
+    check = SealCheck(min_radius_m=args.min_curvature_radius)
+    report = {}
+    for data in args.data:
+        files = [Path(data) / entry["file"] for entry in read_index(data)][-args.scenes:]
+        for depth_key in ("depth", "depth_ground_truth"):
+            result = agreement(files, check=check, cup_radius_m=args.cup_diameter / 2,
+                               samples=args.samples, seed=args.seed, depth_key=depth_key)
+            report[f"{data} {depth_key}"] = result
+            print(f"{data} ({depth_key}): keeps {result['kept_graspable']:.3f} of graspable "
+                  f"and {result['kept_other']:.3f} of other object pixels "
+                  f"({result['pixels'][0]} and {result['pixels'][1]})")
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -31,6 +31,14 @@ pixels, over the images where the family has graspable pixels (would the best
 point on a box be a good one?), and ``top1_landing`` is the precision of the
 images whose overall top-1 lands on that family (how often an offer on that
 family fails), with the number of images each rests on.
+
+As the detector runs (``candidates``): the first candidate that
+:func:`perception.postprocess.select_candidates` offers from the full-size
+depth (a 20 mm cup, the station's ``min_score`` of 0.05), without and with the
+seal check (:mod:`perception.seal_check`, the gripper's 20 mm curvature
+limit): the share of images whose first candidate is on a graspable pixel
+(none offered counts as a miss), the share with none, and per family of the
+object it lands on.
 """
 
 import argparse
@@ -52,7 +60,8 @@ from perception.encoding import (
     split_entries,
 )
 from perception.errors import cli_entry
-from perception.postprocess import suction_map
+from perception.postprocess import select_candidates, suction_map
+from perception.seal_check import SealCheck
 from perception.unet import SuctionUNet, load_weights
 
 THRESHOLDS = (0.98, 0.85)
@@ -64,6 +73,9 @@ PAPER_TABLES = {  # Shao & Hu, Tables 2 (no Gaussian) and 3 (Gaussian), by thres
                  0.85: {"rgb": 0.5970, "rgbd": 0.6717, "rgbpoints": 0.7489}},
 }
 MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
+CUP_RADIUS_M = 0.01
+MIN_SCORE = 0.05  # the station's detector.min_score
+STATION_SEAL_CHECK = SealCheck(min_radius_m=2 * CUP_RADIUS_M)
 
 
 def threshold_precision(maps: np.ndarray, masks: np.ndarray, threshold: float) -> dict:
@@ -162,9 +174,10 @@ def _family_of(spec: dict) -> str:
 
 def _load_test(data_dirs: list[str], mode: str, points: str,
                splits: tuple[str, ...] = ("test",)) -> tuple[np.ndarray, np.ndarray,
-                                                              list[np.ndarray]]:
-    """Encoded test inputs, 64x64 targets, and per-image 64x64 family-name maps."""
-    xs, masks, families = [], [], []
+                                                              list[np.ndarray], list[dict]]:
+    """Encoded test inputs, 64x64 targets, per-image 64x64 family-name maps, and what
+    candidate selection needs of each scene (full-size depth, mask and families)."""
+    xs, masks, families, views = [], [], [], []
     for data_dir in data_dirs:
         entries = [e for split in splits for e in split_entries(data_dir, split)]
         if not entries:
@@ -177,7 +190,45 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
             xs.append(x)
             masks.append(target)
             families.append(np.array([""] + names, dtype=object)[index_map + 1])
-    return np.stack(xs), np.stack(masks), families
+            views.append({"crop": crop, "depth": scene["depth"], "K": scene["K"],
+                          "X_WC": scene["X_WC"], "mask": scene["mask"],
+                          "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
+                          "family_of_body": _families_of_bodies(scene),
+                          "label": scene["label"]})
+    return np.stack(xs), np.stack(masks), families, views
+
+
+def _families_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, str]:
+    if "objects_json" not in scene:
+        return {}
+    specs = json.loads(str(scene["objects_json"]))
+    bodies = scene["object_specs"][:, 3].astype(int)
+    return {int(b): _family_of(spec) for spec, b in zip(specs, bodies, strict=True)}
+
+
+def candidate_scores(prob: np.ndarray, views: list[dict],
+                     seal_check: SealCheck | None) -> dict:
+    """The detector's first candidate per image: on a graspable pixel, none offered, and
+    per family of the object it lands on."""
+    hits, empty, by_family = [], 0, {}
+    for p, view in zip(prob, views, strict=True):
+        chosen = select_candidates(p, crop=view["crop"], depth=view["depth"], K=view["K"],
+                                   X_WC=view["X_WC"], cup_radius_m=CUP_RADIUS_M, k=1,
+                                   workspace=view["workspace"], min_score=MIN_SCORE,
+                                   seal_check=seal_check)
+        if not chosen:
+            hits.append(False)
+            empty += 1
+            continue
+        u, v = chosen[0].pixel
+        hit = bool(view["mask"][v, u] > 0)
+        hits.append(hit)
+        family = view["family_of_body"].get(int(view["label"][v, u]), "none")
+        by_family.setdefault(family, []).append(hit)
+    return {"top1": float(np.mean(hits)) if hits else None,
+            "empty": empty / max(len(hits), 1),
+            "families": {name: {"top1_landing": float(np.mean(h)), "images": len(h)}
+                         for name, h in sorted(by_family.items())}}
 
 
 def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray]) -> dict:
@@ -214,13 +265,16 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
         key = (mode, points_encoding(meta))
         if key not in cache:
             cache[key] = _load_test(data_dirs, *key, splits=splits)
-        x, masks, families = cache[key]
+        x, masks, families, views = cache[key]
         prob = predict(model, x, batch_size=batch_size)
+        candidates = {"unchecked": candidate_scores(prob, views, None),
+                      "seal_check": candidate_scores(prob, views, STATION_SEAL_CHECK)}
         gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
         models.append({"weights": str(path), "name": Path(path).name, "mode": mode,
                        "width": model.width, "points": key[1], "meta": meta,
                        "images": len(x), **score_maps(prob, masks),
-                       "families": family_scores(gaussian_maps, masks, families)})
+                       "families": family_scores(gaussian_maps, masks, families),
+                       "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
               "definition": "precision = #(pred >= t AND label = 1) / #(pred >= t) on the "
@@ -287,6 +341,19 @@ def markdown_report(report: dict) -> str:
                 cells.append(f"{_fmt(f.get('top1_within'))} ({f.get('images_within', 0)})")
                 cells.append(f"{_fmt(f.get('top1_landing'))} ({f.get('images_landing', 0)})")
             lines.append(f"| {head} | " + " | ".join(cells) + " |")
+    if models and "candidates" in models[0]:
+        lines += ["", "## The detector's first candidate (full-size depth, 20 mm cup)", "",
+                  "On a graspable pixel, over all images (none offered is a miss); in "
+                  "brackets the share of images with none. Per family: over the images "
+                  "whose first candidate lands on it.", "",
+                  "| model | post-processing | top-1 | per family |", "|---|---|---|---|"]
+        for head, m in zip(heads, models, strict=True):
+            for kind, title in (("unchecked", "map only"), ("seal_check", "seal check")):
+                c = m["candidates"][kind]
+                fams = ", ".join(f"{n} {_fmt(f['top1_landing'])} ({f['images']})"
+                                 for n, f in c["families"].items())
+                lines.append(f"| {head} | {title} | {_fmt(c['top1'])} ({c['empty']:.2f}) "
+                             f"| {fams} |")
     lines += ["", "Precision-recall curves: `pr_curves.png`.", ""]
     return "\n".join(lines)
 

@@ -4,10 +4,13 @@ import json
 
 import numpy as np
 import pytest
+from pydrake.math import RigidTransform, RollPitchYaw
 
 from perception.bench_detector import make_red_threshold_model, write_synthetic_dataset
 from perception.encoding import Crop
 from perception.evaluate import (
+    STATION_SEAL_CHECK,
+    candidate_scores,
     evaluate,
     family_map,
     family_scores,
@@ -138,3 +141,26 @@ def test_errors_are_one_line(tmp_path, capsys):
     assert "none.pt" in err and "\n" not in err
     with pytest.raises(ValueError):
         evaluate(data=str(data), weights=[str(tmp_path / "none.pt")], out=str(tmp_path))
+
+
+def test_the_first_candidate_is_scored_with_and_without_the_seal_check():
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    # A box top (left half, 4 cm up) whose edge the map likes best; its interior is
+    # labelled graspable, its edge not.
+    depth = np.full((480, 640), 0.7, np.float32)
+    depth[:, :320] = 0.66
+    mask = np.zeros((480, 640), np.uint8)
+    mask[:, :300] = 1
+    label = np.where(depth < 0.7, 3, -1).astype(np.int32)
+    prob = np.zeros((64, 64), np.float32)
+    prob[31:34, 30:33] = 1.0  # the edge
+    prob[31:34, 19:22] = 0.6  # the interior
+    view = {"crop": Crop(192, 112, 448, 368, 640, 480), "depth": depth, "K": K,
+            "X_WC": RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.7]).GetAsMatrix4(),
+            "mask": mask, "workspace": (np.array([-1.0, -1, -0.1]), np.array([1.0, 1, 1])),
+            "family_of_body": {3: "box"}, "label": label}
+    unchecked = candidate_scores(prob[None], [view], None)
+    checked = candidate_scores(prob[None], [view], STATION_SEAL_CHECK)
+    assert unchecked["top1"] == 0.0 and checked["top1"] == 1.0
+    assert checked["families"] == {"box": {"top1_landing": 1.0, "images": 1}}
+    assert checked["empty"] == 0.0

@@ -186,6 +186,23 @@ def valid_depth(depth: np.ndarray) -> np.ndarray:
         return np.isfinite(depth) & (depth > 0)
 
 
+def window_median_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray,
+                        half: int) -> np.ndarray:
+    """Median valid depth in a (2 half + 1)^2 window around each pixel (u, v); NaN if
+    none."""
+    h, w = depth.shape
+    offsets = np.arange(-half, half + 1)
+    uu = np.clip(u[:, None, None] + offsets[None, None, :], 0, w - 1)
+    vv = np.clip(v[:, None, None] + offsets[None, :, None], 0, h - 1)
+    z = depth[vv, uu].reshape(len(u), -1).astype(np.float64)
+    z[~valid_depth(z)] = np.nan
+    out = np.full(len(u), np.nan)
+    has = ~np.all(np.isnan(z), axis=1)
+    if np.any(has):
+        out[has] = np.nanmedian(z[has], axis=1)
+    return out
+
+
 def backproject(depth: np.ndarray, *, K: np.ndarray, u0: int = 0,
                 v0: int = 0) -> np.ndarray:
     """Eq. 1: p_C = z K^-1 [u v 1]^T for every pixel, shape (H, W, 3).

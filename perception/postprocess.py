@@ -14,7 +14,7 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 from perception.candidates import SuctionCandidate
-from perception.encoding import Crop, as_matrix, valid_depth
+from perception.encoding import Crop, as_matrix, valid_depth, window_median_depth
 from perception.seal_check import SealCheck, footprint_seals
 
 GAUSSIAN_3X3 = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float32) / 16.0
@@ -50,22 +50,6 @@ def best_pixel(prob: np.ndarray, *, gaussian: bool = True) -> tuple[int, int]:
     processed = suction_map(prob, gaussian=gaussian)
     row, col = np.unravel_index(int(np.argmax(processed)), processed.shape)
     return int(row), int(col)
-
-
-def _window_median_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray,
-                         half: int) -> np.ndarray:
-    """Median valid depth in a (2 half + 1)^2 window around each (u, v); NaN if none."""
-    h, w = depth.shape
-    offsets = np.arange(-half, half + 1)
-    uu = np.clip(u[:, None, None] + offsets[None, None, :], 0, w - 1)
-    vv = np.clip(v[:, None, None] + offsets[None, :, None], 0, h - 1)
-    z = depth[vv, uu].reshape(len(u), -1).astype(np.float64)
-    z[~valid_depth(z)] = np.nan
-    out = np.full(len(u), np.nan)
-    has = ~np.all(np.isnan(z), axis=1)
-    if np.any(has):
-        out[has] = np.nanmedian(z[has], axis=1)
-    return out
 
 
 def _ray_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -140,7 +124,7 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
     rows, cols = np.unravel_index(order, scores.shape)
     u, v = crop.grid_to_image(rows, cols, size=size)
     half = max(1, int(round(crop.pixel_scale(size=size) / 2)))
-    z = _window_median_depth(depth, u, v, half)
+    z = window_median_depth(depth, u, v, half)
     has_depth = np.isfinite(z)
     order, u, v, z = order[has_depth], u[has_depth], v[has_depth], z[has_depth]
     p_C = _ray_points(u, v, z, K)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.encoding import valid_depth
+from perception.encoding import valid_depth, window_median_depth
 
 _RIM_SAMPLES = 16
 _INNER_SAMPLES = 8
@@ -75,21 +75,6 @@ def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.n
     return np.asarray(p_C, dtype=float) + np.concatenate(rings)
 
 
-def _median_3x3(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The median valid depth in the 3x3 window of each pixel (u, v); NaN if none (it
-    evens out the sensor's noise without reaching across the footprint)."""
-    h, w = depth.shape
-    offsets = np.arange(-1, 2)
-    uu = np.clip(u[:, None, None] + offsets[None, None, :], 0, w - 1)
-    vv = np.clip(v[:, None, None] + offsets[None, :, None], 0, h - 1)
-    z = depth[vv, uu].reshape(len(u), -1).astype(np.float64)
-    z[~valid_depth(z)] = np.nan
-    out = np.full(len(u), np.nan)
-    has = ~np.all(np.isnan(z), axis=1)
-    out[has] = np.nanmedian(z[has], axis=1)
-    return out
-
-
 def footprint_distances(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
                         n_C: np.ndarray, radius_m: float) -> np.ndarray:
     """Signed distances (m) along n_C from the tangent plane to the measured surface at
@@ -103,7 +88,8 @@ def footprint_distances(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
     v = np.rint(uvw[:, 1] / uvw[:, 2]).astype(int)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     index = np.flatnonzero(ahead)[inside]
-    z = _median_3x3(depth, u[inside], v[inside])
+    # A 3x3 median evens out the sensor noise without reaching across the footprint.
+    z = window_median_depth(depth, u[inside], v[inside], 1)
     has = np.isfinite(z)
     # The measured point: the sample's pixel's ray at the measured depth (eq. 1).
     uv1 = np.stack([u[inside][has], v[inside][has], np.ones(int(has.sum()))]).astype(float)

@@ -156,6 +156,10 @@ class PlannerConfig:
     descend_retime: str = "toppra"
     # Moves through via points without stopping (Toppra); False: stop at each via.
     smooth_moves: bool = True
+    # The lift flows into the carry without stopping once the held object is clear of
+    # the tote and the clutter (with smooth_moves and the toppra move planner); False:
+    # lift, stop, then carry.
+    lift_into_carry: bool = True
     # Planner of the moves through free space (carry, return to the next pre-grasp):
     # "toppra" (a C2 spline through the via points, Toppra-timed) or "kto" (Drake's
     # KinematicTrajectoryOptimization: a B-spline minimising duration and path length
@@ -946,7 +950,8 @@ class PickAndPlaceSupervisor(LeafSystem):
                               held: int | None) -> tuple[PiecewisePolynomial, float] | None:
         """(the lift flowing into the carry as one move, when the carry starts in it),
         planned when the lift starts, with the held object as it sits on the cup now;
-        None where it cannot be (``smooth_moves`` off or KTO moves, an object not seen
+        None where it cannot be (``smooth_moves`` or ``lift_into_carry`` off, KTO moves,
+        an object not seen
         on the cup, a lift that never clears the tote, a collision).
 
         The path is the straight lift (``lift``, a path q(s)) until the held object's
@@ -960,7 +965,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         collisions with the held object on the cup.
         """
         config = self._config
-        if not config.smooth_moves or config.move_planner != "toppra":
+        if (not config.smooth_moves or not config.lift_into_carry
+                or config.move_planner != "toppra"):
             return None
         q_lifted = lift.value(lift.end_time()).ravel()
         q_from, joins = q_lifted, _BLEND_JOINS

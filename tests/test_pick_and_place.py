@@ -394,9 +394,10 @@ def test_a_tilted_grip_turns_upright_on_the_way_when_the_lift_flows_into_the_car
     assert trajectory.end_time() < separate - 0.08
 
 
-def test_without_smooth_moves_the_lift_stops_before_the_carry(rig):
+@pytest.mark.parametrize("switch", ["smooth_moves", "lift_into_carry"])
+def test_with_either_switch_off_the_lift_stops_before_the_carry(rig, switch):
     scenario, _ = rig
-    config = dataclasses.replace(scenario.planner, smooth_moves=False)
+    config = dataclasses.replace(scenario.planner, **{switch: False})
     supervisor, context, _ = _sealed_on_the_cup(rig, config=config)
     lift_start = _step_until(supervisor, context, {"lift"}, track=True)
     plan = supervisor._plan(context)

@@ -203,6 +203,26 @@ def window_median_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray,
     return out
 
 
+def points_near(depth: np.ndarray, *, K: np.ndarray, u: int, v: int, p_C: np.ndarray,
+                radius_m: float, max_points: int = 900) -> np.ndarray:
+    """(N, 3) camera-frame points with depth in the pixel window around (u, v) that a
+    ball of ``radius_m`` about p_C covers, on a stride that keeps about ``max_points``
+    (not yet cut to the ball)."""
+    h, w = depth.shape
+    K = np.asarray(K, dtype=float)
+    r_px = int(np.ceil(radius_m * max(K[0, 0], K[1, 1]) / max(float(p_C[2]), 1e-6))) + 1
+    u0, u1 = max(u - r_px, 0), min(u + r_px + 1, w)
+    v0, v1 = max(v - r_px, 0), min(v + r_px + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return np.zeros((0, 3))
+    stride = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_points))))
+    uu, vv = np.meshgrid(np.arange(u0, u1, stride), np.arange(v0, v1, stride))
+    z = depth[vv, uu].astype(np.float64)
+    ok = valid_depth(z)
+    uv1 = np.stack([uu[ok], vv[ok], np.ones(int(ok.sum()))]).astype(float)
+    return (np.linalg.solve(K, uv1) * z[ok][None, :]).T
+
+
 def backproject(depth: np.ndarray, *, K: np.ndarray, u0: int = 0,
                 v0: int = 0) -> np.ndarray:
     """Eq. 1: p_C = z K^-1 [u v 1]^T for every pixel, shape (H, W, 3).

@@ -14,12 +14,11 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 from perception.candidates import SuctionCandidate
-from perception.encoding import Crop, as_matrix, valid_depth, window_median_depth
+from perception.encoding import Crop, as_matrix, points_near, window_median_depth
 from perception.seal_check import SealCheck, footprint_seals
 
 GAUSSIAN_3X3 = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float32) / 16.0
 _MIN_PLANE_POINTS = 6
-_MAX_PLANE_POINTS = 600
 _MAX_SEAL_CHECKS = 300  # footprints checked per frame, at most
 _REJECT_RADIUS = 0.25  # lower pixels this near (in cup radii) a failed footprint are skipped
 
@@ -65,17 +64,14 @@ def fit_normal(depth: np.ndarray, *, u: int, v: int, p_C: np.ndarray, K: np.ndar
     Uses the valid points within ``radius_m`` (3-D) of p_C in the pixel window
     that the radius covers; None if fewer than a handful.
     """
-    h, w = depth.shape
-    K = np.asarray(K, dtype=float)
-    r_px = int(np.ceil(radius_m * max(K[0, 0], K[1, 1]) / max(p_C[2], 1e-6))) + 1
-    u0, u1 = max(u - r_px, 0), min(u + r_px + 1, w)
-    v0, v1 = max(v - r_px, 0), min(v + r_px + 1, h)
-    stride = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / _MAX_PLANE_POINTS))))
-    uu, vv = np.meshgrid(np.arange(u0, u1, stride), np.arange(v0, v1, stride))
-    z = depth[vv, uu].astype(np.float64)
-    ok = valid_depth(z)
-    points = _ray_points(uu[ok], vv[ok], z[ok], K)
-    points = points[np.linalg.norm(points - p_C, axis=1) <= radius_m]
+    near = points_near(depth, K=K, u=u, v=v, p_C=p_C, radius_m=radius_m)
+    return plane_normal(near, p_C=p_C, radius_m=radius_m)
+
+
+def plane_normal(near_C: np.ndarray, *, p_C: np.ndarray, radius_m: float) -> np.ndarray | None:
+    """The least-squares plane normal (toward the camera) of the points of ``near_C``
+    within ``radius_m`` of p_C; None if fewer than a handful or collinear."""
+    points = near_C[np.linalg.norm(near_C - p_C, axis=1) <= radius_m]
     if len(points) < _MIN_PLANE_POINTS:
         return None
     centred = points - points.mean(axis=0)
@@ -139,28 +135,31 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
         order, u, v, p_C, p_W = order[keep], u[keep], v[keep], p_C[keep], p_W[keep]
     flat_scores = scores.ravel()
     chosen: list[SuctionCandidate] = []
-    rejected: list[np.ndarray] = []  # points whose footprint failed the seal check
+    # Pixels still open: not within nms_radius_m of a chosen candidate, nor just beside a
+    # footprint that failed the seal check (they would fail alike).
+    still_open = np.ones(len(order), dtype=bool)
     checks = 0
     for i in range(len(order)):
         if len(chosen) >= k or checks >= _MAX_SEAL_CHECKS:
             break
-        if any(np.linalg.norm(c.p_W - p_W[i]) < nms_radius_m for c in chosen):
+        if not still_open[i]:
             continue
-        if any(np.linalg.norm(r - p_W[i]) < _REJECT_RADIUS * cup_radius_m for r in rejected):
-            continue
-        n_C = fit_normal(depth, u=int(u[i]), v=int(v[i]), p_C=p_C[i], K=K,
-                         radius_m=cup_radius_m)
+        near = points_near(depth, K=K, u=int(u[i]), v=int(v[i]), p_C=p_C[i],
+                           radius_m=cup_radius_m)
+        n_C = plane_normal(near, p_C=p_C[i], radius_m=cup_radius_m)
         if n_C is None:
             n_C = -p_C[i] / np.linalg.norm(p_C[i])
         if seal_check is not None:
             checks += 1
             if not footprint_seals(depth, K=K, p_C=p_C[i], n_C=n_C, radius_m=cup_radius_m,
-                                   check=seal_check):
-                rejected.append(p_W[i])
+                                   check=seal_check, near_C=near):
+                still_open &= (np.linalg.norm(p_W - p_W[i], axis=1)
+                               >= _REJECT_RADIUS * cup_radius_m)
                 continue
         chosen.append(SuctionCandidate(p_W=p_W[i], n_W=X_WC[:3, :3] @ n_C,
                                        score=float(flat_scores[order[i]]),
                                        pixel=(int(u[i]), int(v[i]))))
+        still_open &= np.linalg.norm(p_W - p_W[i], axis=1) >= nms_radius_m
     return chosen
 
 

@@ -26,13 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.encoding import valid_depth, window_median_depth
+from perception.encoding import points_near, window_median_depth
 
 _RIM_SAMPLES = 16
 _INNER_SAMPLES = 8
 _INNER_RADIUS = 0.5  # of the cup radius
 _MIN_FIT_POINTS = 12
-_MAX_FIT_POINTS = 900
 
 
 @dataclass(frozen=True)
@@ -109,26 +108,18 @@ def _tangent_frame(n_C: np.ndarray) -> np.ndarray:
 
 
 def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
-                               n_C: np.ndarray, radius_m: float) -> float:
+                               n_C: np.ndarray, radius_m: float,
+                               near_C: np.ndarray | None = None) -> float:
     """The smaller principal radius of curvature (m) of the measured surface within
     ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x + f y + g fitted in
-    the tangent frame; inf for a plane, NaN with too few points."""
-    h, w = depth.shape
-    K = np.asarray(K, dtype=float)
+    the tangent frame; inf for a plane, NaN with too few points. ``near_C``: the points
+    about p_C (:func:`perception.encoding.points_near`), if already gathered."""
     p_C = np.asarray(p_C, dtype=float)
-    r_px = int(np.ceil(radius_m * max(K[0, 0], K[1, 1]) / max(p_C[2], 1e-6))) + 1
-    uvw = K @ p_C
-    u, v = int(round(uvw[0] / uvw[2])), int(round(uvw[1] / uvw[2]))
-    u0, u1, v0, v1 = max(u - r_px, 0), min(u + r_px + 1, w), max(v - r_px, 0), min(v + r_px + 1, h)
-    if u0 >= u1 or v0 >= v1:
-        return float("nan")
-    stride = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / _MAX_FIT_POINTS))))
-    uu, vv = np.meshgrid(np.arange(u0, u1, stride), np.arange(v0, v1, stride))
-    z = depth[vv, uu].astype(np.float64)
-    ok = valid_depth(z)
-    uv1 = np.stack([uu[ok], vv[ok], np.ones(int(ok.sum()))]).astype(float)
-    local = (np.linalg.solve(K, uv1) * z[ok][None, :]).T - p_C
-    local = local @ _tangent_frame(n_C).T  # x, y in the tangent plane, d along the normal
+    if near_C is None:
+        uvw = np.asarray(K, dtype=float) @ p_C
+        near_C = points_near(depth, K=K, u=int(round(uvw[0] / uvw[2])),
+                             v=int(round(uvw[1] / uvw[2])), p_C=p_C, radius_m=radius_m)
+    local = (near_C - p_C) @ _tangent_frame(n_C).T  # x, y in the plane, d along the normal
     # The footprint only: within the radius along the plane, and not another surface far
     # off it (a neighbour seen past an edge).
     keep = (np.hypot(local[:, 0], local[:, 1]) <= radius_m) & (np.abs(local[:, 2]) < radius_m)
@@ -143,8 +134,10 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
 
 
 def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: np.ndarray,
-                    radius_m: float, check: SealCheck) -> bool:
-    """Whether the cup's footprint at p_C (normal n_C, camera frame) passes ``check``."""
+                    radius_m: float, check: SealCheck,
+                    near_C: np.ndarray | None = None) -> bool:
+    """Whether the cup's footprint at p_C (normal n_C, camera frame) passes ``check``
+    (``near_C``: the points about p_C, if already gathered for the normal)."""
     d = footprint_distances(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m)
     known = np.isfinite(d)
     if known.mean() < check.min_known or not known.any():
@@ -152,6 +145,7 @@ def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: n
     if float(np.mean(np.abs(d[known]) <= check.tolerance_m)) < check.min_on_plane:
         return False
     if check.min_radius_m > 0:
-        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m)
+        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m,
+                                            near_C=near_C)
         return not radius < check.min_radius_m  # NaN (too few points) passes: on-plane did
     return True

@@ -321,6 +321,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (np.isfinite(args.depth_scale) and args.depth_scale > 0):
         raise PerceptionError(f"expected a positive scale, got {args.depth_scale}",
                               key="--depth-scale")
+    if not (np.isfinite(args.cup_diameter) and args.cup_diameter > 0):
+        raise PerceptionError(f"expected a positive diameter (m), got {args.cup_diameter}",
+                              key="--cup-diameter")
     if not (np.isfinite(args.seal_tolerance) and args.seal_tolerance > 0):
         raise PerceptionError(f"expected a positive distance (m), got {args.seal_tolerance}",
                               key="--seal-tolerance")

@@ -62,6 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.samples < 1:
         raise UserError("expected --scenes and --samples >= 1", key="--scenes")
+    if not args.cup_diameter > 0:
+        raise UserError(f"expected a positive diameter (m), got {args.cup_diameter}",
+                        key="--cup-diameter")
+    if not args.min_curvature_radius >= 0:
+        raise UserError(f"expected a radius >= 0 (m), got {args.min_curvature_radius}",
+                        key="--min-curvature-radius")
     check = SealCheck(min_radius_m=args.min_curvature_radius)
     report = {}
     for data in args.data:

@@ -63,7 +63,8 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
     assert (tmp_path / "out" / "overlay.png").is_file()
 
 
-@pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular", "tolerance"])
+@pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular", "tolerance",
+                                     "cup"])
 def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     rgb, depth, K, _ = _capture()
     cv2.imwrite(str(tmp_path / "c.png"), rgb)
@@ -75,7 +76,8 @@ def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     cv2.imwrite(str(tmp_path / "d.png"), d)
     np.savetxt(tmp_path / "K.txt", np.zeros((3, 3)) if problem == "singular" else K)
     color = "nothing.png" if problem == "missing" else "c.png"
-    extra = ["--seal-tolerance", "-0.001"] if problem == "tolerance" else []
+    extra = {"tolerance": ["--seal-tolerance", "-0.001"],
+             "cup": ["--cup-diameter", "0"]}.get(problem, [])
     code = main(["--color", str(tmp_path / color), "--depth", str(tmp_path / "d.png"),
                  "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
                  "--out", str(tmp_path / "out"), *extra])

@@ -165,3 +165,5 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
     assert result["kept_graspable"] == 1.0
     assert result["kept_other"] < 0.7  # the bar and the box's rim fail
     assert main(["--data", str(tmp_path), "--samples", "5"]) == 0
+    assert main(["--data", str(tmp_path), "--cup-diameter", "0"]) == 2
+    assert main(["--data", str(tmp_path / "nothing")]) == 2

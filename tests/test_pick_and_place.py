@@ -227,6 +227,22 @@ def test_a_seal_that_never_seats_the_object_is_no_seal(rig):
     assert supervisor.attempts(context)[0]["outcome"] == "no_seal"
 
 
+def _tip_along(station, trajectory):
+    """t -> (the cup's tilt off vertical (deg), the tip position) along a joint
+    trajectory of the station's robot."""
+    plant = station.plant()
+    plant_context = plant.CreateDefaultContext()
+    tip_frame = plant.GetFrameByName(TIP_FRAME)
+
+    def tip_at(t: float) -> tuple[float, np.ndarray]:
+        plant.SetPositions(plant_context, station.handles.robot, trajectory.value(t).ravel())
+        X_WT = tip_frame.CalcPoseInWorld(plant_context)
+        z_W = X_WT.rotation().matrix()[:, 2]
+        return float(np.degrees(np.arccos(np.clip(-z_W[2], -1.0, 1.0)))), X_WT.translation()
+
+    return tip_at
+
+
 def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
     _, station = rig
     spec = station.handles.cylinders[0]
@@ -236,16 +252,7 @@ def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
     supervisor, context = _sealed_on_the_standing_cylinder(rig, top=top)
     _step_until(supervisor, context, {"carry"})
     carry = supervisor._plan(context).trajectory
-    plant = station.plant()
-    plant_context = plant.CreateDefaultContext()
-    tip_frame = plant.GetFrameByName(TIP_FRAME)
-
-    def tip_at(t: float) -> tuple[float, np.ndarray]:
-        """The cup's tilt off vertical (deg) and the tip position at time t."""
-        plant.SetPositions(plant_context, station.handles.robot, carry.value(t).ravel())
-        X_WT = tip_frame.CalcPoseInWorld(plant_context)
-        z_W = X_WT.rotation().matrix()[:, 2]
-        return float(np.degrees(np.arccos(np.clip(-z_W[2], -1.0, 1.0)))), X_WT.translation()
+    tip_at = _tip_along(station, carry)
 
     times = np.linspace(carry.start_time(), carry.end_time(), 80)
     tilt_start, p_start = tip_at(times[0])
@@ -358,15 +365,7 @@ def test_a_tilted_grip_turns_upright_on_the_way_when_the_lift_flows_into_the_car
     plan = supervisor._plan(context)
     trajectory, carry_at = plan.trajectory, plan.carry_at
     assert carry_at is not None
-    plant = station.plant()
-    plant_context = plant.CreateDefaultContext()
-    tip_frame = plant.GetFrameByName(TIP_FRAME)
-
-    def tip_at(t: float) -> tuple[float, np.ndarray]:
-        plant.SetPositions(plant_context, station.handles.robot, trajectory.value(t).ravel())
-        X_WT = tip_frame.CalcPoseInWorld(plant_context)
-        z_W = X_WT.rotation().matrix()[:, 2]
-        return float(np.degrees(np.arccos(np.clip(-z_W[2], -1.0, 1.0)))), X_WT.translation()
+    tip_at = _tip_along(station, trajectory)
 
     tilt_start, p_start = tip_at(0.0)
     assert tilt_start > 25.0
@@ -384,7 +383,7 @@ def test_a_tilted_grip_turns_upright_on_the_way_when_the_lift_flows_into_the_car
     assert np.all(peak_a <= supervisor._limits.acceleration * (1 + 1e-6))
     attached = supervisor._attached(context, body)
     assert attached and first_collision(
-        plant, supervisor._planning_context, trajectory, robot=station.handles.robot,
+        station.plant(), supervisor._planning_context, trajectory, robot=station.handles.robot,
         samples=150, attached=attached, window=(carry_at, trajectory.end_time())) is None
     lift = supervisor._plan_lift(context, dataclasses.replace(
         plan, trajectory=PiecewisePolynomial(trajectory.value(0.0))), plan.t0)

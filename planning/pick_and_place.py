@@ -130,6 +130,11 @@ class PlannerConfig:
     # long object hanging from the cup clears the wall when carried.
     carry_clearance_m: float = 0.16
     drop_height_m: float = 0.15  # tip height above the drop bin's rim at release
+    # Releases go to this many spots over the drop bin in turn (1: over its centre), on
+    # an ellipse at drop_spread of the bin's inner half sizes, so that an object does
+    # not land on the one delivered before it.
+    drop_spots: int = 4
+    drop_spread: float = 0.5
     suppress_radius_m: float = 0.03  # candidates this close to a failed point are skipped
     seal_wait_s: float = 0.08  # after the seal, before lifting (vacuum builds)
     no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
@@ -213,6 +218,7 @@ class _Plan:
     planning_times: tuple = ()  # wall time of each plan (s)
     detection_times: tuple = ()  # wall time of each candidates evaluation (s)
     fallbacks: int = 0  # smooth moves whose optimisation failed (stopping moves instead)
+    carries: int = 0  # carries planned so far; the next goes to drop spot carries % count
     # A lift blended into its carry: the lift turns into the carry this long into the
     # trajectory (the carry's start), on the same trajectory (None: the carry is planned
     # when the lift ends).
@@ -289,7 +295,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._planning_context = planning_context
         self._ik = SuctionIk(plant, robot=robot, tip_frame=tip_frame, nominal_q=self._home_q,
                              options=self._config.ik)
-        self._drop_q = self._solve_drop_pose()
+        self._drop_qs = self._solve_drop_poses()
         self._boxes_cache: dict[int, list] = {}
         fixed = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
         self._arm_boxes = [
@@ -333,9 +339,10 @@ class PickAndPlaceSupervisor(LeafSystem):
     def vacuum_command_output_port(self):
         return self.GetOutputPort("vacuum_command")
 
-    def drop_q(self) -> np.ndarray:
-        """The joint pose over the drop bin; also the pose clear of the camera's view."""
-        return self._drop_q.copy()
+    def drop_q(self, carry: int = 0) -> np.ndarray:
+        """The joint pose over the drop bin for the given carry (counted from 0), at its
+        drop spot; also a pose clear of the camera's view."""
+        return self._drop_qs[carry % len(self._drop_qs)].copy()
 
     def attempts(self, context: Context) -> list[dict]:
         """Every attempt so far: start and end time, target, object, outcome.
@@ -450,14 +457,16 @@ class PickAndPlaceSupervisor(LeafSystem):
             if lift is None:  # Let go where it is, and back away.
                 plan = self._timed(plan, start)
                 return self._retreat(context, plan, t, outcome="unreachable")
-            blended = self._plan_lift_into_carry(context, lift, held=sealed_on)
+            blended = self._plan_lift_into_carry(context, lift, held=sealed_on,
+                                                 carry=plan.carries)
             if blended is None:  # The carry is planned once the lift has stopped.
                 lift = retime_path(lift, self._limits, method=config.line_retime)
                 plan = self._timed(plan, start)
                 return self._begin(plan, t, mode="lift", trajectory=lift)
             trajectory, carry_at = blended
             plan = self._begin(self._timed(plan, start), t, mode="lift",
-                               trajectory=trajectory, carry_at=carry_at)
+                               trajectory=trajectory, carry_at=carry_at,
+                               carries=plan.carries + 1)
             return dataclasses.replace(plan, attempt=dict(plan.attempt or {},
                                                           lift_into_carry=True))
         if (plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost
@@ -477,10 +486,11 @@ class PickAndPlaceSupervisor(LeafSystem):
         if plan.mode == "lift" and finished:
             start = time.perf_counter()
             held = None if plan.lost else plan.target_body
-            carry = self._plan_carry(context, self._hold_q(plan, t), held=held)
+            carry = self._plan_carry(context, self._hold_q(plan, t), held=held,
+                                     carry=plan.carries)
             plan = self._timed(plan, start, move=carry)
             return self._begin(plan, t, mode="carry", trajectory=carry.trajectory,
-                               prepared=None, prepare_tried=False)
+                               prepared=None, prepare_tried=False, carries=plan.carries + 1)
         if plan.mode == "carry":
             if not plan.prepare_tried and self._may_capture_now(context, plan, finished):
                 plan = self._prepare_next(context, plan, t)
@@ -675,7 +685,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._sync_planning_context(context, poses)
         if held in self._objects:  # On its way to the drop bin, out of every path.
             self._plant.SetFreeBodyPose(self._planning_context, self._objects[held], _PARKED)
-        picked = self._select(usable, self._drop_q)
+        picked = self._select(usable, self.drop_q(plan.carries - 1))  # Where this carry ends.
         plan = self._timed(plan, start, move=picked[1] if picked else None, own=False)
         if picked is None:
             return plan
@@ -914,8 +924,9 @@ class PickAndPlaceSupervisor(LeafSystem):
         return lift
 
     def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,
-                    held: int | None) -> SmoothMove:
-        """The joint move to the drop pose; through an upright cup first if it is tilted.
+                    held: int | None, carry: int = 0) -> SmoothMove:
+        """The joint move to the drop pose of the given carry (:meth:`drop_q`); through
+        an upright cup first if it is tilted.
 
         Checked for collisions with the held object on the cup (as it hangs now); if
         it would hit something, through a pose higher above the lift's end; if that
@@ -932,22 +943,24 @@ class PickAndPlaceSupervisor(LeafSystem):
                 via = [upright.q]
         self._sync_planning_context(context, self._poses.Eval(context))
         attached = self._attached(context, held)
-        move = self._move(q_lifted, self._drop_q, via=via, ignore=(), attached=attached)
+        q_drop = self.drop_q(carry)
+        move = self._move(q_lifted, q_drop, via=via, ignore=(), attached=attached)
         if move is None:
             higher = self._ik.solve(self._planning_context,
                                     p_WS=X_WT.translation() + [0.0, 0.0, _HIGHER_CARRY_M],
                                     z_W=_DOWN, q_seed=via[-1] if via else q_lifted,
                                     check_collisions=False)
             if higher.success:
-                move = self._move(q_lifted, self._drop_q, via=[*via, higher.q], ignore=(),
+                move = self._move(q_lifted, q_drop, via=[*via, higher.q], ignore=(),
                                   attached=attached)
         if move is None:
-            move = SmoothMove(plan_joint_move(q_lifted, self._drop_q, limits=self._limits,
+            move = SmoothMove(plan_joint_move(q_lifted, q_drop, limits=self._limits,
                                               via=via), "fallback")
         return move
 
     def _plan_lift_into_carry(self, context: Context, lift: PiecewisePolynomial, *,
-                              held: int | None) -> tuple[PiecewisePolynomial, float] | None:
+                              held: int | None, carry: int = 0
+                              ) -> tuple[PiecewisePolynomial, float] | None:
         """(the lift flowing into the carry as one move, when the carry starts in it),
         planned when the lift starts, with the held object as it sits on the cup now;
         None where it cannot be (``smooth_moves`` or ``lift_into_carry`` off, KTO moves,
@@ -987,7 +1000,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         if s_clear is None:
             return None
         return plan_path_into_line(
-            self._plant, self._planning_context, lift, s_clear, self._drop_q,
+            self._plant, self._planning_context, lift, s_clear, self.drop_q(carry),
             robot=self._robot, limits=self._limits, attached=attached,
             distances=self._ik.distances, joins=joins, grid=_BLEND_GRID,
             sample_rad=_BLEND_SAMPLE_RAD, q_from=q_from)
@@ -1097,7 +1110,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                               check_collisions=False)
         if lift.success:
             via = [lift.q]
-        move = self._move(q_now, self._drop_q, via=via, ignore=None).trajectory
+        move = self._move(q_now, self.drop_q(plan.carries), via=via, ignore=None).trajectory
         failed = plan.failed_points + ((plan.target.p_W,) if plan.target is not None else ())
         plan = dataclasses.replace(plan, failed_points=failed)
         plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
@@ -1148,12 +1161,20 @@ class PickAndPlaceSupervisor(LeafSystem):
         return dataclasses.replace(plan, mode=mode, done_reason=reason,
                                    trajectory=self._hold(plan, t), t0=t, vacuum=0.0)
 
-    def _solve_drop_pose(self) -> np.ndarray:
-        p_W = self._drop_bin.point_above_centre(self._config.drop_height_m)
+    def _solve_drop_poses(self) -> list[np.ndarray]:
+        """The joint poses over the drop spots, cup down (each seeded from the first)."""
+        config = self._config
+        points = self._drop_bin.drop_points(config.drop_spots, config.drop_height_m,
+                                            spread=config.drop_spread)
         self._plant.SetPositions(self._planning_context, self._robot, self._home_q)
-        result = self._ik.solve(self._planning_context, p_WS=p_W, z_W=_DOWN,
-                                q_seed=self._home_q, check_collisions=False)
-        if not result.success:
-            raise ValueError(f"the drop bin is not reachable: no IK solution for the tip at "
-                             f"{np.round(p_W, 3)} pointing down")
-        return result.q
+        poses = []
+        for p_W in points:
+            result = self._ik.solve(self._planning_context, p_WS=p_W, z_W=_DOWN,
+                                    q_seed=poses[0] if poses else self._home_q,
+                                    check_collisions=False)
+            if not result.success:
+                raise ValueError(f"the drop bin is not reachable: no IK solution for the tip "
+                                 f"at {np.round(p_W, 3)} pointing down (drop_spots "
+                                 f"{config.drop_spots}, drop_spread {config.drop_spread})")
+            poses.append(result.q)
+        return poses

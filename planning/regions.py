@@ -1,5 +1,6 @@
 """Bin regions: where an object counts as in the tote or in the drop bin."""
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,4 +36,22 @@ class BinRegion:
 
     def point_above_centre(self, height_above_rim: float) -> np.ndarray:
         """A world point over the bin's centre, the given height above its rim."""
-        return self.X_WB @ np.array([0.0, 0.0, self.rim_z + height_above_rim])
+        return self.point_above(0.0, 0.0, height_above_rim)
+
+    def point_above(self, u: float, v: float, height_above_rim: float) -> np.ndarray:
+        """A world point the given height above the rim, over the inner floor's point
+        (u, v) in fractions of its half sizes (0, 0: the centre; 1, 1: a corner)."""
+        hx, hy = (s / 2 for s in self.inner_size)
+        return self.X_WB @ np.array([u * hx, v * hy, self.rim_z + height_above_rim])
+
+    def drop_points(self, count: int, height_above_rim: float, *,
+                    spread: float) -> list[np.ndarray]:
+        """``count`` release points the given height above the rim, to be used in turn:
+        the centre for one; otherwise on an ellipse at ``spread`` of the half sizes,
+        ordered so that each is far from the one before."""
+        if count == 1:
+            return [self.point_above_centre(height_above_rim)]
+        angles = [math.pi / 4 + 2 * math.pi * k / count
+                  for k in sorted(range(count), key=lambda k: (k % 2, k))]
+        return [self.point_above(spread * math.cos(a), spread * math.sin(a), height_above_rim)
+                for a in angles]

@@ -10,6 +10,7 @@ naming the file, the key path and what was expected.
 
 
 import dataclasses
+import math
 import re
 import typing
 from dataclasses import dataclass, field
@@ -355,6 +356,10 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
                 "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
+    at_least_one("drop_spots", planner.drop_spots)
+    if not (math.isfinite(planner.drop_spread) and 0 <= planner.drop_spread < 1):
+        raise ConfigProblem("drop_spread", f"expected a fraction of the drop bin's half "
+                            f"sizes in 0..1 (1 is on the walls), got {planner.drop_spread}")
     for key in ("line_retime", "descend_retime"):
         one_of(key, getattr(planner, key), ("toppra", "trapezoid", "fastest"))
     non_negative("view_margin_m", planner.view_margin_m)

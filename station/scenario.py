@@ -46,6 +46,8 @@ MIN_KTO_CONTROL_POINTS, MAX_KTO_CONTROL_POINTS = 5, 100
 MAX_KTO_TIME_BUDGET_S = 10.0
 # Longest wait for a released object to come to rest before its drop is judged (s).
 MAX_REST_TIMEOUT_S = 30.0
+# Most drop spots over the drop bin (each an IK solve when the station is built).
+MAX_DROP_SPOTS = 16
 
 # Horizontal reach of the WidowX 250 (published working range 650 mm), less
 # the suction tool hanging down for a vertical approach.
@@ -357,6 +359,8 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
     at_least_one("drop_spots", planner.drop_spots)
+    _at_most("drop_spots", planner.drop_spots, MAX_DROP_SPOTS,
+             why="each is an IK solve when the station is built")
     if not (math.isfinite(planner.drop_spread) and 0 <= planner.drop_spread < 1):
         raise ConfigProblem("drop_spread", f"expected a fraction of the drop bin's half "
                             f"sizes in 0..1 (1 is on the walls), got {planner.drop_spread}")

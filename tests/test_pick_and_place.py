@@ -12,6 +12,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from perception.candidates import SuctionCandidate
 from planning.camera_view import CameraView
+from planning.regions import BinRegion
 from planning.pick_and_place import (
     _VENT_LEAD_S,
     PickAndPlaceSupervisor,
@@ -193,6 +194,62 @@ def test_full_pick_succeeds_when_the_object_reaches_the_drop_bin(rig):
     assert attempt["object"] == station.handles.cylinders[0].name
     assert attempt["end_s"] > attempt["start_s"]
     assert supervisor.status(context) == ("done", "tote_empty")
+
+
+def test_successive_releases_go_to_different_spots_over_the_drop_bin(rig):
+    scenario, station = rig
+    supervisor, context = _make(rig)
+    poses, tops = _two_standing(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(context, tops)
+    context.SetTime(START)
+    drop_bin = bin_region(scenario.drop_bin)
+    bodies = [int(b.index()) for b in station.handles.cylinder_bodies]
+    spec1 = station.handles.cylinders[1]
+    releases = []
+    for k, body in enumerate(bodies):
+        _step_until(supervisor, context, {"descend"}, track=True)
+        supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body))
+        _step_until(supervisor, context, {"release"}, track=True)
+        releases.append(_tip(rig, supervisor.desired_state_output_port().Eval(context)[:6]))
+        # Delivered: object 0 in the drop bin, object 1 still standing in the tote.
+        supervisor.suction_state_input_port().FixValue(context, FakeSuction())
+        supervisor.body_poses_input_port().FixValue(context, _poses(rig, [
+            drop_bin.point_above_centre(-0.05), [0.30, 0.08, FLOOR_Z + spec1.length / 2]]))
+        supervisor.candidates_input_port().FixValue(context, tops[k + 1:])
+    for k, p_W in enumerate(releases):
+        np.testing.assert_allclose(p_W, _tip(rig, supervisor.drop_q(k)), atol=2e-3)
+        assert drop_bin.contains(p_W)
+        assert p_W[2] == pytest.approx(drop_bin.point_above_centre(
+            scenario.planner.drop_height_m)[2], abs=2e-3)
+    # Apart by at least half the bin's smaller inner size, so the second object does
+    # not land on the first.
+    assert np.linalg.norm(releases[1][:2] - releases[0][:2]) > min(drop_bin.inner_size) / 2
+    # One spot: every release over the centre.
+    one = _make_supervisor(rig, config=dataclasses.replace(scenario.planner, drop_spots=1))
+    for k in range(3):
+        np.testing.assert_allclose(_tip(rig, one.drop_q(k)),
+                                   drop_bin.point_above_centre(scenario.planner.drop_height_m),
+                                   atol=2e-3)
+
+
+def test_the_drop_spots_lie_inside_the_bin_each_far_from_the_one_before():
+    region = BinRegion(X_WB=RigidTransform(RollPitchYaw(0, 0, 0.3), [0.1, 0.4, 0.0]),
+                       inner_size=(0.24, 0.20), floor_z=0.01, rim_z=0.11)
+    for count in (2, 3, 4, 5, 6):
+        points = region.drop_points(count, 0.15, spread=0.5)
+        assert len(points) == count
+        assert len({tuple(np.round(p, 6)) for p in points}) == count
+        for p_W in points:
+            p_B = region.X_WB.inverse() @ p_W
+            assert np.all(np.abs(p_B[:2]) <= 0.5 * np.array([0.12, 0.10]) + 1e-9)
+            assert p_B[2] == pytest.approx(0.26)
+    # Four spots: the second release is across the bin from the first (the farthest).
+    points = region.drop_points(4, 0.15, spread=0.5)
+    assert np.linalg.norm(points[1] - points[0]) == pytest.approx(
+        max(np.linalg.norm(q - points[0]) for q in points))
+    (centre,) = region.drop_points(1, 0.15, spread=0.5)
+    np.testing.assert_allclose(centre, region.point_above_centre(0.15))
 
 
 def test_object_lost_on_the_way_is_dropped(rig):

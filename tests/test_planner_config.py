@@ -28,6 +28,10 @@ def test_the_move_planner_loads_and_defaults_to_toppra(write_scenario):
     ("planner:\n  rest_hold_s: -1\n", "planner.rest_hold_s", ">= 0"),
     ("planner:\n  rest_timeout_s: 0.1\n", "planner.rest_timeout_s", "release_wait_s"),
     ("planner:\n  rest_timeout_s: 100\n", "planner.rest_timeout_s", "<= 30"),
+    ("planner:\n  drop_spots: 0\n", "planner.drop_spots", "at least 1"),
+    ("planner:\n  drop_spots: 500\n", "planner.drop_spots", "at most 16"),
+    ("planner:\n  drop_spread: 1.0\n", "planner.drop_spread", "0..1"),
+    ("planner:\n  drop_spread: -0.2\n", "planner.drop_spread", "0..1"),
 ])
 def test_bad_move_planner_keys_are_one_line_errors(write_scenario, text, key, words):
     path = write_scenario(text)

@@ -65,6 +65,8 @@ _DOWN = np.array([0.0, 0.0, -1.0])
 _PARKED = RigidTransform([5.0, 5.0, -5.0])
 # How much higher than the lift's end a carry goes when the direct one would hit something (m).
 _HIGHER_CARRY_M = 0.08
+# Shorter lifts tried, as fractions of lift_height_m, when the full one is out of reach.
+_SHORT_LIFTS = (1.0, 0.6, 0.3)
 # The attempt's phases by supervisor mode (simulated time spent in each, per attempt).
 _PHASES = {"approach": "approach", "descend": "descend", "seal_wait": "seal", "lift": "lift",
            "carry": "carry", "release": "release", "retreat": "return"}
@@ -901,17 +903,19 @@ class PickAndPlaceSupervisor(LeafSystem):
             ways.append((up, _DOWN))
         else:
             ways = ways[:1]
-        # Prefer a lift that clears the wall; settle for the shorter one if it is all
-        # the arm can do (the carry then starts lower).
+        # Prefer a lift that clears the wall; settle for a shorter one if it is all the
+        # arm can do (a tall object grasped high near the edge of the reach; the carry,
+        # checked with the object on the cup, then starts lower).
         options = []
-        for short in (False, True):
+        lift_height = self._config.lift_height_m
+        for length_of in (None, *_SHORT_LIFTS):
             for direction, z_end in ways:
                 rise = max(float(direction[2]), 0.3)
                 clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
-                if short and clear <= self._config.lift_height_m:
+                full = max(lift_height, clear)
+                length = full if length_of is None else length_of * lift_height
+                if length_of is not None and length >= full - 1e-9:
                     continue  # The full lift was this one already.
-                length = self._config.lift_height_m if short else max(
-                    self._config.lift_height_m, clear)
                 options.append((direction, length, z_end))
         lift = None
         for direction, length, z_end in options:

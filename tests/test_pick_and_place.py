@@ -504,6 +504,31 @@ def test_a_tilted_face_out_of_reach_along_its_normal_is_approached_leaning(rig):
     assert off_normal == pytest.approx(lean, abs=1.5)  # Leaning, within the seal angle.
 
 
+def test_a_tall_object_grasped_at_the_edge_of_reach_gets_a_shorter_lift(rig):
+    scenario, station = rig
+    supervisor, context = _make(rig)
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5],
+                                                                      [2.2, 2, 0.5]]))
+    # The top of a standing object 15 cm tall at the far side of the tote.
+    p_grasp = np.array([0.40, 0.0, 0.16])
+    ik, planning = supervisor._ik, supervisor._planning_context
+    grasp = ik.solve(planning, p_WS=p_grasp, z_W=[0, 0, -1], q_seed=scenario.robot.home_positions)
+    assert grasp.success
+    config = scenario.planner
+    full_top = (bin_region(scenario.bin).point_above_centre(0.0)[2]
+                + config.carry_clearance_m)
+    assert not ik.solve(planning, p_WS=[*p_grasp[:2], full_top], z_W=[0, 0, -1],
+                        q_seed=grasp.q).success  # The full lift is out of reach.
+    plan = supervisor._plan(context)
+    plan = dataclasses.replace(plan, trajectory=PiecewisePolynomial(grasp.q.reshape(-1, 1)),
+                               t0=0.0)
+    lift = supervisor._plan_lift(context, plan, 0.0)
+    assert lift is not None
+    p_end = _tip(rig, lift.value(lift.end_time()).ravel())
+    np.testing.assert_allclose(p_end[:2], p_grasp[:2], atol=2e-3)  # Straight up.
+    assert 0.02 < p_end[2] - p_grasp[2] < config.lift_height_m
+
+
 def test_unreachable_candidate_is_reported(rig):
     supervisor, context = _make(rig)
     poses, _ = _standing_scene(rig)

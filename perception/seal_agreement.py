@@ -1,6 +1,7 @@
 """How the seal check agrees with a dataset's physics labels.
 
     python -m perception.seal_agreement --data data/mixed [--scenes 30] [--samples 40] [--seed 0]
+        [--seal-tolerance 0.003] [--min-on-plane 0.9]
 
 On the last ``--scenes`` scenes of each dataset, samples ``--samples`` object
 pixels labelled graspable and as many labelled not, and runs the footprint
@@ -59,7 +60,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="(m)")
     parser.add_argument("--min-curvature-radius", type=float, default=0.02,
                         help="(m): the gripper's limit, 2 cup radii in the scenarios")
+    parser.add_argument("--seal-tolerance", type=float, default=SealCheck.tolerance_m,
+                        help="(m): the footprint's largest distance from the plane")
+    parser.add_argument("--min-on-plane", type=float, default=SealCheck.min_on_plane,
+                        help="share of footprint samples that must lie within the tolerance")
     args = parser.parse_args(argv)
+    if not args.seal_tolerance > 0:
+        raise UserError(f"expected a positive tolerance (m), got {args.seal_tolerance}",
+                        key="--seal-tolerance")
+    if not 0 < args.min_on_plane <= 1:
+        raise UserError(f"expected a share in (0, 1], got {args.min_on_plane}",
+                        key="--min-on-plane")
     if args.scenes < 1 or args.samples < 1:
         raise UserError("expected --scenes and --samples >= 1", key="--scenes")
     if not args.cup_diameter > 0:
@@ -68,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.min_curvature_radius >= 0:
         raise UserError(f"expected a radius >= 0 (m), got {args.min_curvature_radius}",
                         key="--min-curvature-radius")
-    check = SealCheck(min_radius_m=args.min_curvature_radius)
+    check = SealCheck(tolerance_m=args.seal_tolerance, min_on_plane=args.min_on_plane,
+                      min_radius_m=args.min_curvature_radius)
     report = {}
     for data in args.data:
         files = [Path(data) / entry["file"] for entry in read_index(data)][-args.scenes:]

@@ -166,4 +166,8 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
     assert result["kept_other"] < 0.7  # the bar and the box's rim fail
     assert main(["--data", str(tmp_path), "--samples", "5"]) == 0
     assert main(["--data", str(tmp_path), "--cup-diameter", "0"]) == 2
+    assert main(["--data", str(tmp_path), "--samples", "5", "--seal-tolerance", "0.002",
+                 "--min-on-plane", "0.8"]) == 0
+    for flag in (["--seal-tolerance", "0"], ["--min-on-plane", "0"], ["--min-on-plane", "1.5"]):
+        assert main(["--data", str(tmp_path), *flag]) == 2
     assert main(["--data", str(tmp_path / "nothing")]) == 2

@@ -164,6 +164,22 @@ def _top1_pixels(prob: np.ndarray) -> np.ndarray:
     return np.stack(np.unravel_index(flat, prob.shape[1:]), axis=1)
 
 
+# Two peaks whose float32 scores differ by less than this are a tie: either is a top-1.
+TOP1_TIE = 1e-3
+
+
+def top1_agrees(fast: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(N,) whether each (N, H, W) ``fast`` map's best pixel is the ``reference`` map's:
+    within 2 px of it, or scored by the reference within TOP1_TIE of its best (a near
+    tie between two peaks, which rounding may order either way)."""
+    fast, reference = np.asarray(fast), np.asarray(reference)
+    picked = _top1_pixels(fast)
+    moved = np.abs(picked - _top1_pixels(reference)).max(axis=1)
+    scored = reference[np.arange(len(reference)), picked[:, 0], picked[:, 1]]
+    best = reference.reshape(len(reference), -1).max(axis=1)
+    return (moved <= 2) | (scored >= best - TOP1_TIE)
+
+
 def _metric_deltas(a: dict, b: dict, prefix: str = "") -> dict[str, float]:
     """|a - b| for every number in two nested metric dicts (PR curves left out)."""
     deltas = {}
@@ -182,8 +198,9 @@ def compare_precisions(model: SuctionUNet, x: np.ndarray, masks: np.ndarray | No
                        *, batch_size: int = 8) -> dict:
     """bf16 fast path against eager float32 on encoded inputs (N, C, 128, 128).
 
-    Returns the share of inputs whose top-1 pixel moved at most 2 px, the
-    largest move, the largest probability difference and, with the 64x64
+    Returns the share of inputs whose top-1 pixel moved at most 2 px, the share
+    whose top-1 agrees (:func:`top1_agrees`: or is a near tie), the largest move,
+    the largest probability difference and, with the 64x64
     ``masks``, the largest difference of any `perception.evaluate` metric.
     """
     from perception.evaluate import predict, score_maps  # evaluate is heavier to import
@@ -193,6 +210,7 @@ def compare_precisions(model: SuctionUNet, x: np.ndarray, masks: np.ndarray | No
     bf16 = predict(fast, x, batch_size=batch_size)
     moved = np.abs(_top1_pixels(bf16) - _top1_pixels(f32)).max(axis=1)
     report = {"n": len(x), "top1_within_2px": float(np.mean(moved <= 2)),
+              "top1_agrees": float(np.mean(top1_agrees(bf16, f32))),
               "top1_max_px": int(moved.max()), "max_abs_prob_diff":
               float(np.abs(bf16 - f32).max()), "bit_identical": bool(np.array_equal(bf16, f32))}
     if masks is not None:

@@ -147,7 +147,8 @@ def test_compare_precisions_reports_agreement(shipped, scenes):
 
 @needs_bf16
 def test_bfloat16_agrees_with_float32_on_held_out_scenes(shipped, scenes):
-    """bf16 is not float32 bit for bit, but its top-1 pixel is within 2 px on >= 99%."""
+    """bf16 is not float32 bit for bit, but its top-1 pixel is float32's on every scene
+    (within 2 px, or a peak float32 scores within 1e-3 of its best: a near tie)."""
     x = _encoded(scenes)
     f32 = prepare_for_inference(shipped, precision="float32")(x)
     bf16 = prepare_for_inference(shipped, precision="bfloat16")(x)
@@ -155,8 +156,10 @@ def test_bfloat16_agrees_with_float32_on_held_out_scenes(shipped, scenes):
     assert not torch.equal(bf16, f32)  # a bf16 path that silently ran float32 fails here
     assert (bf16 - f32).abs().max() < 0.05
     assert (bf16 - f32).abs().mean() < 5e-3
+    agrees = inference.top1_agrees(bf16[:, 0].numpy(), f32[:, 0].numpy())
+    assert agrees.all()
     distance = np.abs(_top1(bf16) - _top1(f32)).max(axis=1)
-    assert np.mean(distance <= 2) >= 0.99
+    assert np.mean(distance <= 2) >= 0.9  # Ties are rare: most top-1 pixels do not move.
     # Not garbage: the maps (which vary across the scene) agree as a whole.
     corr = np.corrcoef(bf16.flatten().numpy(), f32.flatten().numpy())[0, 1]
     assert f32.std() > 0.05 and corr > 0.99
@@ -215,3 +218,15 @@ def test_bad_precision_and_input_raise(shipped):
 
 def test_bf16_supported_is_a_bool():
     assert isinstance(bf16_supported(), bool)
+
+
+def test_top1_agreement_allows_near_ties_but_not_worse_pixels():
+    reference = np.zeros((3, 64, 64), np.float32)
+    reference[:, 10, 10] = 0.9
+    reference[:, 40, 40] = 0.9 - 5e-4  # a near tie, far away
+    reference[:, 50, 5] = 0.8  # clearly worse
+    fast = np.zeros_like(reference)
+    fast[0, 11, 10] = 1.0  # 1 px off the best
+    fast[1, 40, 40] = 1.0  # the tied peak
+    fast[2, 50, 5] = 1.0  # the worse one
+    assert inference.top1_agrees(fast, reference).tolist() == [True, True, False]

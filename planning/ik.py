@@ -197,11 +197,17 @@ class RobotDistances:
 
     ``attached_geometries`` (a held object's) count as robot geometries against
     the rest, and their pairs with the robot itself are dropped (the cup holds
-    the object); ``ignore_geometries`` drop every pair they are in.
+    the object); ``ignore_geometries`` drop every pair they are in. The robot's
+    own fixed links (its base, welded to the world) count against the moving links
+    and a held object, not against the rest: an object that came to rest against
+    the base is no obstacle any motion could avoid.
     """
 
     def __init__(self, plant: MultibodyPlant, robot: ModelInstanceIndex):
         self._robot = robot_geometries(plant, robot)
+        welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+        self._fixed = collision_geometries(plant, (
+            plant.get_body(b) for b in plant.GetBodyIndices(robot) if int(b) in welded))
         self._version = None
         self._ids: list[GeometryId] = []
         self._a = self._b = np.zeros(0, dtype=int)
@@ -242,7 +248,8 @@ class RobotDistances:
             for pair in query.ComputeSignedDistancePairwiseClosestPoints(max_distance):
                 ends = {pair.id_A, pair.id_B}
                 if (not ends & moving_ids or ends & set(ignore_geometries)
-                        or (ends & attached_ids and len(ends & moving_ids) == 2)):
+                        or (ends & attached_ids and len(ends & moving_ids) == 2)
+                        or (ends & self._fixed and not ends - self._fixed <= moving_ids)):
                     continue
                 result.append((pair, ends <= self._robot))
         return result
@@ -259,10 +266,12 @@ class RobotDistances:
             robot = np.array([g in self._robot for g in ids], dtype=bool)
             held = np.array([g in attached and g not in self._robot for g in ids], dtype=bool)
             ignored = np.array([g in ignore for g in ids], dtype=bool)
+            fixed = np.array([g in self._fixed for g in ids], dtype=bool)
             a, b = self._a, self._b
             moving = robot | held
             keep = ((moving[a] | moving[b]) & ~ignored[a] & ~ignored[b]
-                    & ~(held[a] & moving[b]) & ~(held[b] & moving[a]))
+                    & ~(held[a] & moving[b]) & ~(held[b] & moving[a])
+                    & ~(fixed[a] & ~moving[b]) & ~(fixed[b] & ~moving[a]))
             self._selections[key] = (a[keep], b[keep], (robot[a] & robot[b])[keep])
         return self._selections[key]
 

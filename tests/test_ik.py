@@ -247,3 +247,23 @@ def test_robot_distances_give_the_pairs_of_the_all_pairs_query(scene):
     assert any({p.id_A, p.id_B} & held for p, _ in pairs)
     assert not any({p.id_A, p.id_B} & held and {p.id_A, p.id_B} & scene.robot_geometries
                    for p, _ in pairs)
+
+
+def test_an_object_resting_against_the_robots_base_does_not_block_planning(scene):
+    # A cylinder that bounced out of the drop bin and came to rest against the base, as
+    # on cylinders seed 1: no motion can move the base away from it.
+    scene.plant.SetFreeBodyPose(scene.plant_context, scene.cylinders[0],
+                                RigidTransform([0.0, 0.085, 0.04]))
+    query = scene.plant.get_geometry_query_input_port().Eval(scene.plant_context)
+    base = collision_geometries(scene.plant, [
+        b for b in scene.plant.GetBodiesWeldedTo(scene.plant.world_body())
+        if b.model_instance() == scene.robot])
+    held_out = collision_geometries(scene.plant, [scene.cylinders[0]])
+    touching = [p for p, _ in robot_distance_pairs(
+        query, robot_geometries=scene.robot_geometries, max_distance=0.004)
+        if {p.id_A, p.id_B} & base and {p.id_A, p.id_B} & held_out]
+    assert touching  # It does touch the base (within the IK's clearance).
+    pairs = RobotDistances(scene.plant, scene.robot).pairs(query, max_distance=0.004)
+    assert not any({p.id_A, p.id_B} & base and {p.id_A, p.id_B} & held_out for p, _ in pairs)
+    assert scene.ik.solve(scene.plant_context, p_WS=np.array([0.30, 0.0, 0.08]),
+                          z_W=DOWN).success

@@ -19,6 +19,7 @@ class UserError(Exception):
     def __init__(self, message: str, *, path: str | None = None, key: str | None = None):
         where = ": ".join(part for part in (path, key) if part)
         super().__init__(f"{where}: {message}" if where else message)
+        self.message = message
         self.path = path
         self.key = key
 

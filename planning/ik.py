@@ -165,13 +165,23 @@ def robot_geometries(plant: MultibodyPlant, robot: ModelInstanceIndex) -> set[Ge
     return collision_geometries(plant, (plant.get_body(b) for b in plant.GetBodyIndices(robot)))
 
 
+def fixed_robot_geometries(plant: MultibodyPlant, robot: ModelInstanceIndex
+                           ) -> set[GeometryId]:
+    """The collision geometries of the robot's bodies welded to the world (its base)."""
+    welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+    return collision_geometries(plant, (plant.get_body(b) for b in plant.GetBodyIndices(robot)
+                                        if int(b) in welded))
+
+
 def robot_distance_pairs(query: QueryObject, *, robot_geometries: set[GeometryId],
-                         max_distance: float, ignore_geometries: set[GeometryId] = frozenset()
+                         max_distance: float, ignore_geometries: set[GeometryId] = frozenset(),
+                         fixed_geometries: set[GeometryId] = frozenset()
                          ) -> list[tuple[SignedDistancePair, bool]]:
     """Signed-distance pairs within max_distance that involve the robot, with an is-self flag.
 
-    Pairs without a robot geometry (objects on objects, objects on bins) and pairs
-    with an ignored geometry (the target object) are dropped; SceneGraph's own
+    Pairs without a robot geometry (objects on objects, objects on bins), pairs
+    with an ignored geometry (the target object) and pairs of a ``fixed_geometries``
+    one (the robot's base) with anything but the robot are dropped; SceneGraph's own
     filters already drop adjacent links and anchored-anchored pairs.
     """
     result = []
@@ -180,6 +190,9 @@ def robot_distance_pairs(query: QueryObject, *, robot_geometries: set[GeometryId
         if not (a_robot or b_robot):
             continue
         if pair.id_A in ignore_geometries or pair.id_B in ignore_geometries:
+            continue
+        if ((pair.id_A in fixed_geometries and not b_robot)
+                or (pair.id_B in fixed_geometries and not a_robot)):
             continue
         result.append((pair, a_robot and b_robot))
     return result
@@ -205,9 +218,7 @@ class RobotDistances:
 
     def __init__(self, plant: MultibodyPlant, robot: ModelInstanceIndex):
         self._robot = robot_geometries(plant, robot)
-        welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
-        self._fixed = collision_geometries(plant, (
-            plant.get_body(b) for b in plant.GetBodyIndices(robot) if int(b) in welded))
+        self._fixed = fixed_robot_geometries(plant, robot)
         self._version = None
         self._ids: list[GeometryId] = []
         self._a = self._b = np.zeros(0, dtype=int)

@@ -188,6 +188,10 @@ class PlannerConfig:
     ik: IkOptions = field(default_factory=IkOptions)
 
 
+class UnreachableDropSpot(ValueError):
+    """A release spot over the drop bin that the arm cannot reach with the cup down."""
+
+
 @dataclass
 class TaskConfig:
     """When the supervisor stops."""
@@ -1177,8 +1181,10 @@ class PickAndPlaceSupervisor(LeafSystem):
                                     q_seed=poses[0] if poses else self._home_q,
                                     check_collisions=False)
             if not result.success:
-                raise ValueError(f"the drop bin is not reachable: no IK solution for the tip "
-                                 f"at {np.round(p_W, 3)} pointing down (drop_spots "
-                                 f"{config.drop_spots}, drop_spread {config.drop_spread})")
+                raise UnreachableDropSpot(
+                    f"expected every drop spot within the arm's reach with the cup down, "
+                    f"but there is no IK solution at {np.round(p_W, 3)} (drop_spots "
+                    f"{config.drop_spots}, drop_spread {config.drop_spread}, drop_height_m "
+                    f"{config.drop_height_m}: lower them, or move drop_bin.pose)")
             poses.append(result.q)
         return poses

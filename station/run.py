@@ -109,8 +109,7 @@ class StopOnSignal:
 
 def prepare_out(out: Path, *, replay_name: str | None, scenario_path: str | None = None
                 ) -> None:
-    """Checks the output directory before anything is built, and clears the outputs an
-    earlier run left there (so an old replay never sits beside a new ``--no-replay`` run).
+    """Checks the output directory before anything is built (creating it).
 
     Raises UserError if ``out`` is a file, cannot be written, or the replay would land
     outside it (through a link).
@@ -131,6 +130,11 @@ def prepare_out(out: Path, *, replay_name: str | None, scenario_path: str | None
             out.resolve()):
         raise ScenarioError(f"expected the replay inside --out, but {replay_name!r} leads "
                             f"outside {where}", path=scenario_path, key="replay.path")
+
+
+def clear_old_outputs(out: Path) -> None:
+    """Removes the outputs an earlier run left in ``out`` (so an old replay never sits
+    beside a new ``--no-replay`` run); called once the station has built."""
     stale = set(OUTPUT_FILES) | {"replay.html"}
     try:  # What the earlier run's summary says it wrote, if it stays inside out.
         files = json.loads((out / "summary.json").read_text()).get("files", {})
@@ -160,8 +164,14 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     prepare_out(out, replay_name=scenario.replay.path if replay else None,
                 scenario_path=str(scenario_path))
     builder = DiagramBuilder()
-    station: StationDiagram = builder.AddSystem(build_station(scenario))
-    supervisor = add_pick_and_place(builder, station, scenario)
+    try:  # A scenario the station cannot be built from leaves the last run's outputs.
+        station: StationDiagram = builder.AddSystem(build_station(scenario))
+        supervisor = add_pick_and_place(builder, station, scenario)
+    except ScenarioError as error:
+        if error.path is not None:
+            raise
+        raise ScenarioError(error.message, path=str(scenario_path), key=error.key) from None
+    clear_old_outputs(out)
     event_log = builder.AddSystem(SuctionEventLog(period_s=scenario.suction.update_period_s))
     builder.Connect(station.GetOutputPort("suction.state"), event_log.suction_state_input_port())
     recorder = None

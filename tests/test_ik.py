@@ -12,6 +12,7 @@ from planning.ik import (
     RobotDistances,
     SuctionIk,
     collision_geometries,
+    fixed_robot_geometries,
     robot_distance_pairs,
 )
 from station.build import TIP_FRAME, build_station
@@ -216,10 +217,14 @@ def test_solve_near_falls_back_to_the_full_solve(scene):
 
 
 def test_robot_distances_give_the_pairs_of_the_all_pairs_query(scene):
-    # Cylinders heaped in the tote (touching each other and the floor), the arm anywhere.
+    # Cylinders heaped in the tote (touching each other and the floor), the arm anywhere;
+    # the last one resting against the robot's base.
     for i, body in enumerate(scene.cylinders):
         scene.plant.SetFreeBodyPose(scene.plant_context, body, RigidTransform(
             [0.26 + 0.03 * (i % 3), -0.08 + 0.04 * (i // 3), 0.04 + 0.01 * (i % 2)]))
+    scene.plant.SetFreeBodyPose(scene.plant_context, scene.cylinders[-1],
+                                RigidTransform([0.0, 0.085, 0.04]))
+    fixed = fixed_robot_geometries(scene.plant, scene.robot)
     ignore = collision_geometries(scene.plant, [scene.cylinders[0]])
     rng = np.random.default_rng(1)
     lower = scene.plant.GetPositionLowerLimits()[:6]
@@ -236,7 +241,8 @@ def test_robot_distances_give_the_pairs_of_the_all_pairs_query(scene):
                                round(p.distance, 9), is_self) for p, is_self in pairs)
             expected = key(robot_distance_pairs(query, robot_geometries=scene.robot_geometries,
                                                 max_distance=max_distance,
-                                                ignore_geometries=ignore))
+                                                ignore_geometries=ignore,
+                                                fixed_geometries=fixed))
             assert key(distances.pairs(query, max_distance=max_distance,
                                        ignore_geometries=ignore)) == expected
             compared += len(expected)
@@ -255,9 +261,8 @@ def test_an_object_resting_against_the_robots_base_does_not_block_planning(scene
     scene.plant.SetFreeBodyPose(scene.plant_context, scene.cylinders[0],
                                 RigidTransform([0.0, 0.085, 0.04]))
     query = scene.plant.get_geometry_query_input_port().Eval(scene.plant_context)
-    base = collision_geometries(scene.plant, [
-        b for b in scene.plant.GetBodiesWeldedTo(scene.plant.world_body())
-        if b.model_instance() == scene.robot])
+    base = fixed_robot_geometries(scene.plant, scene.robot)
+    assert base
     held_out = collision_geometries(scene.plant, [scene.cylinders[0]])
     touching = [p for p, _ in robot_distance_pairs(
         query, robot_geometries=scene.robot_geometries, max_distance=0.004)

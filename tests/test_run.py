@@ -93,6 +93,19 @@ def test_out_is_checked_before_simulating(tmp_path, capsys, where):
     assert len(err) == 1 and "--out" in err[0] and str(taken) in err[0]
 
 
+def test_a_drop_spot_out_of_reach_is_one_line_and_keeps_the_last_run(write_scenario,
+                                                                      tmp_path, capsys):
+    far = write_scenario("clutter:\n  count: 1\ndetector:\n  source: oracle\n"
+                         "planner:\n  drop_spread: 0.99\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # An earlier run's.
+    assert main([str(far), "--out", str(out), "--no-replay"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(far) in err[0] and "planner.drop_spread" in err[0]
+    assert (out / "summary.json").read_text() == "{}"
+
+
 def test_an_all_black_frame_is_an_error(write_scenario, tmp_path, capsys):
     black = write_scenario(
         "clutter:\n  count: 1\ndetector:\n  source: oracle\ncamera:\n  config:\n"

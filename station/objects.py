@@ -421,6 +421,17 @@ _FLOOR_PADDING = 0.04
 _WALL_PADDING = 0.01
 
 
+def add_welded_bin(plant, name: str, config: BinConfig):
+    """Adds the bin of :func:`bin_sdf` to a plant, welded to the world at its pose; returns
+    its model instance."""
+    from pydrake.multibody.parsing import Parser
+
+    (instance,) = Parser(plant).AddModelsFromString(bin_sdf(name, config), "sdf")
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(f"{name}_body", instance),
+                     config.pose.GetDeterministicValue())
+    return instance
+
+
 def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
     """An open box: a floor and four walls, frame at the centre of the outer bottom."""
     ix, iy = config.inner_size

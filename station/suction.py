@@ -91,8 +91,9 @@ class SuctionConfig:
             Valid: > 0 (about 0.5-2 mm; 2 mm, the default, is a soft bellows lip
             that seals on the side of a 20 mm radius cylinder).
         min_radius_of_curvature_factor: A surface seals only if its radius of
-            curvature under the cup (estimated from the normals at the lip) is at
-            least this multiple of the cup radius. Valid: >= 1 (a cup cannot wrap
+            curvature under the cup (estimated from the normals at the lip; on a
+            mesh, from the lip's hit points) is at least this multiple of the cup
+            radius. Valid: >= 1 (a cup cannot wrap
             around something narrower than itself); 2 is a soft single-lip cup.
     """
 
@@ -155,6 +156,7 @@ class _Hit:
     p_WH: np.ndarray
     n_W: np.ndarray
     body_index: int
+    on_mesh: bool = False
 
 
 @dataclass
@@ -195,6 +197,29 @@ def strict_seal_config(config: SuctionConfig, *, lip_margin_m: float,
                                            / (radius + lip_margin_m)))
 
 
+def points_curvature_radius(p_WH: np.ndarray, X_WT: RigidTransform) -> float:
+    """The smaller principal radius of curvature (m) of the surface through the seal
+    test's hit points (the centre first, then the lip's), from a quadric height field
+    h = a x^2 + b xy + c y^2 + e x + f y + g fitted in the cup frame T; inf for a plane.
+
+    A circle through the centre and two lip points at +-rho has radius 1/k + k rho^2 / 4
+    where the quadric's curvature is k, so the estimate is exact for a cylinder or
+    sphere sampled at the lip, and does not depend on how a mesh is tessellated.
+    """
+    p_TH = X_WT.inverse().multiply(np.asarray(p_WH, dtype=float).T).T
+    x, y, h = p_TH.T
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    (qa, qb, qc, qe, qf, _), *_ = np.linalg.lstsq(design, h, rcond=None)
+    # The Hessian of h in the tangent plane (the slope's first-order correction).
+    slope = 1.0 + qe * qe + qf * qf
+    curvature = float(np.max(np.abs(np.linalg.eigvalsh(
+        np.array([[2 * qa, qb], [qb, 2 * qc]]))))) / slope**1.5
+    if curvature < 1e-9:
+        return float("inf")
+    rho = float(np.mean(np.hypot(x[1:], y[1:])))
+    return 1.0 / curvature + curvature * rho * rho / 4.0
+
+
 class SealTester:
     """The gripper's seal rules for a cup at any pose, on the given bodies' geometry.
 
@@ -232,8 +257,9 @@ class SealTester:
         centre = self._cast(query, p_WS[0], z_W, centre_range)
         if centre is None:
             return _SealResult(sealed=False)
-        # Surface normal must point back at the cup within the allowed angle.
-        if -float(centre.n_W @ z_W) < self._cos_max_angle:
+        # Surface normal must point back at the cup within the allowed angle (a mesh's
+        # facet normal is not its surface's: meshes are judged on the fitted plane below).
+        if not centre.on_mesh and -float(centre.n_W @ z_W) < self._cos_max_angle:
             return _SealResult(sealed=False)
 
         rim_range = centre_range + self._radius * self._tan_max_angle + cfg.max_rim_gap
@@ -244,21 +270,29 @@ class SealTester:
                 return _SealResult(sealed=False)
             hits.append(hit)
 
-        # Curvature: radius of the arc through the centre and each rim hit, from the
-        # turn of the normal over the chord. Rejects edges (normal jumps) and tight
-        # cylinders/spheres the lip cannot wrap.
-        min_radius = cfg.min_radius_of_curvature_factor * self._radius
-        for hit in hits[1:]:
-            cos_turn = min(max(float(hit.n_W @ centre.n_W), -1.0), 1.0)
-            half_turn = 0.5 * math.acos(cos_turn)
-            chord = float(np.linalg.norm(hit.p_WH - centre.p_WH))
-            if half_turn > 1e-9 and chord < 2.0 * min_radius * math.sin(half_turn):
-                return _SealResult(sealed=False)
-
-        # Leakage: deviation of the lip contact points from their best-fit plane.
         points = np.array([hit.p_WH for hit in hits])
         offsets = points - points.mean(axis=0)
         plane_normal = np.linalg.svd(offsets)[2][2]
+        min_radius = cfg.min_radius_of_curvature_factor * self._radius
+        if centre.on_mesh:
+            # A mesh is a sampled surface: its facet normals jump at every edge (18 degrees
+            # on a 20-sided bottle), so tilt and curvature come from the hit points.
+            if abs(float(plane_normal @ z_W)) < self._cos_max_angle:
+                return _SealResult(sealed=False)
+            if points_curvature_radius(points, X_WT) < min_radius:
+                return _SealResult(sealed=False)
+        else:
+            # Curvature: radius of the arc through the centre and each rim hit, from the
+            # turn of the normal over the chord. Rejects edges (normal jumps) and tight
+            # cylinders/spheres the lip cannot wrap.
+            for hit in hits[1:]:
+                cos_turn = min(max(float(hit.n_W @ centre.n_W), -1.0), 1.0)
+                half_turn = 0.5 * math.acos(cos_turn)
+                chord = float(np.linalg.norm(hit.p_WH - centre.p_WH))
+                if half_turn > 1e-9 and chord < 2.0 * min_radius * math.sin(half_turn):
+                    return _SealResult(sealed=False)
+
+        # Leakage: deviation of the lip contact points from their best-fit plane.
         rim_gap = float(np.max(np.abs(offsets @ plane_normal)))
         if rim_gap > cfg.max_rim_gap:
             return _SealResult(sealed=False)
@@ -314,7 +348,8 @@ class SealTester:
                 return None
             if abs(best.distance) <= _HIT_TOLERANCE:
                 n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
-                if self._is_convex_mesh(query, best.id_G):
+                on_mesh = self._is_convex_mesh(query, best.id_G)
+                if on_mesh:
                     n_W = self._normal_off_surface(query, best.id_G, p_WQ - _NORMAL_PROBE_M * z_W,
                                                    fallback=n_W)
                 return _Hit(
@@ -322,6 +357,7 @@ class SealTester:
                     p_WH=p_WQ,
                     n_W=n_W / max(np.linalg.norm(n_W), 1e-12),
                     body_index=self._geometry_to_body[best.id_G],
+                    on_mesh=on_mesh,
                 )
             t += best.distance
             if t > max_range:
@@ -358,7 +394,11 @@ class SuctionGripper(LeafSystem):
     centre normal within max_seal_angle_deg of the (reversed) cup axis; the hit
     points within max_rim_gap of their best-fit plane; and the curvature radius
     estimated from the normals (chord / (2 sin(Δθ/2))) at least
-    min_radius_of_curvature_factor × cup radius.
+    min_radius_of_curvature_factor × cup radius. On a mesh (Convex or Mesh
+    geometry), whose facet normals jump at every edge, the tilt is that of the
+    hit points' best-fit plane and the curvature that of a quadric through them
+    (:func:`points_curvature_radius`), so the rule does not depend on how the
+    surface is tessellated.
 
     Vacuum: v ← v* + (v - v*) exp(-h/τ) with v* = command if sealed else 0 and τ
     = rise_time_s when rising, decay_time_s when falling.

@@ -7,7 +7,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 
-from station import shapes
+from station import shapes, suction
 from station.objects import (
     BoxSpec,
     CapsuleSpec,
@@ -127,3 +127,58 @@ def test_a_mesh_face_seals():
     top = float(mesh.bounds[1][2])
     assert _seals(spec, [0.0, 0.0, top])
     assert not _seals(spec, [0.0, 0.0, top + 0.01])  # out of the seal distance
+
+
+def test_a_lying_jar_seals_wherever_the_cup_sits_on_its_facets():
+    # A procedural jar is a 20-sided solid of revolution: its facet normals jump 18
+    # degrees at every edge. Lying with a radius well over the cup's minimum (20 mm), its
+    # top seals wherever the cup sits across those edges, as a smooth jar would; judged
+    # by facet normals, the cup failed whenever its lip reached two facets over.
+    mesh = shapes.procedural_mesh("jar", size_m=0.1, rng=np.random.default_rng(0))
+    vertices = np.asarray(mesh.vertices)
+    radius = float(np.max(np.hypot(vertices[:, 0], vertices[:, 1])))
+    assert radius > 0.03
+    spec = _mesh_spec(mesh, "jar")
+    lying = RigidTransform(RotationMatrix.MakeXRotation(np.pi / 2))  # axis along world -y
+    tester, query = _tester_on(spec, lying)
+    middle_y = -0.5 * float(mesh.bounds[0][2] + mesh.bounds[1][2])
+    facet = 2 * radius * np.sin(np.pi / 20)
+    sealed = []
+    for x in np.arange(-facet, facet, 0.0005):  # across the top, over two facet edges
+        p_W = np.array([x, middle_y, 0.0])
+        sealed.append(tester.seal_at(query, _cup_above([x, middle_y, _top_at(query, p_W)])).sealed)
+    assert all(sealed), f"{sealed.count(False)} of {len(sealed)} positions failed"
+
+
+def test_a_mesh_still_fails_on_its_edges_and_tight_curves():
+    box = shapes.procedural_mesh("bevelled_box", size_m=0.08, rng=np.random.default_rng(1))
+    spec = _mesh_spec(box, "bevelled")
+    tester, query = _tester_on(spec)
+    top = float(box.bounds[1][2])
+    corner = box.bounds[1][:2]
+    assert tester.seal_at(query, _cup_above([0.0, 0.0, top])).sealed
+    assert not tester.seal_at(query, _cup_above([corner[0] - 0.004, 0.0, top])).sealed
+    assert not tester.seal_at(query, _cup_above([*(corner - 0.004), top])).sealed
+    # A narrow bottle lying (a 12-18 mm body for a 10 mm cup): too tight, from the points.
+    bottle = shapes.procedural_mesh("bottle", size_m=0.04, rng=np.random.default_rng(0))
+    lying = RigidTransform(RotationMatrix.MakeXRotation(np.pi / 2))
+    tester, query = _tester_on(_mesh_spec(bottle, "narrow"), lying)
+    for x in np.arange(-0.003, 0.003, 0.001):
+        p_W = np.array([x, -0.01, 0.0])
+        assert not tester.seal_at(query, _cup_above([x, -0.01, _top_at(query, p_W)])).sealed
+
+
+@pytest.mark.parametrize("radius", [0.015, 0.02, 0.05])
+def test_points_curvature_radius_is_exact_on_spheres_and_cylinders(radius):
+    rho = 0.01
+    angles = 2 * np.pi * np.arange(8) / 8
+    lip = np.stack([rho * np.cos(angles), rho * np.sin(angles)], axis=1)
+    # A sphere and a cylinder (axis along x) of that radius, their top at the origin.
+    sphere = -(radius - np.sqrt(radius**2 - np.sum(lip**2, axis=1)))
+    cylinder = -(radius - np.sqrt(radius**2 - lip[:, 1] ** 2))
+    cup = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, 0.001])  # +z down
+    for height in (sphere, cylinder):
+        points = np.vstack([[0.0, 0.0, 0.0], np.column_stack([lip, height])])
+        assert suction.points_curvature_radius(points, cup) == pytest.approx(radius, rel=0.03)
+    flat = np.vstack([[0.0, 0.0, 0.0], np.column_stack([lip, np.zeros(8)])])
+    assert suction.points_curvature_radius(flat, cup) == float("inf")

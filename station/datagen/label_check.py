@@ -56,7 +56,7 @@ from perception.scene_files import SCENARIO_SNAPSHOT, read_scene, write_text
 from station.datagen.dataset import label_tilt
 from station.datagen.labels import back_project
 from station.datagen.physics_labels import label_approach
-from station.objects import CylinderSpec, bin_sdf, object_sdf, spec_from_dict
+from station.objects import CylinderSpec, add_welded_bin, object_sdf, spec_from_dict
 from station.oracle import rotation_with_z
 from station.scenario import Scenario, load_scenario
 from station.suction import SuctionGripper
@@ -104,9 +104,7 @@ class SuctionRig:
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
         parser = Parser(plant)
-        (tote,) = parser.AddModelsFromString(bin_sdf("tote", scenario.bin), "sdf")
-        plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("tote_body", tote),
-                         scenario.bin.pose.GetDeterministicValue())
+        add_welded_bin(plant, "tote", scenario.bin)
         self._bodies: dict[int, RigidBody] = {}
         self._poses: dict[int, RigidTransform] = {}
         self.families: dict[int, str] = {}

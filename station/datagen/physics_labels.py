@@ -50,7 +50,8 @@ def label_approach(n_W: np.ndarray | None, *, vertical_W: np.ndarray,
 def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K: np.ndarray,
                  X_WC: np.ndarray, tester: SealTester, geometries_of: dict[int, set],
                  params: LabelParams, stride: int | None = None,
-                 max_tilt_deg: float | None = None) -> np.ndarray:
+                 max_tilt_deg: float | None = None,
+                 bodies: set[int] | None = None) -> np.ndarray:
     """The graspable mask (uint8, the image's size) of a scene.
 
     Args:
@@ -63,6 +64,7 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
         stride: pixels between two tested pixels, in both directions (default: a
             quarter of a 640-pixel-wide image's 4, so about 160 tests across any image).
         max_tilt_deg: approach along the normal up to this tilt (None: vertical only).
+        bodies: test only these objects' pixels (None: every object's); the others stay 0.
     """
     vertical_W = np.asarray(params.approach_W, dtype=float)
     vertical_W /= np.linalg.norm(vertical_W)
@@ -75,6 +77,8 @@ def physics_mask(*, query: QueryObject, depth: np.ndarray, label: np.ndarray, K:
     v, u = np.meshgrid(rows, cols, indexing="ij")
     v, u = v.ravel(), u.ravel()
     keep = (label[v, u] >= 0) & (depth[v, u] > 0)
+    if bodies is not None:
+        keep &= np.isin(label[v, u], sorted(bodies))
     v, u = v[keep], u[keep]
     points = back_project(depth, K=K, X_WC=X_WC, pixels=(v, u))
     for vi, ui, p_W in zip(v, u, points, strict=True):

@@ -36,7 +36,7 @@ As the detector runs (``candidates``): the first candidate that
 :func:`perception.postprocess.select_candidates` offers from the full-size
 depth (a 20 mm cup, the station's ``min_score`` of 0.05), without and with the
 seal check (:mod:`perception.seal_check`, the gripper's 20 mm curvature
-limit): the share of images whose first candidate is on a graspable pixel
+limit with the station's margin): the share of images whose first candidate is on a graspable pixel
 (none offered counts as a miss), the share with none, and per family of the
 object it lands on.
 """
@@ -61,7 +61,7 @@ from perception.encoding import (
 )
 from perception.errors import cli_entry
 from perception.postprocess import select_candidates, suction_map
-from perception.seal_check import SealCheck
+from perception.seal_check import CURVATURE_MARGIN, SealCheck
 from perception.unet import SuctionUNet, load_weights
 
 THRESHOLDS = (0.98, 0.85)
@@ -75,7 +75,7 @@ PAPER_TABLES = {  # Shao & Hu, Tables 2 (no Gaussian) and 3 (Gaussian), by thres
 MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the station's detector.min_score
-STATION_SEAL_CHECK = SealCheck(min_radius_m=2 * CUP_RADIUS_M)
+STATION_SEAL_CHECK = SealCheck(min_radius_m=CURVATURE_MARGIN * 2 * CUP_RADIUS_M)
 
 
 def threshold_precision(maps: np.ndarray, masks: np.ndarray, threshold: float) -> dict:

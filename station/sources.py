@@ -15,7 +15,7 @@ from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
-from perception.seal_check import SealCheck
+from perception.seal_check import CURVATURE_MARGIN, SealCheck
 from perception.shipped import shipped_weights_path
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
@@ -48,6 +48,11 @@ class DetectorConfig:
     seal_tolerance_m: float = 0.003
     # Share of the footprint (where it has depth) that must lie on the plane.
     seal_min_on_plane: float = 0.9
+    # The footprint's radius of curvature, fitted to the depth, must be at least this
+    # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii).
+    # The fit scatters by about a tenth: at 1.0, 12% of lying 16-20 mm cylinders passed
+    # against a 20 mm limit, at 1.1 4%. 0 turns the curvature test off.
+    seal_curvature_margin: float = CURVATURE_MARGIN
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.
     precision: str = "auto"
@@ -87,6 +92,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if not 0 < detector.seal_min_on_plane <= 1:
         raise ConfigProblem("seal_min_on_plane", f"expected in (0, 1], got "
                             f"{detector.seal_min_on_plane}")
+    if not detector.seal_curvature_margin >= 0:
+        raise ConfigProblem("seal_curvature_margin", f"expected >= 0 (0: no curvature test), "
+                            f"got {detector.seal_curvature_margin}")
     weights = detector_weights_path(detector, scenario_path)
     if detector.source == "unet" and not weights.is_file():
         raise ConfigProblem("weights", f"weights file not found: {weights} (expected a file "
@@ -146,12 +154,13 @@ def _camera_settings(scenario) -> dict:
 
 def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
     """The footprint check the detector section asks for (None when it is off), with the
-    gripper's own curvature limit."""
+    gripper's own curvature limit times the detector's margin."""
     if not config.seal_check:
         return None
     return SealCheck(tolerance_m=config.seal_tolerance_m,
                      min_on_plane=config.seal_min_on_plane,
-                     min_radius_m=(suction.min_radius_of_curvature_factor
+                     min_radius_m=(config.seal_curvature_margin
+                                   * suction.min_radius_of_curvature_factor
                                    * suction.cup_diameter / 2))
 
 

@@ -12,13 +12,13 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from perception.candidates import SuctionCandidate
 from planning.camera_view import CameraView
-from planning.regions import BinRegion
 from planning.pick_and_place import (
     _VENT_LEAD_S,
     PickAndPlaceSupervisor,
     PlannerConfig,
     TaskConfig,
 )
+from planning.regions import BinRegion
 from planning.trajectory import first_collision, max_rates, plan_joint_move, retime_path
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station

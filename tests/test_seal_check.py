@@ -171,3 +171,27 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
     for flag in (["--seal-tolerance", "0"], ["--min-on-plane", "0"], ["--min-on-plane", "1.5"]):
         assert main(["--data", str(tmp_path), *flag]) == 2
     assert main(["--data", str(tmp_path / "nothing")]) == 2
+
+
+def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():
+    # A lying 21 mm cylinder: over the gripper's 20 mm limit, but within the tenth that a
+    # curvature fitted to depth scatters by, so the station's default check skips it.
+    from station.sources import DetectorConfig, seal_check_of
+    from station.suction import SuctionConfig
+
+    radius = 0.021
+    axis_z = 0.5 + radius
+    depth = _render(lambda p: (((np.abs(p[..., 0]) < radius) & (
+        p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0))))
+        | (p[..., 2] > axis_z + radius)))
+    p_C = np.linalg.solve(K, [320, 240, 1.0]) * depth[240, 320]
+
+    def seals(config: DetectorConfig) -> bool:
+        check = seal_check_of(config, SuctionConfig())
+        return footprint_seals(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
+                               radius_m=RADIUS, check=check)
+
+    assert seal_check_of(DetectorConfig(), SuctionConfig()).min_radius_m == pytest.approx(0.022)
+    assert not seals(DetectorConfig())
+    assert seals(DetectorConfig(seal_curvature_margin=1.0))
+    assert seals(DetectorConfig(seal_curvature_margin=0.0))  # no curvature test

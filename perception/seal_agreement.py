@@ -2,12 +2,16 @@
 
     python -m perception.seal_agreement --data data/mixed [--scenes 30] [--samples 40] [--seed 0]
         [--seal-tolerance 0.003] [--min-on-plane 0.9]
+    python -m perception.seal_agreement --data data/mixed --cylinder-radii [--scenes 80]
 
 On the last ``--scenes`` scenes of each dataset, samples ``--samples`` object
 pixels labelled graspable and as many labelled not, and runs the footprint
 check (:mod:`perception.seal_check`) at each, with the normal fitted as the
 detector fits it. Prints, for the sensor's (degraded) depth and the clean
 depth, the share of graspable pixels it keeps and of the others it keeps.
+``--cylinder-radii`` measures instead how the curvature radius fitted to the depth
+scatters about the true radius of lying cylinders, the reason for the station's
+curvature margin (``perception.seal_check.CURVATURE_MARGIN``).
 """
 
 import argparse
@@ -17,10 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.encoding import read_index
+from perception.encoding import read_index, window_median_depth
 from perception.errors import UserError, cli_entry
 from perception.postprocess import fit_normal
-from perception.seal_check import SealCheck, footprint_seals
+from perception.seal_check import (
+    CURVATURE_MARGIN,
+    SealCheck,
+    footprint_curvature_radius,
+    footprint_seals,
+)
 
 
 def agreement(scene_files: list[Path], *, check: SealCheck, cup_radius_m: float,
@@ -47,6 +56,59 @@ def agreement(scene_files: list[Path], *, check: SealCheck, cup_radius_m: float,
             "pixels": [len(kept[1]), len(kept[0])]}
 
 
+RADIUS_BANDS_M = ((0.012, 0.016), (0.016, 0.02), (0.02, 0.024), (0.024, 0.03), (0.03, 0.045))
+
+
+def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
+                         depth_key: str = "depth") -> np.ndarray:
+    """(N, 2): each lying cylinder's true radius and the footprint's fitted curvature
+    radius at the visible top of its middle (axis within about 12 degrees of level, that
+    pixel showing it), from the scenes' saved specs and poses."""
+    rows = []
+    for path in scene_files:
+        with np.load(path) as scene:
+            depth = scene[depth_key].astype(np.float64)
+            label, K, X_WC = scene["label"], scene["K"], scene["X_WC"]
+            records = json.loads(str(scene["objects_json"])) if "objects_json" in scene else []
+            poses, bodies = scene["object_poses"], scene["object_specs"][:, 3].astype(int)
+        depth[~(depth > 0)] = np.nan
+        X_CW = np.linalg.inv(X_WC)
+        for record, X_WO, body in zip(records, poses, bodies, strict=True):
+            axis_W = X_WO[:3, 2]
+            if record.get("class") != "CylinderSpec" or abs(axis_W[2]) > 0.2:
+                continue
+            up_W = np.array([0.0, 0.0, 1.0]) - axis_W * axis_W[2]
+            p_W = X_WO[:3, 3] + record["radius"] * up_W / np.linalg.norm(up_W)
+            uvw = K @ (X_CW[:3, :3] @ p_W + X_CW[:3, 3])
+            u, v = int(round(uvw[0] / uvw[2])), int(round(uvw[1] / uvw[2]))
+            if not (0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]) \
+                    or label[v, u] != body:
+                continue
+            z = window_median_depth(depth, np.array([u]), np.array([v]), 1)[0]
+            if not np.isfinite(z):
+                continue
+            p_C = np.linalg.solve(K, [u, v, 1.0]) * z
+            n_C = fit_normal(depth, u=u, v=v, p_C=p_C, K=K, radius_m=cup_radius_m)
+            if n_C is not None:
+                rows.append((record["radius"], footprint_curvature_radius(
+                    depth, K=K, p_C=p_C, n_C=n_C, radius_m=cup_radius_m)))
+    return np.array(rows, dtype=float).reshape(-1, 2)
+
+
+def radius_report(rows: np.ndarray, limits_m: tuple[float, ...]) -> list[str]:
+    """Per band of true radius: the median fitted radius and the share passing each limit."""
+    lines = []
+    for lo, hi in RADIUS_BANDS_M:
+        fitted = rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi), 1]
+        if not len(fitted):
+            continue
+        passes = ", ".join(f"{np.mean(fitted >= limit):.2f} pass {1000 * limit:.0f} mm"
+                           for limit in limits_m)
+        lines.append(f"radius {1000 * lo:.0f}-{1000 * hi:.0f} mm ({len(fitted)} cylinders): "
+                     f"fitted median {1000 * np.nanmedian(fitted):.1f} mm; {passes}")
+    return lines
+
+
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m perception.seal_agreement",
@@ -64,6 +126,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="(m): the footprint's largest distance from the plane")
     parser.add_argument("--min-on-plane", type=float, default=SealCheck.min_on_plane,
                         help="share of footprint samples that must lie within the tolerance")
+    parser.add_argument("--cylinder-radii", action="store_true",
+                        help="instead: the fitted curvature radius of lying cylinders "
+                             "against their true radius, and the share passing the limit "
+                             "with and without the station's margin")
     args = parser.parse_args(argv)
     if not args.seal_tolerance > 0:
         raise UserError(f"expected a positive tolerance (m), got {args.seal_tolerance}",
@@ -81,6 +147,13 @@ def main(argv: list[str] | None = None) -> int:
                         key="--min-curvature-radius")
     check = SealCheck(tolerance_m=args.seal_tolerance, min_on_plane=args.min_on_plane,
                       min_radius_m=args.min_curvature_radius)
+    if args.cylinder_radii:
+        files = [Path(d) / e["file"] for d in args.data for e in read_index(d)[-args.scenes:]]
+        rows = lying_cylinder_radii(files, cup_radius_m=args.cup_diameter / 2)
+        limit = args.min_curvature_radius
+        for line in radius_report(rows, (limit, CURVATURE_MARGIN * limit)):
+            print(line)
+        return 0
     report = {}
     for data in args.data:
         files = [Path(data) / entry["file"] for entry in read_index(data)][-args.scenes:]

@@ -33,8 +33,9 @@ _INNER_SAMPLES = 8
 _INNER_RADIUS = 0.5  # of the cup radius
 _MIN_FIT_POINTS = 12
 # The curvature radius fitted to the depth scatters by about a tenth, so a detector asks
-# this much over the gripper's limit (lying 16-20 mm cylinders against a 20 mm limit
-# passed 12% of the time at 1.0, 4% at 1.1, on the randomised depth of the datasets).
+# this much over the gripper's limit: on the randomised depth of four datasets, 19% of
+# 88 lying 16-20 mm cylinders passed a 20 mm limit at 1.0, 10% at 1.1 (python -m
+# perception.seal_agreement --cylinder-radii).
 CURVATURE_MARGIN = 1.1
 
 

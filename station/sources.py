@@ -50,8 +50,8 @@ class DetectorConfig:
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
     # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii).
-    # The fit scatters by about a tenth: at 1.0, 12% of lying 16-20 mm cylinders passed
-    # against a 20 mm limit, at 1.1 4%. 0 turns the curvature test off.
+    # The fit scatters by about a tenth: at 1.0, 19% of lying 16-20 mm cylinders passed
+    # a 20 mm limit, at 1.1 10%. 0 turns the curvature test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.

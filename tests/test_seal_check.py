@@ -195,3 +195,33 @@ def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():
     assert not seals(DetectorConfig())
     assert seals(DetectorConfig(seal_curvature_margin=1.0))
     assert seals(DetectorConfig(seal_curvature_margin=0.0))  # no curvature test
+
+
+@pytest.mark.parametrize("radius", [0.015, 0.03])
+def test_lying_cylinder_radii_are_fitted_from_a_scene_file(tmp_path, radius, capsys):
+    # A cylinder lying along camera y under a camera looking straight down (world z up).
+    import json
+
+    from perception.seal_agreement import lying_cylinder_radii, main
+    axis_z = 0.5 + radius
+    depth = _render(lambda p: (((np.abs(p[..., 0]) < radius) & (
+        p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0))))
+        | (p[..., 2] > axis_z + radius)))
+    label = np.where((depth > 0) & (depth < axis_z), 3, -1).astype(np.int32)
+    X_WC = np.diag([1.0, -1.0, -1.0, 1.0])
+    X_WC[2, 3] = 1.0  # camera 1 m up, so the crest is at world z = 0.5 - radius
+    X_WO = np.eye(4)  # object frame: axis (z) along world y, centre under the camera
+    X_WO[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
+    X_WO[2, 3] = 1.0 - axis_z
+    records = [{"class": "CylinderSpec", "radius": radius, "length": 0.1}]
+    np.savez(tmp_path / "scene_00000.npz", depth=depth, label=label, K=K, X_WC=X_WC,
+             object_poses=X_WO[None], object_specs=np.array([[radius, 0.1, 0.1, 3]]),
+             objects_json=np.array(json.dumps(records)))
+    (tmp_path / "index.json").write_text(json.dumps(
+        {"version": 1, "scenario": "x", "seed": 0,
+         "scenes": [{"id": "scene_00000", "file": "scene_00000.npz", "split": "test"}]}))
+    (row,) = lying_cylinder_radii([tmp_path / "scene_00000.npz"], cup_radius_m=RADIUS)
+    assert row[0] == radius and row[1] == pytest.approx(radius, rel=0.15)
+    assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0
+    out = capsys.readouterr().out
+    assert "(1 cylinders)" in out and ("1.00 pass 20 mm" in out) is (radius > 0.02)

@@ -77,3 +77,7 @@ def test_bad_datasets_fail_in_one_line_naming_the_file(household_scene, tmp_path
     write_npz(data / "scene_00000.npz", {**scene, "objects_json": np.array(json.dumps(records))})
     with pytest.raises(PerceptionError, match="gone.obj"):
         relabel_dataset(data)
+    del scene["objects_json"]
+    write_npz(data / "scene_00000.npz", scene)
+    with pytest.raises(PerceptionError, match="scene_00000.npz: objects_json: .*object specs"):
+        relabel_dataset(data)

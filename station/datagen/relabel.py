@@ -51,6 +51,10 @@ def scene_geometry(scenario: Scenario, scene: dict[str, np.ndarray]):
     plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
     parser = Parser(plant)
     add_welded_bin(plant, "tote", scenario.bin)
+    if "objects_json" not in scene:
+        raise PerceptionError("the scene records no object specs (made by the first, "
+                              "cylinder-only generator); regenerate the dataset",
+                              key="objects_json")
     records = json.loads(str(scene["objects_json"]))
     bodies = {}
     for record, X_WO, label_index in zip(records, scene["object_poses"],
@@ -132,7 +136,10 @@ def _relabel_file(job: tuple[str, bool]) -> dict:
     path, every_object = job
     with np.load(path) as npz:
         scene = {key: npz[key] for key in npz.files}
-    mask, counts = relabel_scene(_WORKER_SCENARIO, scene, every_object=every_object)
+    try:
+        mask, counts = relabel_scene(_WORKER_SCENARIO, scene, every_object=every_object)
+    except PerceptionError as error:
+        raise PerceptionError(error.message, path=path, key=error.key) from None
     if counts["pixels"]:
         write_npz(Path(path), {**scene, "mask": mask.astype(np.uint8)})
     return counts

@@ -254,7 +254,9 @@ class SealTester:
         p_WS = X_WT.translation() + (self._p_TS - self.backoff * np.array([0, 0, 1])) @ R_WT.T
 
         # Centre first: with nothing in range this is one query.
-        centre = self._cast(query, p_WS[0], z_W, centre_range)
+        # A mesh's hit normals are not used here (its points are), so the casts skip the
+        # extra signed-distance query that makes a convex mesh's normal reliable.
+        centre = self._cast(query, p_WS[0], z_W, centre_range, mesh_normal=False)
         if centre is None:
             return _SealResult(sealed=False)
         # Surface normal must point back at the cup within the allowed angle (a mesh's
@@ -265,7 +267,7 @@ class SealTester:
         rim_range = centre_range + self._radius * self._tan_max_angle + cfg.max_rim_gap
         hits = [centre]
         for p_WSi in p_WS[1:]:
-            hit = self._cast(query, p_WSi, z_W, rim_range)
+            hit = self._cast(query, p_WSi, z_W, rim_range, mesh_normal=False)
             if hit is None or hit.body_index != centre.body_index:
                 return _SealResult(sealed=False)
             hits.append(hit)
@@ -327,12 +329,15 @@ class SealTester:
         return fallback
 
     def _cast(
-        self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float
+        self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray, max_range: float,
+        *, mesh_normal: bool = True,
     ) -> _Hit | None:
         """Sphere-traces the ray p_WS + t z_W, t in [0, max_range], on candidate bodies.
 
         Returns the first hit, or None if the ray leaves the range, the nearest
-        geometry is not a candidate body's, or it does not converge.
+        geometry is not a candidate body's, or it does not converge. On a convex mesh
+        the hit's normal is taken just off the surface (one more query) unless
+        ``mesh_normal`` is False, when it is Drake's gradient on the surface.
         """
         t = 0.0
         for _ in range(_MAX_TRACE_STEPS):
@@ -349,7 +354,7 @@ class SealTester:
             if abs(best.distance) <= _HIT_TOLERANCE:
                 n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
                 on_mesh = self._is_convex_mesh(query, best.id_G)
-                if on_mesh:
+                if on_mesh and mesh_normal:
                     n_W = self._normal_off_surface(query, best.id_G, p_WQ - _NORMAL_PROBE_M * z_W,
                                                    fallback=n_W)
                 return _Hit(

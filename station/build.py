@@ -32,7 +32,7 @@ from station.errors import ScenarioError
 from station.models import MODELS_DIR
 from station.objects import (
     ObjectSpec,
-    bin_sdf,
+    add_welded_bin,
     object_sdf,
     sample_drop_poses,
     sample_objects,
@@ -115,12 +115,8 @@ def build_station(scenario: Scenario) -> StationDiagram:
 
     robot = _add_robot(plant, parser, scenario)
     parser.AddModelsFromString(_TABLE_SDF, "sdf")
-    (tote,) = parser.AddModelsFromString(bin_sdf("tote", scenario.bin), "sdf")
-    (drop,) = parser.AddModelsFromString(bin_sdf("drop_bin", scenario.drop_bin), "sdf")
-    for name, config, instance in (("tote", scenario.bin, tote),
-                                   ("drop_bin", scenario.drop_bin, drop)):
-        plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(f"{name}_body", instance),
-                         config.pose.GetDeterministicValue())
+    tote = add_welded_bin(plant, "tote", scenario.bin)
+    drop = add_welded_bin(plant, "drop_bin", scenario.drop_bin)
 
     specs = sample_objects(scenario.clutter, rng)
     bodies = []

@@ -16,6 +16,7 @@ from typing import ClassVar
 
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.multibody.parsing import Parser
 
 from station.bins import BinConfig
 from station.checks import ConfigProblem, non_negative, one_of, positive, rgba, value_range
@@ -424,8 +425,6 @@ _WALL_PADDING = 0.01
 def add_welded_bin(plant, name: str, config: BinConfig):
     """Adds the bin of :func:`bin_sdf` to a plant, welded to the world at its pose; returns
     its model instance."""
-    from pydrake.multibody.parsing import Parser
-
     (instance,) = Parser(plant).AddModelsFromString(bin_sdf(name, config), "sdf")
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(f"{name}_body", instance),
                      config.pose.GetDeterministicValue())

@@ -79,5 +79,13 @@ def test_bad_datasets_fail_in_one_line_naming_the_file(household_scene, tmp_path
         relabel_dataset(data)
     del scene["objects_json"]
     write_npz(data / "scene_00000.npz", scene)
-    with pytest.raises(PerceptionError, match="scene_00000.npz: objects_json: .*object specs"):
+    with pytest.raises(PerceptionError, match="scene_00000.npz: objects_json: .*missing"):
         relabel_dataset(data)
+    (data / "scene_00000.npz").write_bytes(b"not a zip")
+    assert main(["--data", str(data)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "scene_00000.npz" in lines[0] and "cannot read" in lines[0]
+    (data / "scenario.yaml").write_text("bin: [not a mapping\n")
+    assert main(["--data", str(data)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "scenario.yaml" in lines[0]

@@ -31,8 +31,8 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant
 from pydrake.systems.framework import DiagramBuilder
 
-from perception.errors import PerceptionError
-from perception.scene_files import SCENARIO_SNAPSHOT, write_npz
+from perception.errors import PerceptionError, cli_entry
+from perception.scene_files import SCENARIO_SNAPSHOT, read_scene, write_npz
 from station.datagen.dataset import label_params, label_tilt
 from station.datagen.physics_labels import label_tester, physics_mask
 from station.objects import add_welded_bin, object_sdf, spec_from_dict
@@ -42,19 +42,23 @@ from station.scenario import Scenario, load_scenario
 # version are done again.
 MESH_RULES_VERSION = "mesh-points-curvature-1"
 RECORD = "relabel.json"
+# What a scene file must hold to be relabelled (the first, cylinder-only generator's
+# scenes lack the object specs).
+_NEEDED = ("objects_json", "object_poses", "object_specs", "depth_ground_truth", "label",
+           "mask", "K", "X_WC")
 
 
 def scene_geometry(scenario: Scenario, scene: dict[str, np.ndarray]):
     """(query object, geometry ids of each object by its label index, the label indices of
     the objects whose geometry is a mesh) for a saved scene."""
+    missing = [key for key in _NEEDED if key not in scene]
+    if missing:
+        raise PerceptionError(f"expected the scene arrays {', '.join(_NEEDED)}, but "
+                              f"{', '.join(missing)} are missing", key=missing[0])
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
     parser = Parser(plant)
     add_welded_bin(plant, "tote", scenario.bin)
-    if "objects_json" not in scene:
-        raise PerceptionError("the scene records no object specs (made by the first, "
-                              "cylinder-only generator); regenerate the dataset",
-                              key="objects_json")
     records = json.loads(str(scene["objects_json"]))
     bodies = {}
     for record, X_WO, label_index in zip(records, scene["object_poses"],
@@ -134,13 +138,12 @@ def _init_worker(scenario_path: str) -> None:
 def _relabel_file(job: tuple[str, bool]) -> dict:
     assert _WORKER_SCENARIO is not None
     path, every_object = job
-    with np.load(path) as npz:
-        scene = {key: npz[key] for key in npz.files}
+    scene = read_scene(path)
     try:
         mask, counts = relabel_scene(_WORKER_SCENARIO, scene, every_object=every_object)
     except PerceptionError as error:
         raise PerceptionError(error.message, path=path, key=error.key) from None
-    if counts["pixels"]:
+    if not np.array_equal(mask, scene["mask"]):
         write_npz(Path(path), {**scene, "mask": mask.astype(np.uint8)})
     return counts
 
@@ -179,6 +182,7 @@ def relabel_dataset(data: str | Path, *, workers: int = 1, every_object: bool = 
     return totals
 
 
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m station.datagen.relabel",
                                      description=__doc__.split("\n\n")[0])
@@ -194,12 +198,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{(total - done) / max(rate, 1e-9):.0f} s left", end="", file=sys.stderr,
               flush=True)
 
-    try:
-        totals = relabel_dataset(args.data, workers=args.workers, every_object=args.all,
-                                 progress=progress)
-    except PerceptionError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    totals = relabel_dataset(args.data, workers=args.workers, every_object=args.all,
+                             progress=progress)
     print(file=sys.stderr)
     share = lambda n: n / max(totals["pixels"], 1)  # noqa: E731
     print(f"{totals['scenes']} scenes relabelled in {totals['seconds']:.0f} s "

@@ -24,6 +24,7 @@ import numpy as np
 from perception.encoding import read_index, window_median_depth
 from perception.errors import UserError, cli_entry
 from perception.postprocess import fit_normal
+from perception.scene_files import read_scene
 from perception.seal_check import (
     CURVATURE_MARGIN,
     SealCheck,
@@ -66,11 +67,13 @@ def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
     pixel showing it), from the scenes' saved specs and poses."""
     rows = []
     for path in scene_files:
-        with np.load(path) as scene:
-            depth = scene[depth_key].astype(np.float64)
-            label, K, X_WC = scene["label"], scene["K"], scene["X_WC"]
-            records = json.loads(str(scene["objects_json"])) if "objects_json" in scene else []
-            poses, bodies = scene["object_poses"], scene["object_specs"][:, 3].astype(int)
+        scene = read_scene(path)
+        if "objects_json" not in scene:  # the first generator's scenes: no specs to read
+            continue
+        depth = scene[depth_key].astype(np.float64)
+        label, K, X_WC = scene["label"], scene["K"], scene["X_WC"]
+        records = json.loads(str(scene["objects_json"]))
+        poses, bodies = scene["object_poses"], scene["object_specs"][:, 3].astype(int)
         depth[~(depth > 0)] = np.nan
         X_CW = np.linalg.inv(X_WC)
         for record, X_WO, body in zip(records, poses, bodies, strict=True):
@@ -151,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         files = [Path(d) / e["file"] for d in args.data for e in read_index(d)[-args.scenes:]]
         rows = lying_cylinder_radii(files, cup_radius_m=args.cup_diameter / 2)
         limit = args.min_curvature_radius
-        for line in radius_report(rows, (limit, CURVATURE_MARGIN * limit)):
-            print(line)
+        lines = radius_report(rows, (limit, CURVATURE_MARGIN * limit))
+        print("\n".join(lines) if lines else "no lying cylinder is seen in these scenes "
+              "(or they record no object specs)")
         return 0
     report = {}
     for data in args.data:

@@ -140,7 +140,7 @@ def test_a_plane_has_no_curvature_and_a_sphere_its_radius():
     assert r == pytest.approx(0.03, rel=0.15)
 
 
-def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
+def test_agreement_with_labels_on_a_tiny_dataset(tmp_path, capsys):
     # One scene: a 6 cm box top labelled graspable, the floor around it not an object, and
     # a bar 8 mm wide labelled not graspable.
     import json
@@ -171,6 +171,9 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path):
     for flag in (["--seal-tolerance", "0"], ["--min-on-plane", "0"], ["--min-on-plane", "1.5"]):
         assert main(["--data", str(tmp_path), *flag]) == 2
     assert main(["--data", str(tmp_path / "nothing")]) == 2
+    capsys.readouterr()
+    assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0  # no specs recorded
+    assert "no lying cylinder" in capsys.readouterr().out
 
 
 def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():

@@ -93,6 +93,13 @@ _BLEND_SAMPLE_RAD = 0.03
 # pull (3.5 N of 18.8) is left on arrival, more than the heaviest cylinder (150 g) needs
 # against gravity and the arm's deceleration (2 N); the object lets go after arrival.
 _VENT_LEAD_S = 0.05
+# A drop spot's pile: the objects in the drop bin whose origin is within this (m) of it,
+# horizontally; piles within _PILE_TIE_M of the lowest count as equal.
+_PILE_RADIUS_M = 0.07
+_PILE_TIE_M = 0.01
+# Shifts (m) of the over-the-top carry's first corner toward the arm's base and the drop
+# pose, tried when the arm cannot rise high enough over the lift's end.
+_OVER_SHIFTS_M = (0.04, 0.08)
 
 
 def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
@@ -132,9 +139,10 @@ class PlannerConfig:
     # long object hanging from the cup clears the wall when carried.
     carry_clearance_m: float = 0.16
     drop_height_m: float = 0.15  # tip height above the drop bin's rim at release
-    # Releases go to this many spots over the drop bin in turn (1: over its centre), on
-    # an ellipse at drop_spread of the bin's inner half sizes, so that an object does
-    # not land on the one delivered before it.
+    # Releases go to this many spots over the drop bin (1: over its centre), on an
+    # ellipse at drop_spread of the bin's inner half sizes, so that an object does not
+    # land on the one delivered before it: the spot over the lowest pile, in turn
+    # among equal piles.
     drop_spots: int = 4
     drop_spread: float = 0.5
     suppress_radius_m: float = 0.03  # candidates this close to a failed point are skipped
@@ -224,7 +232,8 @@ class _Plan:
     planning_times: tuple = ()  # wall time of each plan (s)
     detection_times: tuple = ()  # wall time of each candidates evaluation (s)
     fallbacks: int = 0  # smooth moves whose optimisation failed (stopping moves instead)
-    carries: int = 0  # carries planned so far; the next goes to drop spot carries % count
+    carries: int = 0  # carries planned so far
+    drop_spot: int = 0  # the drop spot of the last carry planned (see _next_drop_spot)
     # A lift blended into its carry: the lift turns into the carry this long into the
     # trajectory (the carry's start), on the same trajectory (None: the carry is planned
     # when the lift ends).
@@ -345,10 +354,34 @@ class PickAndPlaceSupervisor(LeafSystem):
     def vacuum_command_output_port(self):
         return self.GetOutputPort("vacuum_command")
 
-    def drop_q(self, carry: int = 0) -> np.ndarray:
-        """The joint pose over the drop bin for the given carry (counted from 0), at its
-        drop spot; also a pose clear of the camera's view."""
-        return self._drop_qs[carry % len(self._drop_qs)].copy()
+    def drop_q(self, spot: int = 0) -> np.ndarray:
+        """The joint pose over the given drop spot (counted from 0, modulo the spots);
+        also a pose clear of the camera's view."""
+        return self._drop_qs[spot % len(self._drop_qs)].copy()
+
+    def _next_drop_spot(self, context: Context, plan: _Plan, *, held: int | None) -> int:
+        """The drop spot for the next carry: the one over the lowest pile in the drop
+        bin (the highest object within _PILE_RADIUS_M of the spot, in the planning
+        model), taking the spots in turn (from carries % count) among equal piles."""
+        count = len(self._drop_qs)
+        order = [(plan.carries + k) % count for k in range(count)]
+        if count == 1:
+            return order[0]
+        self._sync_planning_context(context, self._poses.Eval(context))
+        floor = self._drop_bin.point_above_centre(0.0)[2]
+        piles = {spot: floor for spot in order}
+        for index, body in self._objects.items():
+            X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
+            if index == held or not self._drop_bin.contains(X_WB.translation()):
+                continue
+            top = max(float(np.max(box_corners(X_WB @ X_BG, half)[:, 2]))
+                      for X_BG, half in self._cached_boxes(body))
+            for spot in order:
+                if np.linalg.norm(X_WB.translation()[:2] - self._drop_points[spot][:2]) \
+                        <= _PILE_RADIUS_M:
+                    piles[spot] = max(piles[spot], top)
+        lowest = min(piles.values())
+        return next(spot for spot in order if piles[spot] <= lowest + _PILE_TIE_M)
 
     def attempts(self, context: Context) -> list[dict]:
         """Every attempt so far: start and end time, target, object, outcome.
@@ -463,8 +496,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             if lift is None:  # Let go where it is, and back away.
                 plan = self._timed(plan, start)
                 return self._retreat(context, plan, t, outcome="unreachable")
-            blended = self._plan_lift_into_carry(context, lift, held=sealed_on,
-                                                 carry=plan.carries)
+            spot = self._next_drop_spot(context, plan, held=sealed_on)
+            blended = self._plan_lift_into_carry(context, lift, held=sealed_on, spot=spot)
             if blended is None:  # The carry is planned once the lift has stopped.
                 lift = retime_path(lift, self._limits, method=config.line_retime)
                 plan = self._timed(plan, start)
@@ -472,7 +505,7 @@ class PickAndPlaceSupervisor(LeafSystem):
             trajectory, carry_at = blended
             plan = self._begin(self._timed(plan, start), t, mode="lift",
                                trajectory=trajectory, carry_at=carry_at,
-                               carries=plan.carries + 1)
+                               carries=plan.carries + 1, drop_spot=spot)
             return dataclasses.replace(plan, attempt=dict(plan.attempt or {},
                                                           lift_into_carry=True))
         if (plan.mode in ("lift", "carry") and sealed_on is None and not plan.lost
@@ -492,11 +525,12 @@ class PickAndPlaceSupervisor(LeafSystem):
         if plan.mode == "lift" and finished:
             start = time.perf_counter()
             held = None if plan.lost else plan.target_body
-            carry = self._plan_carry(context, self._hold_q(plan, t), held=held,
-                                     carry=plan.carries)
+            spot = self._next_drop_spot(context, plan, held=held)
+            carry = self._plan_carry(context, self._hold_q(plan, t), held=held, spot=spot)
             plan = self._timed(plan, start, move=carry)
             return self._begin(plan, t, mode="carry", trajectory=carry.trajectory,
-                               prepared=None, prepare_tried=False, carries=plan.carries + 1)
+                               prepared=None, prepare_tried=False, carries=plan.carries + 1,
+                               drop_spot=spot)
         if plan.mode == "carry":
             if not plan.prepare_tried and self._may_capture_now(context, plan, finished):
                 plan = self._prepare_next(context, plan, t)
@@ -691,7 +725,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._sync_planning_context(context, poses)
         if held in self._objects:  # On its way to the drop bin, out of every path.
             self._plant.SetFreeBodyPose(self._planning_context, self._objects[held], _PARKED)
-        picked = self._select(usable, self.drop_q(plan.carries - 1))  # Where this carry ends.
+        picked = self._select(usable, self.drop_q(plan.drop_spot))  # Where this carry ends.
         plan = self._timed(plan, start, move=picked[1] if picked else None, own=False)
         if picked is None:
             return plan
@@ -885,7 +919,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         samples = max(10, int(trajectory.end_time() / 0.02))
         return first_collision(self._plant, self._planning_context, trajectory,
                                robot=self._robot, samples=samples, ignore_bodies=ignore,
-                               attached=attached, distances=self._ik.distances) is not None
+                               attached=attached, distances=self._ik.distances,
+                               allow_start_contacts=bool(attached)) is not None
 
     def _plan_lift(self, context: Context, plan: _Plan, t: float
                    ) -> PiecewisePolynomial | None:
@@ -932,14 +967,15 @@ class PickAndPlaceSupervisor(LeafSystem):
         return lift
 
     def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,
-                    held: int | None, carry: int = 0) -> SmoothMove:
-        """The joint move to the drop pose of the given carry (:meth:`drop_q`); through
+                    held: int | None, spot: int = 0) -> SmoothMove:
+        """The joint move to the pose over the given drop spot (:meth:`drop_q`); through
         an upright cup first if it is tilted.
 
-        Checked for collisions with the held object on the cup (as it hangs now); if
-        it would hit something, through a pose higher above the lift's end; if that
-        collides too, the move that stops at the upright pose, unchecked (the move of
-        old, over the clutter and the walls), counted as a fallback.
+        Checked for collisions with the held object on the cup (as it hangs now; what
+        touches it as it leaves the clutter is let be); if it would hit something,
+        through a pose higher above the lift's end; if that collides too, over the top
+        (:meth:`_carry_over_the_top`); where the arm cannot go higher either, the move
+        that stops at the upright pose, unchecked, counted as a fallback.
         """
         via = []
         X_WT = self._tip_pose(q_lifted)
@@ -951,7 +987,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                 via = [upright.q]
         self._sync_planning_context(context, self._poses.Eval(context))
         attached = self._attached(context, held)
-        q_drop = self.drop_q(carry)
+        q_drop = self.drop_q(spot)
         move = self._move(q_lifted, q_drop, via=via, ignore=(), attached=attached)
         if move is None:
             higher = self._ik.solve(self._planning_context,
@@ -962,12 +998,71 @@ class PickAndPlaceSupervisor(LeafSystem):
                 move = self._move(q_lifted, q_drop, via=[*via, higher.q], ignore=(),
                                   attached=attached)
         if move is None:
+            move = self._carry_over_the_top(q_lifted, q_drop, attached=attached, held=held)
+        if move is None:
             move = SmoothMove(plan_joint_move(q_lifted, q_drop, limits=self._limits,
                                               via=via), "fallback")
         return move
 
+    def _carry_over_the_top(self, q_lifted: np.ndarray, q_drop: np.ndarray, *,
+                            attached: Sequence[Attached], held: int | None
+                            ) -> SmoothMove | None:
+        """The carry of last resort before an unchecked one: up from the lift's end until
+        the held object's lowest point clears the tote's rim and every other object in
+        it by _BLEND_CLEARANCE_M, across to over the drop pose, as high over the drop bin
+        and its pile, and down onto the drop pose, stopping at each corner (each corner
+        as high as the arm reaches, if lower). Where the arm cannot reach that high
+        above the lift's end, the first corner is also tried a little toward the arm's
+        base and toward the drop pose (_OVER_SHIFTS_M), where it reaches higher. The
+        first route clear of collisions is taken; if none is, the first is used anyway,
+        as a fallback, being the least likely to hit anything; None when no corner can
+        be reached."""
+        # How far the held object reaches below the tip with the cup pointing down.
+        hang = max([0.0] + [float(np.max(box_corners(a.X_FB @ X_BG, half)[:, 2]))
+                            for a in attached for X_BG, half in self._cached_boxes(a.body)])
+        p_lift = self._tip_pose(q_lifted).translation()
+        p_drop = self._tip_pose(q_drop).translation()
+        wanted = {region: self._top_of(region, held=held) + _BLEND_CLEARANCE_M + hang
+                  for region in (self._tote, self._drop_bin)}
+        across = self._highest_down_pose(p_drop, wanted[self._drop_bin], p_drop[2] + 0.01,
+                                         q_seed=q_drop)
+        toward = [-p_lift[:2], p_drop[:2] - p_lift[:2]]  # The arm's base, the drop pose.
+        toward = [u / np.linalg.norm(u) for u in toward if np.linalg.norm(u) > 1e-6]
+        shifts = [np.zeros(2)] + [d * u for d in _OVER_SHIFTS_M for u in toward]
+        first = None
+        for shift in shifts:
+            shifted = bool(np.any(shift))  # A shifted corner may be no higher.
+            up = self._highest_down_pose(p_lift[:2] + shift, wanted[self._tote],
+                                         p_lift[2] + (0.0 if shifted else 0.01),
+                                         q_seed=q_lifted)
+            corners = [q for q in (up, across) if q is not None]
+            if not corners or (up is None and shifted):
+                continue
+            trajectory = plan_joint_move(q_lifted, q_drop, limits=self._limits, via=corners)
+            if not self._collides(trajectory, (), attached):
+                return SmoothMove(trajectory, "over")
+            first = first or SmoothMove(trajectory, "fallback")
+            if up is not None and self._tip_pose(up).translation()[2] >= \
+                    wanted[self._tote] - 1e-6:
+                break  # As high as wanted, and still not clear: shifting will not help.
+        return first
+
+    def _highest_down_pose(self, p_xy: np.ndarray, wanted_z: float, lowest_z: float, *,
+                           q_seed: np.ndarray) -> np.ndarray | None:
+        """The arm pose with the cup pointing down over the point p_xy at wanted_z, or
+        as high as the arm reaches on the way down to lowest_z (2 cm steps, lowest_z
+        last); None if none is, or wanted_z is below lowest_z."""
+        if wanted_z < lowest_z:
+            return None
+        for height in [*np.arange(wanted_z, lowest_z, -0.02), lowest_z]:
+            solution = self._ik.solve(self._planning_context, p_WS=[*p_xy[:2], height],
+                                      z_W=_DOWN, q_seed=q_seed, check_collisions=False)
+            if solution.success:
+                return solution.q
+        return None
+
     def _plan_lift_into_carry(self, context: Context, lift: PiecewisePolynomial, *,
-                              held: int | None, carry: int = 0
+                              held: int | None, spot: int = 0
                               ) -> tuple[PiecewisePolynomial, float] | None:
         """(the lift flowing into the carry as one move, when the carry starts in it),
         planned when the lift starts, with the held object as it sits on the cup now;
@@ -1008,7 +1103,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         if s_clear is None:
             return None
         return plan_path_into_line(
-            self._plant, self._planning_context, lift, s_clear, self.drop_q(carry),
+            self._plant, self._planning_context, lift, s_clear, self.drop_q(spot),
             robot=self._robot, limits=self._limits, attached=attached,
             distances=self._ik.distances, joins=joins, grid=_BLEND_GRID,
             sample_rad=_BLEND_SAMPLE_RAD, q_from=q_from)
@@ -1018,16 +1113,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         """The first knot of the lift path q(s) from which on the cup and the held object
         (as attached) stay _BLEND_CLEARANCE_M above the tote's rim and the other objects
         in the tote (the planning model's poses); None if the lift never gets there."""
-        top = self._tote.point_above_centre(0.0)[2]
-        for index, body in self._objects.items():
-            if index == held:
-                continue
-            X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
-            if not self._tote.contains(X_WB.translation()):
-                continue
-            for X_BG, half in self._cached_boxes(body):
-                top = max(top, float(np.max(box_corners(X_WB @ X_BG, half)[:, 2])))
-        top += _BLEND_CLEARANCE_M
+        top = self._top_of(self._tote, held=held) + _BLEND_CLEARANCE_M
         held_boxes = [(a.X_FB @ X_BG, half) for a in attached
                       for X_BG, half in self._cached_boxes(a.body)]
         clear = None
@@ -1040,6 +1126,18 @@ class PickAndPlaceSupervisor(LeafSystem):
                 break
             clear = float(s)
         return clear
+
+    def _top_of(self, *regions: BinRegion, held: int | None) -> float:
+        """The height of the highest of the regions' rims and of the objects in them
+        other than ``held`` (bounding boxes, the planning model's poses)."""
+        top = max(region.point_above_centre(0.0)[2] for region in regions)
+        for index, body in self._objects.items():
+            X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
+            if index == held or not any(r.contains(X_WB.translation()) for r in regions):
+                continue
+            for X_BG, half in self._cached_boxes(body):
+                top = max(top, float(np.max(box_corners(X_WB @ X_BG, half)[:, 2])))
+        return top
 
     def _cached_boxes(self, body: RigidBody) -> list[tuple[RigidTransform, np.ndarray]]:
         """:meth:`_body_boxes`, computed once per body."""
@@ -1174,6 +1272,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         config = self._config
         points = self._drop_bin.drop_points(config.drop_spots, config.drop_height_m,
                                             spread=config.drop_spread)
+        self._drop_points = points
         self._plant.SetPositions(self._planning_context, self._robot, self._home_q)
         poses = []
         for p_W in points:

@@ -706,7 +706,8 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
                     ignore_bodies: Sequence[RigidBody] = (), min_distance: float = 0.0,
                     attached: Sequence[Attached] = (),
                     distances: RobotDistances | None = None,
-                    window: tuple[float, float] | None = None) -> float | None:
+                    window: tuple[float, float] | None = None,
+                    allow_start_contacts: bool = False) -> float | None:
     """The first of ``samples`` evenly spaced times at which the robot is in collision
     (over the whole trajectory, or over the ``window`` (start, end) of its times).
 
@@ -717,7 +718,9 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
     checked as part of the robot against everything but the robot. The context's
     robot positions (and attached bodies' poses) are restored afterwards. Returns
     None when every sample is clear. ``distances``: a :class:`RobotDistances` to
-    reuse (its list of pairs is made once).
+    reuse (its list of pairs is made once). ``allow_start_contacts``: an attached
+    body's contacts at the first sample (a neighbour leaning on the held object as it
+    leaves the clutter) are not counted, there or later; every other pair still is.
     """
     distances = distances or RobotDistances(plant, robot)
     ignore = collision_geometries(plant, ignore_bodies)
@@ -725,9 +728,10 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
     q_saved = plant.GetPositions(plant_context, robot).copy()
     X_saved = [plant.GetFreeBodyPose(plant_context, a.body) for a in attached]
     max_distance = max(min_distance, SELF_MIN_DISTANCE_M)
+    allowed: set[frozenset] = set()
     try:
         span = window or (trajectory.start_time(), trajectory.end_time())
-        for t in np.linspace(span[0], span[1], max(samples, 2)):
+        for k, t in enumerate(np.linspace(span[0], span[1], max(samples, 2))):
             plant.SetPositions(plant_context, robot, trajectory.value(t).ravel())
             for item in attached:
                 plant.SetFreeBodyPose(plant_context, item.body,
@@ -736,8 +740,13 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
             for pair, is_self in distances.pairs(query, max_distance=max_distance,
                                                  ignore_geometries=ignore,
                                                  attached_geometries=held):
-                if pair.distance < (SELF_MIN_DISTANCE_M if is_self else min_distance):
-                    return float(t)
+                if pair.distance >= (SELF_MIN_DISTANCE_M if is_self else min_distance):
+                    continue
+                ends = frozenset((pair.id_A, pair.id_B))
+                if allow_start_contacts and ends & held and (k == 0 or ends in allowed):
+                    allowed.add(ends)
+                    continue
+                return float(t)
     finally:
         plant.SetPositions(plant_context, robot, q_saved)
         for item, X_WB in zip(attached, X_saved, strict=True):

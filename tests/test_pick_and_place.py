@@ -843,3 +843,73 @@ def test_a_delivery_judged_late_is_logged_in_order_and_counted_so(rig):
     assert empty and all(a["outcome"] == "no_candidate" for a in empty)
     assert first["end_s"] <= empty[0]["end_s"] and empty[-1]["end_s"] < first["judged_s"]
     assert supervisor._plan(context).consecutive_failures == len(empty)
+
+
+def _hanging_with_cylinder_1_at(rig, *, tip_z: float, X_W1):
+    """:func:`_hanging_from_the_cup`, with cylinder 1 at X_W1 (a function of the held
+    cylinder's pose); returns (supervisor, context, q, held, the held object attached)."""
+    supervisor, context = _make(rig)
+    q, held = _hanging_from_the_cup(rig, supervisor, context, tip_z=tip_z)
+    poses = list(supervisor.body_poses_input_port().Eval(context))
+    poses[int(rig[1].handles.cylinder_bodies[1].index())] = X_W1(poses[held])
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor._sync_planning_context(context, poses)
+    return supervisor, context, q, held, supervisor._attached(context, held)
+
+
+def test_a_carry_blocked_low_and_higher_goes_over_the_top(rig):
+    _, station = rig
+    plant, robot = station.plant(), station.handles.robot
+    # Cylinder 1 sticking up out of the tote on the way to the drop bin (+y), lying
+    # across the path as high as the object on the cup would pass even 8 cm higher.
+    supervisor, context, q, held, attached = _hanging_with_cylinder_1_at(
+        rig, tip_z=0.16,
+        X_W1=lambda _: RigidTransform(RollPitchYaw(0.0, np.pi / 2, 0.0), [0.30, 0.09, 0.15]))
+
+    def collides(trajectory) -> bool:
+        return first_collision(plant, supervisor._planning_context, trajectory, robot=robot,
+                               samples=300, attached=attached) is not None
+
+    assert collides(plan_joint_move(q, supervisor.drop_q(), limits=supervisor._limits))
+    carry = supervisor._plan_carry(context, q, held=held)
+    assert carry.method == "over"
+    assert not collides(carry.trajectory)
+    np.testing.assert_allclose(carry.trajectory.value(carry.trajectory.end_time()).ravel(),
+                               supervisor.drop_q(), atol=1e-9)
+
+
+def test_a_neighbour_touching_the_held_object_at_the_start_does_not_block_the_carry(rig):
+    _, station = rig
+    plant, robot, handles = station.plant(), station.handles.robot, station.handles
+    spec0, spec1 = handles.cylinders[0], handles.cylinders[1]
+    # Cylinder 1 leaning on the held one (overlapping it by 2 mm), on the side away from
+    # the drop bin.
+    supervisor, context, q, held, attached = _hanging_with_cylinder_1_at(
+        rig, tip_z=0.26, X_W1=lambda X_W0: RigidTransform(
+            X_W0.translation() + [0.0, -(spec0.radius + spec1.radius - 0.002), 0.0]))
+    direct = plan_joint_move(q, supervisor.drop_q(), limits=supervisor._limits)
+    assert first_collision(plant, supervisor._planning_context, direct, robot=robot,
+                           samples=100, attached=attached) == 0.0
+    assert first_collision(plant, supervisor._planning_context, direct, robot=robot,
+                           samples=100, attached=attached, allow_start_contacts=True) is None
+    assert supervisor._plan_carry(context, q, held=held).method in ("direct", "toppra")
+
+
+def test_the_next_carry_goes_to_the_spot_over_the_lowest_pile(rig):
+    scenario, station = rig
+    supervisor, context = _make(rig)
+    spec0 = station.handles.cylinders[0]
+    plan = supervisor._plan(context)
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5], [2, 2, 1.0]]))
+    assert supervisor._next_drop_spot(context, plan, held=None) == 0  # Empty: in turn.
+    assert supervisor._next_drop_spot(
+        context, dataclasses.replace(plan, carries=5), held=None) == 5 % 4
+    # Cylinder 0 standing in the drop bin under spot 0: the next spot in turn instead.
+    floor = bin_region(scenario.drop_bin).floor_z
+    under_0 = supervisor._drop_points[0]
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [
+        [under_0[0], under_0[1], floor + spec0.length / 2], [2, 2, 1.0]]))
+    assert supervisor._next_drop_spot(context, plan, held=None) == 1
+    # Unless it is the object on its way there.
+    held = int(station.handles.cylinder_bodies[0].index())
+    assert supervisor._next_drop_spot(context, plan, held=held) == 0

@@ -34,7 +34,7 @@ family fails), with the number of images each rests on.
 
 As the detector runs (``candidates``): the first candidate that
 :func:`perception.postprocess.select_candidates` offers from the full-size
-depth (a 20 mm cup, the station's ``min_score`` of 0.05), without and with the
+depth (a 20 mm cup, a ``min_score`` of 0.05: the station's U-net offers from 0.3), without and with the
 seal check (:mod:`perception.seal_check`, the gripper's 20 mm curvature
 limit with the station's margin): the share of images whose first candidate is on a graspable pixel
 (none offered counts as a miss), the share with none, and per family of the
@@ -74,7 +74,8 @@ PAPER_TABLES = {  # Shao & Hu, Tables 2 (no Gaussian) and 3 (Gaussian), by thres
 }
 MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
-MIN_SCORE = 0.05  # the station's detector.min_score
+MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
+# station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
 STATION_SEAL_CHECK = SealCheck(min_radius_m=CURVATURE_MARGIN * 2 * CUP_RADIUS_M)
 
 

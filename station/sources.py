@@ -23,6 +23,8 @@ from station.oracle import OracleCandidates
 
 DETECTOR_SOURCES = ("oracle", "unet", "heuristic")
 MAX_TOP_K = 100  # candidates per capture
+# Each camera-based source's lowest candidate score, where detector.min_score is None.
+MIN_SCORE = {"unet": 0.3, "heuristic": 0.05}
 
 
 @dataclass
@@ -38,7 +40,12 @@ class DetectorConfig:
     weights: str = ""
     top_k: int = 5
     nms_radius_m: float = 0.03
-    min_score: float = 0.05  # on the Gaussian-smoothed map (a U-net probability)
+    # Candidates scoring below this (on the Gaussian-smoothed map) are not offered.
+    # None: the source's own, MIN_SCORE: 0.3 for the U-net, whose map is a probability
+    # (closed loop on mixed, seeds 0-19, its picks scored under 0.3 succeeded 3 of 13
+    # times, 0.3-0.5 5 of 10, 0.5-0.7 7 of 9), and 0.05 for the heuristic, whose score
+    # ranks surfaces (flat, upward, high) rather than giving odds.
+    min_score: float | None = None
     # Skip candidates whose cup footprint, seen in the depth image, is not a surface the
     # lip can seal on (an edge, a thin side, a gap, an obstruction, or a curve tighter
     # than suction.min_radius_of_curvature_factor cup radii).
@@ -84,7 +91,7 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if detector.top_k > MAX_TOP_K:
         raise ConfigProblem("top_k", f"expected at most {MAX_TOP_K} (more candidates than a "
                             f"capture can hold apart), got {detector.top_k}")
-    if detector.nms_radius_m < 0 or not 0 <= detector.min_score <= 1:
+    if detector.nms_radius_m < 0 or not 0 <= min_score_of(detector) <= 1:
         raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
     if not detector.seal_tolerance_m > 0:
         raise ConfigProblem("seal_tolerance_m", f"expected > 0 (m), got "
@@ -139,6 +146,13 @@ def _add_oracle(builder: DiagramBuilder, station, scenario) -> OracleCandidates:
     return oracle
 
 
+def min_score_of(detector: DetectorConfig) -> float:
+    """The lowest score a candidate may have: the configured one, else the source's."""
+    if detector.min_score is not None:
+        return float(detector.min_score)
+    return MIN_SCORE.get(detector.source, 0.0)
+
+
 def _camera_settings(scenario) -> dict:
     """What every camera-based source shares: intrinsics, the workspace box, the cup,
     and the detector section's selection settings."""
@@ -148,7 +162,7 @@ def _camera_settings(scenario) -> dict:
     return {"K": color_camera.core().intrinsics().intrinsic_matrix(),
             "workspace_min_W": workspace_min, "workspace_max_W": workspace_max,
             "cup_radius_m": scenario.suction.cup_diameter / 2, "top_k": config.top_k,
-            "nms_radius_m": config.nms_radius_m, "min_score": config.min_score,
+            "nms_radius_m": config.nms_radius_m, "min_score": min_score_of(config),
             "seal_check": seal_check_of(config, scenario.suction)}
 
 

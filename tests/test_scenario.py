@@ -164,3 +164,15 @@ def test_the_default_source_is_the_unet_as_the_readme_says(write_scenario):
     assert load_scenario(write_scenario("")).detector.source == "unet"
     readme = (REPO / "README.md").read_text()
     assert "`source: unet` (default)" in readme
+
+
+def test_min_score_defaults_per_source_and_a_set_one_wins(write_scenario):
+    from station.sources import MIN_SCORE, min_score_of
+
+    assert min_score_of(load_scenario(CYLINDERS).detector) == MIN_SCORE["unet"] == 0.3
+    heuristic = load_scenario(write_scenario("detector:\n  source: heuristic\n"))
+    assert min_score_of(heuristic.detector) == MIN_SCORE["heuristic"] == 0.05
+    set_one = load_scenario(write_scenario("detector:\n  min_score: 0.7\n", name="set.yaml"))
+    assert min_score_of(set_one.detector) == 0.7
+    message = _error(write_scenario("detector:\n  min_score: 1.5\n", name="bad.yaml"))
+    assert "min_score" in message and "0..1" in message

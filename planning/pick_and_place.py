@@ -24,7 +24,9 @@ until the held object is clear of the tote and the clutter, then one
 Toppra-timed turn onto the direct carry, checked for collisions with the held
 object (:meth:`PickAndPlaceSupervisor._plan_lift_into_carry`); the vacuum vents
 during the carry's last _VENT_LEAD_S, so that the object lets go as the arm
-arrives.
+arrives. A carry that collides low and higher goes over the top
+(:meth:`PickAndPlaceSupervisor._carry_over_the_top`), to the drop spot over the
+lowest pile (:meth:`PickAndPlaceSupervisor._next_drop_spot`).
 """
 
 import dataclasses

@@ -102,6 +102,8 @@ _PILE_TIE_M = 0.01
 # Shifts (m) of the over-the-top carry's first corner toward the arm's base and the drop
 # pose, tried when the arm cannot rise high enough over the lift's end.
 _OVER_SHIFTS_M = (0.04, 0.08)
+# An object counts as not moved since a no-seal while within this (m) of where it was.
+_MOVED_M = 0.01
 
 
 def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
@@ -148,6 +150,10 @@ class PlannerConfig:
     drop_spots: int = 4
     drop_spread: float = 0.5
     suppress_radius_m: float = 0.03  # candidates this close to a failed point are skipped
+    # An object that failed to seal this many times, and has not moved since, is passed
+    # over (a side too thin or tilted for the cup, however the detector rates it); 0:
+    # never.
+    max_no_seals_per_object: int = 2
     seal_wait_s: float = 0.08  # after the seal, before lifting (vacuum builds)
     no_seal_wait_s: float = 0.15  # at the depth limit, how long to wait for a seal
     recapture_wait_s: float = 0.5  # after a capture that found nothing to pick
@@ -225,6 +231,7 @@ class _Plan:
     attempt: dict | None = None
     attempts: tuple = ()
     failed_points: tuple = ()
+    no_seals: tuple = ()  # (body index, its position then) of each no-seal
     consecutive_failures: int = 0
     done_reason: str | None = None
     prepared: dict | None = None  # the next pick, captured and planned during the carry
@@ -645,7 +652,27 @@ class PickAndPlaceSupervisor(LeafSystem):
         suppressed = dataclasses.replace(plan, failed_points=plan.failed_points + also_suppress)
         usable = [c for c in candidates if self._tote.contains(c.p_W, margin=0.01)
                   and not self._suppressed(suppressed, c.p_W)]
+        passed_over = self._passed_over(context, plan)
+        if passed_over:
+            usable = [c for c in usable if self._body_at(c.p_W) not in passed_over]
         return plan, candidates, usable
+
+    def _passed_over(self, context: Context, plan: _Plan) -> set[int]:
+        """The objects that failed to seal max_no_seals_per_object times and have not
+        moved (_MOVED_M) since; the planning model synced to the measured poses when
+        there are any."""
+        limit = self._config.max_no_seals_per_object
+        if limit <= 0 or len(plan.no_seals) < limit:
+            return set()
+        poses = self._poses.Eval(context)
+        counts: dict[int, int] = {}
+        for body, p_W in plan.no_seals:
+            if np.linalg.norm(poses[body].translation() - p_W) <= _MOVED_M:
+                counts[body] = counts.get(body, 0) + 1
+        passed = {body for body, count in counts.items() if count >= limit}
+        if passed:
+            self._sync_planning_context(context, poses)
+        return passed
 
     def _select(self, usable: list[SuctionCandidate], q_now: np.ndarray):
         """(candidate, approach, descend, body) of the first usable candidate with a
@@ -1221,6 +1248,10 @@ class PickAndPlaceSupervisor(LeafSystem):
         move = self._move(q_now, self.drop_q(plan.carries), via=via, ignore=None).trajectory
         failed = plan.failed_points + ((plan.target.p_W,) if plan.target is not None else ())
         plan = dataclasses.replace(plan, failed_points=failed)
+        if outcome == "no_seal" and plan.target_body in self._objects:
+            p_WO = self._poses.Eval(context)[plan.target_body].translation().copy()
+            plan = dataclasses.replace(plan, no_seals=plan.no_seals + ((plan.target_body,
+                                                                         p_WO),))
         plan = self._finish_attempt(plan, t, outcome=outcome, mode="retreat")
         return self._begin(plan, t, mode="retreat", trajectory=move, vacuum=0.0)
 

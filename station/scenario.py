@@ -358,6 +358,9 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
                 "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
+    if planner.max_no_seals_per_object < 0:
+        raise ConfigProblem("max_no_seals_per_object",
+                            f"expected >= 0 (0: never), got {planner.max_no_seals_per_object}")
     at_least_one("drop_spots", planner.drop_spots)
     _at_most("drop_spots", planner.drop_spots, MAX_DROP_SPOTS,
              why="each is an IK solve when the station is built")

@@ -913,3 +913,40 @@ def test_the_next_carry_goes_to_the_spot_over_the_lowest_pile(rig):
     # Unless it is the object on its way there.
     held = int(station.handles.cylinder_bodies[0].index())
     assert supervisor._next_drop_spot(context, plan, held=held) == 0
+
+
+def _no_seal_at(supervisor, context, candidate) -> str:
+    """Offers one candidate until the supervisor has logged another attempt; its outcome."""
+    before = len(supervisor.attempts(context))
+    supervisor.candidates_input_port().FixValue(context, [candidate])
+    t = context.get_time()
+    while len(supervisor.attempts(context)) == before and t < START + 60.0:
+        t = round(t + 0.01, 6)
+        context.SetTime(t)
+        supervisor.ExecuteForcedEvents(context)
+    return supervisor.attempts(context)[-1]["outcome"]
+
+
+@pytest.mark.parametrize("limit, third", [(2, "no_candidate"), (0, "no_seal")])
+def test_an_object_that_failed_to_seal_twice_is_passed_over_until_it_moves(rig, limit, third):
+    scenario, station = rig
+    config = dataclasses.replace(scenario.planner, max_no_seals_per_object=limit,
+                                 suppress_radius_m=0.005)
+    supervisor = _make_supervisor(rig, config=config)
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
+    poses, top = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    context.SetTime(START)
+    spec = station.handles.cylinders[0]
+    # Never sealing, each time at a new point on the top face (past the suppress radius).
+    points = [top.p_W + [dx, 0.0, 0.0] for dx in (-0.5 * spec.radius, 0.0, 0.5 * spec.radius)]
+    outcomes = [_no_seal_at(supervisor, context, SuctionCandidate(p_W=p, n_W=[0, 0, 1],
+                                                                   score=1.0))
+                for p in points]
+    assert outcomes == ["no_seal", "no_seal", third]
+    if limit:  # Moved 2 cm: tried again.
+        moved = _poses(rig, [[0.30, 0.02, FLOOR_Z + spec.length / 2], [2.0, 2.0, 0.5]])
+        supervisor.body_poses_input_port().FixValue(context, moved)
+        again = SuctionCandidate(p_W=top.p_W + [0.0, 0.02, 0.0], n_W=[0, 0, 1], score=1.0)
+        assert _no_seal_at(supervisor, context, again) == "no_seal"

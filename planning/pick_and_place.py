@@ -379,15 +379,9 @@ class PickAndPlaceSupervisor(LeafSystem):
         self._sync_planning_context(context, self._poses.Eval(context))
         floor = self._drop_bin.point_above_centre(0.0)[2]
         piles = {spot: floor for spot in order}
-        for index, body in self._objects.items():
-            X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
-            if index == held or not self._drop_bin.contains(X_WB.translation()):
-                continue
-            top = max(float(np.max(box_corners(X_WB @ X_BG, half)[:, 2]))
-                      for X_BG, half in self._cached_boxes(body))
+        for p_WB, top in self._object_tops(self._drop_bin, held=held):
             for spot in order:
-                if np.linalg.norm(X_WB.translation()[:2] - self._drop_points[spot][:2]) \
-                        <= _PILE_RADIUS_M:
+                if np.linalg.norm(p_WB[:2] - self._drop_points[spot][:2]) <= _PILE_RADIUS_M:
                     piles[spot] = max(piles[spot], top)
         lowest = min(piles.values())
         return next(spot for spot in order if piles[spot] <= lowest + _PILE_TIE_M)
@@ -1070,7 +1064,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             trajectory = plan_joint_move(q_lifted, q_drop, limits=self._limits, via=corners)
             if not self._collides(trajectory, (), attached):
                 return SmoothMove(trajectory, "over")
-            first = first or SmoothMove(trajectory, "fallback")
+            if first is None:
+                first = SmoothMove(trajectory, "fallback")
             if up is not None and self._tip_pose(up).translation()[2] >= \
                     wanted[self._tote] - 1e-6:
                 break  # As high as wanted, and still not clear: shifting will not help.
@@ -1159,14 +1154,19 @@ class PickAndPlaceSupervisor(LeafSystem):
     def _top_of(self, *regions: BinRegion, held: int | None) -> float:
         """The height of the highest of the regions' rims and of the objects in them
         other than ``held`` (bounding boxes, the planning model's poses)."""
-        top = max(region.point_above_centre(0.0)[2] for region in regions)
+        rims = [region.point_above_centre(0.0)[2] for region in regions]
+        return max(rims + [top for _, top in self._object_tops(*regions, held=held)])
+
+    def _object_tops(self, *regions: BinRegion, held: int | None):
+        """(origin, height of the highest bounding-box corner) of each object in the
+        regions other than ``held``, from the planning model's poses."""
         for index, body in self._objects.items():
             X_WB = self._plant.GetFreeBodyPose(self._planning_context, body)
             if index == held or not any(r.contains(X_WB.translation()) for r in regions):
                 continue
-            for X_BG, half in self._cached_boxes(body):
-                top = max(top, float(np.max(box_corners(X_WB @ X_BG, half)[:, 2])))
-        return top
+            p_WB = X_WB.translation()
+            yield p_WB, max((float(np.max(box_corners(X_WB @ X_BG, half)[:, 2]))
+                             for X_BG, half in self._cached_boxes(body)), default=p_WB[2])
 
     def _cached_boxes(self, body: RigidBody) -> list[tuple[RigidTransform, np.ndarray]]:
         """:meth:`_body_boxes`, computed once per body."""

@@ -34,11 +34,16 @@ family fails), with the number of images each rests on.
 
 As the detector runs (``candidates``): the first candidate that
 :func:`perception.postprocess.select_candidates` offers from the full-size
-depth (a 20 mm cup, a ``min_score`` of 0.05: the station's U-net offers from 0.3), without and with the
-seal check (:mod:`perception.seal_check`, the gripper's 20 mm curvature
-limit with the station's margin): the share of images whose first candidate is on a graspable pixel
-(none offered counts as a miss), the share with none, and per family of the
-object it lands on.
+depth (a 20 mm cup, a ``min_score`` of 0.05: the station's U-net offers from
+0.3), without and with the seal check (:mod:`perception.seal_check`, the
+gripper's 20 mm curvature limit with the station's margin): the share of
+images whose first candidate is on a graspable pixel (none offered counts as
+a miss), the share with none, and per family of the object it lands on.
+
+With several dataset directories, ``datasets`` scores each one on its own too:
+top-1 and precision at 0.98 with the Gaussian, and the first candidate with the
+seal check. Scored on sets of one object family each (``station.datagen.dataset
+--families NAME``), these are the per-family figures of scenes of that family.
 """
 
 import argparse
@@ -195,7 +200,7 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
                           "family_of_body": _families_of_bodies(scene),
-                          "label": scene["label"]})
+                          "label": scene["label"], "dataset": str(data_dir)})
     return np.stack(xs), np.stack(masks), families, views
 
 
@@ -253,6 +258,24 @@ def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray
     return result
 
 
+def dataset_scores(prob: np.ndarray, gaussian_maps: np.ndarray, masks: np.ndarray,
+                   views: list[dict]) -> dict:
+    """Per dataset directory: top-1 and precision at 0.98 with the Gaussian, and the first
+    candidate with the seal check, on that directory's images alone."""
+    result = {}
+    for name in dict.fromkeys(view["dataset"] for view in views):
+        mine = np.array([view["dataset"] == name for view in views])
+        picked = [view for view, keep in zip(views, mine, strict=True) if keep]
+        candidates = candidate_scores(prob[mine], picked, STATION_SEAL_CHECK)
+        result[name] = {"images": int(mine.sum()),
+                        "top1": top1_precision(gaussian_maps[mine], masks[mine]),
+                        "precision_0.98": threshold_precision(gaussian_maps[mine], masks[mine],
+                                                              0.98)["per_image"],
+                        "candidate_top1": candidates["top1"],
+                        "candidate_empty": candidates["empty"]}
+    return result
+
+
 def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size: int = 8,
              splits: tuple[str, ...] = ("test",)) -> dict:
     """Scores every weights file on the test split (or ``splits``: "all" of a dataset no
@@ -275,6 +298,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
                        "width": model.width, "points": key[1], "meta": meta,
                        "images": len(x), **score_maps(prob, masks),
                        "families": family_scores(gaussian_maps, masks, families),
+                       "datasets": dataset_scores(prob, gaussian_maps, masks, views),
                        "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
@@ -355,6 +379,21 @@ def markdown_report(report: dict) -> str:
                                  for n, f in c["families"].items())
                 lines.append(f"| {head} | {title} | {_fmt(c['top1'])} ({c['empty']:.2f}) "
                              f"| {fams} |")
+    if models and len(models[0].get("datasets", {})) > 1:
+        lines += ["", "## Per dataset (with the Gaussian)", "",
+                  "Each directory's images alone: top-1, precision at 0.98, and the first "
+                  "candidate with the seal check (in brackets the share with none).", "",
+                  "| dataset | images | " + " | ".join(
+                      f"{h}: top-1 | precision 0.98 | candidate" for h in heads) + " |",
+                  "|---" * (2 + 3 * len(heads)) + "|"]
+        for name in models[0]["datasets"]:
+            cells = []
+            for m in models:
+                d = m["datasets"][name]
+                cells += [_fmt(d["top1"]), _fmt(d["precision_0.98"]),
+                          f"{_fmt(d['candidate_top1'])} ({d['candidate_empty']:.2f})"]
+            lines.append(f"| {Path(name).name} | {models[0]['datasets'][name]['images']} | "
+                         + " | ".join(cells) + " |")
     lines += ["", "Precision-recall curves: `pr_curves.png`.", ""]
     return "\n".join(lines)
 

@@ -221,3 +221,48 @@ def test_the_snapshot_keeps_relative_mesh_files_found(tmp_path):
     shutil.rmtree(folder)
     snapshot = dataset_module.load_scenario(out / "scenario.yaml")
     assert Path(snapshot.clutter.families[0].file) == (out / "meshes" / "widget.obj").resolve()
+
+
+def test_select_families_keeps_the_named_families_with_new_shares():
+    household = dataset_module.load_scenario(REPO / "scenarios" / "household.yaml")
+    chosen = dataset_module.select_families(household, ["ellipsoid=3", "box"])
+    assert [(f.family, f.share) for f in chosen.clutter.families] == [("box", 3.0),
+                                                                      ("ellipsoid", 3.0)]
+    assert len(household.clutter.families) == 6  # the scenario itself is left as it was
+    for bad, words in (["cone"], "'cone'"), (["box=0"], "share > 0"), (["box=x"], "box=x"):
+        with pytest.raises(PerceptionError, match=words) as error:
+            dataset_module.select_families(household, bad)
+        assert error.value.key == "--families"
+
+
+def test_a_dataset_of_chosen_families_snapshots_them_and_resumes_only_with_them(
+        tiny_scenario, tmp_path):
+    two_families = tmp_path / "two.yaml"
+    two_families.write_text(tiny_scenario.read_text().replace(
+        "settle_time: 1.0", "settle_time: 1.0\n  families:\n  - family: box\n"
+        "    size_range: [0.03, 0.05]\n  - family: cylinder"))
+    out = tmp_path / "one_family"
+    generate_dataset(scenario_path=two_families, out=out, scenes=1, seed=SEED,
+                     families=["cylinder=2"])
+    snapshot = dataset_module.load_scenario(out / "scenario.yaml")
+    assert [(f.family, f.share) for f in snapshot.clutter.families] == [("cylinder", 2.0)]
+    assert snapshot.clutter.count == 4 and snapshot.camera.config.width == WIDTH
+    assert json.loads((out / "index.json").read_text())["families"] == ["cylinder=2"]
+    assert load_scene(out, read_index(out)[0])["rgb"].shape == (HEIGHT, WIDTH, 3)
+    with pytest.raises(PerceptionError, match="same --families"):
+        generate_dataset(scenario_path=two_families, out=out, scenes=2, seed=SEED)
+    cylinders = dataset_module.load_scenario(tiny_scenario)  # no families: its own cylinders
+    assert dataset_module.select_families(cylinders, ["cylinder"]).clutter.count == 4
+    with pytest.raises(PerceptionError, match="'box'"):
+        dataset_module.select_families(cylinders, ["box"])
+
+
+def test_the_families_snapshot_keeps_a_mesh_file_relative(tmp_path):
+    folder = tmp_path / "user"
+    (folder / "meshes").mkdir(parents=True)
+    shutil.copy(REPO / "scenarios" / "meshes" / "widget.obj", folder / "meshes" / "widget.obj")
+    scenario_path = folder / "parts.yaml"
+    scenario_path.write_text((REPO / "scenarios" / "mesh_parts.yaml").read_text())
+    text = dataset_module._selected_snapshot_text(scenario_path, ["mesh"])
+    body = text.split("\n", 1)[1]  # below the header comment naming the source
+    assert "file: meshes/widget.obj" in body and str(tmp_path) not in body

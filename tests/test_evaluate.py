@@ -164,3 +164,23 @@ def test_the_first_candidate_is_scored_with_and_without_the_seal_check():
     assert unchecked["top1"] == 0.0 and checked["top1"] == 1.0
     assert checked["families"] == {"box": {"top1_landing": 1.0, "images": 1}}
     assert checked["empty"] == 0.0
+
+
+def test_each_dataset_is_also_scored_on_its_own(tmp_path):
+    first = write_synthetic_dataset(tmp_path / "first", n_scenes=2, seed=3,
+                                    splits=["test", "test"])
+    second = write_synthetic_dataset(tmp_path / "second", n_scenes=3, seed=4,
+                                     splits=["test", "test", "test"])
+    grey = tmp_path / "grey.pt"
+    save_weights(make_red_threshold_model(6, gain=-20.0), grey, mode="rgbpoints")
+    pooled = evaluate(data=[str(first), str(second)], weights=[str(grey)],
+                      out=str(tmp_path / "both"))
+    per_dataset = pooled["models"][0]["datasets"]
+    assert [v["images"] for v in per_dataset.values()] == [2, 3]
+    for data in (first, second):
+        alone = evaluate(data=str(data), weights=[str(grey)], out=str(tmp_path / "alone"))
+        mine = per_dataset[str(data)]
+        assert mine["top1"] == alone["models"][0]["gaussian"]["top1"]
+        assert mine["candidate_top1"] == alone["models"][0]["candidates"]["seal_check"]["top1"]
+    assert "Per dataset" in (tmp_path / "both" / "metrics.md").read_text()
+    assert "Per dataset" not in (tmp_path / "alone" / "metrics.md").read_text()

@@ -1,7 +1,11 @@
 """Synthetic RGB-D dataset with graspable-region labels from the station itself.
 
     python -m station.datagen.dataset --scenario scenarios/cylinders.yaml --out DIR
-        --scenes N [--seed S] [--workers W]
+        --scenes N [--seed S] [--workers W] [--families NAME[=SHARE] ...]
+
+``--families`` keeps only the named clutter families of the scenario (every entry
+of that family), each with a new share where one is given: a set of one family's
+scenes to score a detector on, or more of the families a model is weak on.
 
 Each scene is the scenario's clutter, sampled afresh and dropped and settled by
 physics, seen by the station's camera with its pose jittered, the light and
@@ -13,7 +17,8 @@ trained on (:mod:`station.datagen.labels`, ``--labels analytic``).
 
 Output (the format a detector trains on):
 
-- ``DIR/scenario.yaml``: the scenario the scenes were made from.
+- ``DIR/scenario.yaml``: the scenario the scenes were made from (with
+  ``--families``, the selected scenario written out in full).
 - ``DIR/index.json``: ``{"version": 1, "scenario": ..., "seed": S, "scenes":
   [{"id": "scene_00000", "file": "scene_00000.npz", "split": "train"}, ...]}``;
   the split (80/10/10) is a seeded draw per scene.
@@ -58,6 +63,7 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.schema import Transform
+from pydrake.common.yaml import yaml_dump_typed
 from pydrake.geometry import LightParameter, MakeRenderEngineVtk, Rgba
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.analysis import Simulator
@@ -129,6 +135,61 @@ def scene_split(seed: int, index: int) -> str:
 def label_params(scenario: Scenario) -> LabelParams:
     """Label parameters from the scenario's suction section (labels follow the gripper)."""
     return LabelParams.from_suction(scenario.suction)
+
+
+def select_families(scenario: Scenario, choices: list[str]) -> Scenario:
+    """A copy of the scenario whose clutter keeps only the chosen families.
+
+    Each choice is ``NAME`` (every entry of that family, shares kept) or
+    ``NAME=SHARE`` (every entry of that family, each with that share).
+
+    Raises:
+        PerceptionError: a malformed choice, or a family the scenario does not have.
+    """
+    if not scenario.clutter.families:  # The clutter's own cylinders: one family, kept.
+        for choice in choices:
+            if choice.partition("=")[0] != "cylinder":
+                raise PerceptionError(f"expected a family of the scenario's clutter "
+                                      f"(cylinder), got {choice!r}", key="--families")
+        return copy.deepcopy(scenario)
+    present = [family.family for family in scenario.clutter.families]
+    shares: dict[str, float | None] = {}
+    for choice in choices:
+        name, _, share_text = choice.partition("=")
+        if name not in present:
+            raise PerceptionError(f"expected a family of the scenario's clutter "
+                                  f"({', '.join(dict.fromkeys(present))}), got {name!r}",
+                                  key="--families")
+        share = None
+        if share_text:
+            try:
+                share = float(share_text)
+            except ValueError:
+                share = math.nan
+            if not math.isfinite(share) or share <= 0:
+                raise PerceptionError(f"expected NAME=SHARE with a share > 0, got {choice!r}",
+                                      key="--families")
+        shares[name] = share
+    selected = copy.deepcopy(scenario)
+    selected.clutter.families = [family for family in selected.clutter.families
+                                 if family.family in shares]
+    for family in selected.clutter.families:
+        if shares[family.family] is not None:
+            family.share = shares[family.family]
+    return selected
+
+
+def _selected_snapshot_text(scenario_path: Path, families: list[str]) -> str:
+    """The scenario file with only the chosen families, written out in full; a mesh file
+    beside the scenario keeps its relative name (the dataset holds a copy there)."""
+    selected = select_families(load_scenario(scenario_path), families)
+    validate_scenario(selected, path=str(scenario_path))
+    folder = scenario_path.resolve().parent
+    for family in selected.clutter.families:
+        if family.file and Path(family.file).resolve().is_relative_to(folder):
+            family.file = str(Path(family.file).resolve().relative_to(folder))
+    return (f"# {scenario_path} with --families {' '.join(families)}\n"
+            + yaml_dump_typed(selected))
 
 
 # ---------------------------------------------------------------------------
@@ -401,12 +462,15 @@ class SceneStats:
 
 def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int, seed: int,
                      workers: int = 1, progress: Callable[[int, int, float], None] | None = None,
-                     note: Callable[[str], None] | None = None, labels: str = "physics") -> dict:
+                     note: Callable[[str], None] | None = None, labels: str = "physics",
+                     families: list[str] | None = None) -> dict:
     """Generates (or completes) a dataset; returns a summary of what this run made.
 
     The scenario is copied to ``out/scenario.yaml`` when the dataset begins, and
     every scene, resumed ones included, is made from that copy: later edits to
     the scenario file do not mix into the dataset (``note`` is told of them).
+    ``families`` (``NAME`` or ``NAME=SHARE``) keeps only those clutter families
+    (:func:`select_families`); the copy is then the selected scenario.
 
     Raises:
         PerceptionError / ScenarioError: bad arguments, a bad scenario, or an
@@ -424,9 +488,11 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
     if out.exists() and not out.is_dir():
         raise PerceptionError("expected a directory for the dataset", path=str(out))
     out.mkdir(parents=True, exist_ok=True)
-    _check_existing_index(out, scenario=str(scenario_path), seed=seed)
+    families = list(families or [])
+    _check_existing_index(out, scenario=str(scenario_path), seed=seed, families=families)
     snapshot = out / SCENARIO_SNAPSHOT
-    text = Path(scenario_path).read_text()
+    text = (_selected_snapshot_text(Path(scenario_path), families) if families
+            else Path(scenario_path).read_text())
     if snapshot.is_file():
         base = load_scenario(snapshot)
         if snapshot.read_text() != text and note:
@@ -439,14 +505,15 @@ def generate_dataset(*, scenario_path: str | Path, out: str | Path, scenes: int,
 
     done = {i for i in range(scenes) if scene_complete(out / f"{scene_id(i)}.npz")}
     todo = [i for i in range(scenes) if i not in done]
-    _write_index(out, scenario=str(scenario_path), seed=seed, indices=done)
+    _write_index(out, scenario=str(scenario_path), seed=seed, indices=done, families=families)
     stats: list[SceneStats] = []
     start = time.perf_counter()
 
     def finished(result: SceneStats) -> None:
         stats.append(result)
         done.add(result.index)
-        _write_index(out, scenario=str(scenario_path), seed=seed, indices=done)
+        _write_index(out, scenario=str(scenario_path), seed=seed, indices=done,
+                     families=families)
         if progress:
             progress(len(stats), len(todo), time.perf_counter() - start)
 
@@ -534,7 +601,7 @@ def _work(out: str, seed: int, index: int, labels: str) -> SceneStats:
                            labels=labels)
 
 
-def _check_existing_index(out: Path, *, scenario: str, seed: int) -> None:
+def _check_existing_index(out: Path, *, scenario: str, seed: int, families: list[str]) -> None:
     path = out / "index.json"
     if not path.is_file():
         return
@@ -552,12 +619,19 @@ def _check_existing_index(out: Path, *, scenario: str, seed: int) -> None:
         raise PerceptionError(f"expected the same scenario to resume, got "
                               f"{index.get('scenario')!r} there and --scenario {scenario!r}",
                               path=str(path), key="scenario")
+    if list(index.get("families", [])) != families:
+        raise PerceptionError(f"expected the same --families to resume, got "
+                              f"{index.get('families', [])} there and {families}",
+                              path=str(path), key="families")
 
 
-def _write_index(out: Path, *, scenario: str, seed: int, indices: set[int]) -> None:
+def _write_index(out: Path, *, scenario: str, seed: int, indices: set[int],
+                 families: list[str]) -> None:
     entries = [{"id": scene_id(i), "file": f"{scene_id(i)}.npz", "split": scene_split(seed, i)}
                for i in sorted(indices)]
     index = {"version": FORMAT_VERSION, "scenario": scenario, "seed": seed, "scenes": entries}
+    if families:
+        index["families"] = families
     write_text(out / "index.json", json.dumps(index, indent=1) + "\n")
 
 
@@ -617,11 +691,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--labels", choices=LABEL_METHODS, default="physics",
                         help="physics: the gripper's seal test per pixel, any object family "
                         "(default); analytic: the cylinder-only rule of the shipped model")
+    parser.add_argument("--families", nargs="+", metavar="NAME[=SHARE]",
+                        help="keep only these clutter families of the scenario, each with a "
+                        "new share where given (e.g. ellipsoid=3 capsule=3 box)")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         summary = generate_dataset(scenario_path=args.scenario, out=args.out, scenes=args.scenes,
-                                   labels=args.labels,
+                                   labels=args.labels, families=args.families,
                                    seed=args.seed, workers=args.workers, progress=_ProgressBar(),
                                    note=lambda text: print(f"note: {text}", file=sys.stderr))
     except KeyboardInterrupt:

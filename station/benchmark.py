@@ -1,7 +1,7 @@
 """Benchmark of bin clearing over many episodes, for one or several candidate sources.
 
     python -m station.benchmark scenarios/cylinders.yaml --episodes 20 --seed 0 \
-        --workers 2 [--source unet oracle heuristic] [--out DIR]
+        --workers 2 [--source unet oracle heuristic] [--out DIR] [--keep-episodes]
 
 Episode i runs the scenario with random seed ``seed + i`` (so results do not
 depend on the number of workers), without a replay, in a local process pool or
@@ -10,6 +10,9 @@ runs ``--max-tasks-per-child`` episodes and is then replaced, so that the native
 memory a station build leaves behind does not pile up.
 Writes ``DIR/benchmark.json``, ``DIR/benchmark.md`` and ``DIR/benchmark.png``
 (attempt success with its Wilson interval per source, and failure reasons stacked).
+With ``--keep-episodes``, each episode's whole summary (every attempt: its
+target, score, outcome and where a seal was lost) is also kept, as
+``DIR/episodes/<source>/seed_<N>.json``, for a failure to be looked up later.
 Ctrl-C or SIGTERM ends the workers and writes the episodes already finished
 (exit status 130 or 143).
 """
@@ -34,6 +37,7 @@ from station.sources import DETECTOR_SOURCES
 
 MAX_EPISODES = 10_000  # a week of episodes on one machine; split bigger studies
 BENCHMARK_FILES = ("benchmark.json", "benchmark.md", "benchmark.png")
+EPISODES_DIR = "episodes"
 
 
 def run_episode(scenario_path: str, seed: int, source: str | None) -> dict:
@@ -357,11 +361,21 @@ def _prepare_out(out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for name in BENCHMARK_FILES:
             (out / name).unlink(missing_ok=True)
+        for old in (out / EPISODES_DIR).glob("*/seed_*.json"):
+            old.unlink()
         (out / ".write_test").write_bytes(b"")
         (out / ".write_test").unlink()
     except OSError as error:
         raise UserError(f"cannot write the outputs there ({error.strerror or error})",
                         path=str(out), key="--out") from None
+
+
+def write_episode(out: Path, source: str, summary: dict) -> Path:
+    """Keeps one episode's whole summary as ``out/episodes/<source>/seed_<N>.json``."""
+    path = out / EPISODES_DIR / source / f"seed_{summary['seed']}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, (json.dumps(summary, indent=1) + "\n").encode())
+    return path
 
 
 def _episode_row(summary: dict) -> dict:
@@ -408,6 +422,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="run the episodes on a Ray cluster (auto, ray://host:10001, or "
                         "local to start one here) instead of the local pool")
+    parser.add_argument("--keep-episodes", action="store_true",
+                        help="also keep each episode's summary, every attempt included, in "
+                        "OUT/episodes/<source>/seed_<N>.json")
     return parser.parse_args(argv)
 
 
@@ -443,6 +460,8 @@ def main(argv: list[str] | None = None) -> int:
                 ray=args.ray, max_tasks_per_child=args.max_tasks_per_child or None,
                 stop_requested=stop):
             done[index] = summary
+            if args.keep_episodes:
+                write_episode(out, sources[index // len(seeds)], summary)
             print(f"\repisodes {len(done)}/{tasks}  last: seed {summary['seed']} picked "
                   f"{summary['picked']}/{len(summary['objects'])}", end="", file=sys.stderr,
                   flush=True)

@@ -164,3 +164,23 @@ def test_sizes_and_out_are_checked_before_any_episode(monkeypatch, tmp_path, cap
     assert main([str(CYLINDERS), "--episodes", "1", "--source", "oracle", "--workers", "1",
                  "--out", str(stale)]) == 0
     assert (stale / "benchmark.png").read_bytes() != b"an old plot"
+
+
+def test_keep_episodes_writes_each_episode_and_clears_an_earlier_run(monkeypatch, tmp_path):
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    out = tmp_path / "out"
+    old = out / "episodes" / "heuristic" / "seed_7.json"
+    old.parent.mkdir(parents=True)
+    old.write_text("{}")
+    assert main([str(CYLINDERS), "--episodes", "2", "--seed", "3", "--workers", "1",
+                 "--source", "unet", "oracle", "--out", str(out), "--keep-episodes"]) == 0
+    kept = sorted(p.relative_to(out / "episodes").as_posix()
+                  for p in (out / "episodes").glob("*/*.json"))
+    assert kept == ["oracle/seed_3.json", "oracle/seed_4.json", "unet/seed_3.json",
+                    "unet/seed_4.json"]
+    episode = json.loads((out / "episodes" / "unet" / "seed_4.json").read_text())
+    assert episode["seed"] == 4 and episode["detector_source"] == "unet"
+    assert [a["outcome"] for a in episode["attempts"]] == ["no_seal", "success"]
+    assert main([str(CYLINDERS), "--episodes", "1", "--workers", "1", "--source", "oracle",
+                 "--out", str(out)]) == 0
+    assert not list((out / "episodes").glob("*/*.json"))  # Not kept: none left stale.

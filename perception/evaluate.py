@@ -66,6 +66,7 @@ from perception.encoding import (
 )
 from perception.errors import cli_entry
 from perception.postprocess import select_candidates, suction_map
+from perception.scene_files import object_family
 from perception.seal_check import CURVATURE_MARGIN, SealCheck
 from perception.unet import SuctionUNet, load_weights
 
@@ -162,20 +163,11 @@ def family_map(scene: dict[str, np.ndarray], crop) -> tuple[np.ndarray, list[str
         return out, []
     specs = json.loads(str(scene["objects_json"]))
     bodies = scene["object_specs"][:, 3].astype(int)
-    families = [_family_of(spec) for spec in specs]
+    families = [object_family(spec) for spec in specs]
     names = sorted(set(families))
     for family, body in zip(families, bodies, strict=True):
         out[label == body] = names.index(family)
     return out, names
-
-
-def _family_of(spec: dict) -> str:
-    """An object's family from its saved spec: its "family", else its spec class's name
-    (CylinderSpec -> cylinder)."""
-    if spec.get("family"):
-        return str(spec["family"])
-    name = str(spec.get("class", "CylinderSpec"))
-    return name.removesuffix("Spec").lower() or "cylinder"
 
 
 def _load_test(data_dirs: list[str], mode: str, points: str,
@@ -209,7 +201,7 @@ def _families_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, str]:
         return {}
     specs = json.loads(str(scene["objects_json"]))
     bodies = scene["object_specs"][:, 3].astype(int)
-    return {int(b): _family_of(spec) for spec, b in zip(specs, bodies, strict=True)}
+    return {int(b): object_family(spec) for spec, b in zip(specs, bodies, strict=True)}
 
 
 def candidate_scores(prob: np.ndarray, views: list[dict],

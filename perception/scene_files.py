@@ -21,6 +21,15 @@ SCENE_KEYS = ("rgb", "depth", "depth_ground_truth", "label", "mask", "K", "X_WC"
               "workspace_min_W", "workspace_max_W", "seed", "object_poses", "object_specs")
 
 
+def object_family(record: dict) -> str:
+    """An object's family from its saved spec (a scene's ``objects_json`` entry): its
+    "family", else its spec class's name (CylinderSpec -> cylinder)."""
+    if record.get("family"):
+        return str(record["family"])
+    name = str(record.get("class", "CylinderSpec"))
+    return name.removesuffix("Spec").lower() or "cylinder"
+
+
 def scene_id(index: int) -> str:
     return f"scene_{index:05d}"
 

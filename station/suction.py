@@ -46,6 +46,8 @@ _HIT_TOLERANCE = 1e-5
 # Sphere-tracing iteration cap; rays that have not converged by then count as misses
 # (they only fail to converge when grazing a surface, which cannot seal anyway).
 _MAX_TRACE_STEPS = 12
+# Halvings of the bracket when a ray has stepped across a surface (a 5 mm step to 5 um).
+_BISECTION_STEPS = 10
 # Rays start this far (m) behind the cup face (inside the cup), in addition to the
 # tilt allowance, so that a cup pressed slightly into an object still starts outside it.
 _RAY_BACKOFF = 0.002
@@ -339,19 +341,23 @@ class SealTester:
         the hit's normal is taken just off the surface (one more query) unless
         ``mesh_normal`` is False, when it is Drake's gradient on the surface.
         """
-        t = 0.0
+        t = t_outside = 0.0
+        outside = None
         for _ in range(_MAX_TRACE_STEPS):
-            p_WQ = p_WS + t * z_W
-            remaining = max_range - t
-            best = None
-            for result in query.ComputeSignedDistanceToPoint(p_WQ, remaining + _HIT_TOLERANCE):
-                if result.id_G in self._geometry_to_body and (
-                    best is None or result.distance < best.distance
-                ):
-                    best = result
+            best = self._nearest(query, p_WS + t * z_W, max_range - t + _HIT_TOLERANCE)
             if best is None:
                 return None
-            if abs(best.distance) <= _HIT_TOLERANCE:
+            hit = abs(best.distance) <= _HIT_TOLERANCE
+            # A ray that has stepped inside has crossed the surface between the last
+            # point outside and here: Drake's distance to an ellipsoid is inexact by up to
+            # ~0.1 mm near its surface (and at some points on it reads -1 m), so the trace
+            # can overshoot there and, stepping back and forth, never come within the
+            # tolerance (the ray counted as a miss, speckling an ellipsoid's seals).
+            if not hit and outside is not None and best.distance < -_HIT_TOLERANCE:
+                t, best = self._bisect(query, p_WS, z_W, t_outside, t, outside=outside)
+                hit = True
+            if hit:
+                p_WQ = p_WS + t * z_W
                 n_W = np.asarray(best.grad_W, dtype=float).reshape(3)
                 on_mesh = self._is_convex_mesh(query, best.id_G)
                 if on_mesh and mesh_normal:
@@ -364,10 +370,36 @@ class SealTester:
                     body_index=self._geometry_to_body[best.id_G],
                     on_mesh=on_mesh,
                 )
+            if best.distance > 0.0:
+                t_outside, outside = t, best
             t += best.distance
             if t > max_range:
                 return None
         return None
+
+    def _nearest(self, query: QueryObject, p_WQ: np.ndarray, within: float):
+        """The nearest candidate body's SignedDistanceToPoint within ``within``, or None."""
+        best = None
+        for result in query.ComputeSignedDistanceToPoint(p_WQ, within):
+            if result.id_G in self._geometry_to_body and (
+                best is None or result.distance < best.distance
+            ):
+                best = result
+        return best
+
+    def _bisect(self, query: QueryObject, p_WS: np.ndarray, z_W: np.ndarray,
+                t_outside: float, t_inside: float, *, outside):
+        """(t, distance result) where the ray crosses the surface between a point outside
+        (``outside`` its result) and one inside, to a few micrometres, taken on the outside
+        (where the gradient is sound)."""
+        for _ in range(_BISECTION_STEPS):
+            t_mid = 0.5 * (t_outside + t_inside)
+            mid = self._nearest(query, p_WS + t_mid * z_W, t_inside - t_outside + _HIT_TOLERANCE)
+            if mid is not None and mid.distance > 0.0 and np.linalg.norm(mid.grad_W) > 0.5:
+                t_outside, outside = t_mid, mid
+            else:
+                t_inside = t_mid
+        return t_outside, outside
 
 
 class SuctionGripper(LeafSystem):

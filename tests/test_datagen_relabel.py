@@ -7,7 +7,7 @@ import pytest
 
 import station.datagen.relabel as relabel_module
 from perception.encoding import PerceptionError
-from perception.scene_files import read_scene, write_npz
+from perception.scene_files import object_family, read_scene, write_npz
 from station.datagen.dataset import generate_dataset
 from station.datagen.relabel import RECORD, main, relabel_dataset
 from tests.conftest import REPO
@@ -61,7 +61,7 @@ def test_stale_labels_are_replaced_and_a_done_scene_is_skipped(household_scene, 
     np.testing.assert_array_equal(relabelled[meshes], scene["mask"][meshes])
     assert not relabelled[~meshes].any()  # other objects keep their (here zeroed) labels
     assert relabel_dataset(data)["scenes"] == 0  # done with these rules
-    monkeypatch.setattr(relabel_module, "MESH_RULES_VERSION", "newer-rules")
+    monkeypatch.setattr(relabel_module, "RULES_VERSION", "newer-rules")
     assert relabel_dataset(data)["scenes"] == 1  # new rules: done again
 
 
@@ -89,3 +89,21 @@ def test_bad_datasets_fail_in_one_line_naming_the_file(household_scene, tmp_path
     assert main(["--data", str(data)]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "scenario.yaml" in lines[0]
+
+
+def test_families_relabels_only_the_objects_of_those_families(household_scene, tmp_path):
+    data = _copy(household_scene, tmp_path)
+    scene = read_scene(data / "scene_00000.npz")
+    records = json.loads(str(scene["objects_json"]))
+    bodies = scene["object_specs"][:, 3].astype(int)
+    positive = [(object_family(r), b) for r, b in zip(records, bodies, strict=True)
+                if scene["mask"][scene["label"] == b].any()]
+    family = positive[0][0]
+    chosen = np.isin(scene["label"], [b for r, b in zip(records, bodies, strict=True)
+                                      if object_family(r) == family])
+    write_npz(data / "scene_00000.npz", {**scene, "mask": np.zeros_like(scene["mask"])})
+    assert main(["--data", str(data), "--families", family]) == 0
+    relabelled = read_scene(data / "scene_00000.npz")["mask"]
+    np.testing.assert_array_equal(relabelled[chosen], scene["mask"][chosen])
+    assert not relabelled[~chosen].any()  # the other families keep their (zeroed) labels
+    assert json.loads((data / RECORD).read_text())["rules"].endswith(f"+families:{family}")

@@ -182,3 +182,19 @@ def test_points_curvature_radius_is_exact_on_spheres_and_cylinders(radius):
         assert suction.points_curvature_radius(points, cup) == pytest.approx(radius, rel=0.03)
     flat = np.vstack([[0.0, 0.0, 0.0], np.column_stack([lip, np.zeros(8)])])
     assert suction.points_curvature_radius(flat, cup) == float("inf")
+
+
+def test_an_ellipsoid_seals_everywhere_on_its_gently_curved_top():
+    """Drake's distance to an ellipsoid is inexact by ~0.1 mm near its surface: the seal
+    test's rays must still hit it (they used to step back and forth across the surface
+    and miss, leaving holes in an ellipsoid's seals and labels)."""
+    axes = np.array([0.038, 0.0365, 0.0217])
+    tester, query = _tester_on(EllipsoidSpec("egg", tuple(axes), 0.05, RGBA))
+    sealed = []
+    for x in np.linspace(-0.012, 0.012, 7):
+        for y in np.linspace(-0.012, 0.012, 7):
+            z = axes[2] * np.sqrt(1.0 - (x / axes[0])**2 - (y / axes[1])**2)
+            n = np.array([x, y, z]) / axes**2
+            sealed.append(tester.seal_at(query, _cup_above([x, y, z], axis_W=-n)).sealed)
+    # Radii of curvature 50-67 mm there, tilts under 20 degrees: every cup seals.
+    assert all(sealed), f"{sealed.count(False)} of {len(sealed)} cups did not seal"

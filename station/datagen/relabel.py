@@ -1,6 +1,6 @@
-"""Relabels a dataset's mesh objects with the gripper's current seal rules.
+"""Relabels a dataset's objects with the gripper's current seal rules.
 
-    python -m station.datagen.relabel --data DIR [--workers 1]
+    python -m station.datagen.relabel --data DIR [--workers 1] [--all | --families NAME ...]
 
 The graspable masks follow the gripper's seal test (:mod:`station.datagen.physics_labels`).
 When that test changes for meshes (as when their curvature came to be judged from the
@@ -10,7 +10,15 @@ the per-pixel object label, the object specs and their poses. This rebuilds each
 scene's geometry (the tote and the objects welded where they lay), reruns the label
 test on the pixels of the objects whose collision geometry is a mesh, and rewrites the
 scene's mask with the other objects' labels unchanged (their rules did not change).
-``--all`` relabels every object (a dataset made before the labels' one-pixel trim).
+``--all`` relabels every object (a dataset made before the labels' one-pixel trim);
+``--families ellipsoid`` the objects of the named families (the ellipsoids of a
+dataset made before the seal test's rays stopped missing them, below).
+
+Rules versions: ``mesh-points-curvature-1`` judged meshes from their lip's hit
+points; ``seal-rays-cross-2`` counts a ray that steps inside a surface as a hit
+(Drake's distance to an ellipsoid is inexact by ~0.1 mm near it, so rays used to
+step back and forth across it and miss: an ellipsoid's labels came out speckled,
+with about a third of its graspable pixels lost). Other shapes are unchanged by it.
 
 Resumable: the scenes done are listed in ``relabel.json`` in the dataset, with the
 rules' version; each scene file is replaced atomically.
@@ -32,15 +40,15 @@ from pydrake.multibody.plant import AddMultibodyPlant
 from pydrake.systems.framework import DiagramBuilder
 
 from perception.errors import PerceptionError, cli_entry
-from perception.scene_files import SCENARIO_SNAPSHOT, read_scene, write_npz
+from perception.scene_files import SCENARIO_SNAPSHOT, object_family, read_scene, write_npz
 from station.datagen.dataset import label_params, label_tilt
 from station.datagen.physics_labels import label_tester, physics_mask
 from station.objects import add_welded_bin, object_sdf, spec_from_dict
 from station.scenario import Scenario, load_scenario
 
-# Bumped whenever the seal rules for meshes change; scenes relabelled with an older
-# version are done again.
-MESH_RULES_VERSION = "mesh-points-curvature-1"
+# Bumped whenever the seal rules change; scenes relabelled with an older version are
+# done again.
+RULES_VERSION = "seal-rays-cross-2"
 RECORD = "relabel.json"
 # What a scene file must hold to be relabelled (the first, cylinder-only generator's
 # scenes lack the object specs).
@@ -87,12 +95,19 @@ def scene_geometry(scenario: Scenario, scene: dict[str, np.ndarray]):
 
 
 def relabel_scene(scenario: Scenario, scene: dict[str, np.ndarray], *,
-                  every_object: bool = False) -> tuple[np.ndarray, dict]:
+                  every_object: bool = False,
+                  families: list[str] | None = None) -> tuple[np.ndarray, dict]:
     """(the scene's new mask, counts of positive pixels before and after on the objects
-    relabelled: the meshes, or with ``every_object`` all objects)."""
+    relabelled: the meshes, with ``every_object`` all objects, or with ``families``
+    those of the named families)."""
     query, geometries_of, meshes, _diagram = scene_geometry(scenario, scene)
     if every_object:
         meshes = set(geometries_of)
+    elif families:
+        records = json.loads(str(scene["objects_json"]))
+        meshes = {int(i) for record, i in zip(records, scene["object_specs"][:, 3],
+                                              strict=True)
+                  if object_family(record) in families}
     mask = np.asarray(scene["mask"]).copy()
     label = np.asarray(scene["label"])
     on_mesh = np.isin(label, sorted(meshes))
@@ -109,8 +124,10 @@ def relabel_scene(scenario: Scenario, scene: dict[str, np.ndarray], *,
                   "after": int(mask[on_mesh].sum())}
 
 
-def _rules(every_object: bool) -> str:
-    return MESH_RULES_VERSION + ("+all" if every_object else "")
+def _rules(every_object: bool, families: list[str] | None = None) -> str:
+    if every_object:
+        return RULES_VERSION + "+all"
+    return RULES_VERSION + (f"+families:{','.join(sorted(families))}" if families else "")
 
 
 def _read_record(data: Path, rules: str) -> set[str]:
@@ -135,12 +152,13 @@ def _init_worker(scenario_path: str) -> None:
     _WORKER_SCENARIO = load_scenario(scenario_path)
 
 
-def _relabel_file(job: tuple[str, bool]) -> dict:
+def _relabel_file(job: tuple[str, bool, list[str] | None]) -> dict:
     assert _WORKER_SCENARIO is not None
-    path, every_object = job
+    path, every_object, families = job
     scene = read_scene(path)
     try:
-        mask, counts = relabel_scene(_WORKER_SCENARIO, scene, every_object=every_object)
+        mask, counts = relabel_scene(_WORKER_SCENARIO, scene, every_object=every_object,
+                                     families=families)
     except PerceptionError as error:
         raise PerceptionError(error.message, path=path, key=error.key) from None
     if not np.array_equal(mask, scene["mask"]):
@@ -149,8 +167,9 @@ def _relabel_file(job: tuple[str, bool]) -> dict:
 
 
 def relabel_dataset(data: str | Path, *, workers: int = 1, every_object: bool = False,
-                    progress=None) -> dict:
-    """Relabels every scene of the dataset not yet done with these rules; returns totals."""
+                    families: list[str] | None = None, progress=None) -> dict:
+    """Relabels every scene of the dataset not yet done with these rules (the meshes,
+    ``every_object``, or the objects of ``families``); returns totals."""
     data = Path(data)
     index_path = data / "index.json"
     if not index_path.is_file():
@@ -162,7 +181,7 @@ def relabel_dataset(data: str | Path, *, workers: int = 1, every_object: bool = 
         raise PerceptionError(f"expected at least 1 worker, got {workers}", key="--workers")
     load_scenario(snapshot)  # A bad snapshot fails here, in one line, before any work.
     files = [entry["file"] for entry in json.loads(index_path.read_text())["scenes"]]
-    rules = _rules(every_object)
+    rules = _rules(every_object, families)
     done = _read_record(data, rules)
     todo = [f for f in files if f not in done]
     totals = {"scenes": len(todo), "pixels": 0, "before": 0, "after": 0}
@@ -170,7 +189,8 @@ def relabel_dataset(data: str | Path, *, workers: int = 1, every_object: bool = 
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                              initializer=_init_worker, initargs=(str(snapshot),)) as pool:
         for i, (file, counts) in enumerate(zip(
-                todo, pool.map(_relabel_file, [(str(data / f), every_object) for f in todo]),
+                todo, pool.map(_relabel_file, [(str(data / f), every_object, families)
+                                               for f in todo]),
                 strict=True)):
             for key in ("pixels", "before", "after"):
                 totals[key] += counts[key]
@@ -188,8 +208,11 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, help="the dataset directory")
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
-    parser.add_argument("--all", action="store_true",
+    choice = parser.add_mutually_exclusive_group()
+    choice.add_argument("--all", action="store_true",
                         help="relabel every object, not only the meshes")
+    choice.add_argument("--families", nargs="+", metavar="NAME",
+                        help="relabel the objects of these families (e.g. ellipsoid)")
     args = parser.parse_args(argv)
 
     def progress(done: int, total: int, elapsed: float) -> None:
@@ -199,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
 
     totals = relabel_dataset(args.data, workers=args.workers, every_object=args.all,
-                             progress=progress)
+                             families=args.families, progress=progress)
     print(file=sys.stderr)
     share = lambda n: n / max(totals["pixels"], 1)  # noqa: E731
     print(f"{totals['scenes']} scenes relabelled in {totals['seconds']:.0f} s "

@@ -10,9 +10,10 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
 import station.datagen.dataset as dataset_module
+from perception.shipped import shipped_weights_path
 from station.camera import add_rgbd_camera
 from station.datagen.dataset import generate_dataset
-from station.datagen.label_check import check_dataset
+from station.datagen.label_check import check_dataset, check_first_candidates
 from station.datagen.label_check import main as label_check_main
 from station.datagen.labels import (
     LabelParams,
@@ -245,3 +246,20 @@ def test_label_check_cli_rejects_a_missing_dataset_with_one_line(tmp_path, capsy
     assert label_check_main(["--data", str(tmp_path / "nothing"), "--samples", "4"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "index.json" in lines[0]
+
+
+def test_the_first_candidates_of_the_shipped_model_are_picked_up(tmp_path, write_scenario,
+                                                                  monkeypatch):
+    """--weights: one trial per scene at the detector's first candidate, with the gripper's
+    own rule; the shipped U-net's first candidates on cylinders are picked up."""
+    text = CYLINDERS.read_text().replace("count: 10", "count: 5")
+    monkeypatch.setattr(dataset_module, "DEFAULT_VARIATION",
+                        dataset_module.Variation(wide_camera_fraction=0.0))
+    generate_dataset(scenario_path=write_scenario(text), out=tmp_path / "data", scenes=2, seed=4)
+    summary, results = check_first_candidates(tmp_path / "data", weights=shipped_weights_path(
+        "rgbpoints"), scenes=2)
+    assert summary["scenes"] == 2 and summary["offered"] == 2 and len(results) == 2
+    assert summary["first_candidate_success"] == 1.0, results
+    assert summary["families"]["cylinder"]["success_rate"] == 1.0
+    assert label_check_main(["--data", str(tmp_path / "data"), "--weights", "x.pt",
+                             "--scenes", "0"]) == 2

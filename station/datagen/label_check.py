@@ -1,7 +1,7 @@
 """Checks that the graspable labels mean what they say, with the suction physics.
 
     python -m station.datagen.label_check --data DIR [--samples 200] [--seed 0]
-        [--scenario FILE] [--workers 1] [--out report.json]
+        [--scenario FILE] [--workers 1] [--out report.json] [--weights FILE [--scenes N]]
 
 For pixels sampled from a dataset's masks (half from the positive label, half
 from object pixels of the negative label) it rebuilds the scene from the saved
@@ -13,6 +13,11 @@ cup 5 cm above the pixel's point with the vacuum on, descends vertically to
 8 mm past the surface, waits, lifts 5 cm and holds 0.5 s. It succeeds iff the
 object under the pixel ends at least 3 cm higher, held by the cup. Positives
 should succeed (>= 95 %), negatives fail (>= 80 %).
+
+With ``--weights``, the trials are instead the detector's first candidate in each
+scene (the U-net's map, the seal check, a ``min_score`` of 0.05, as
+``perception.evaluate`` scores it): how often the gripper itself, not the
+labels' more cautious rule, picks up what the model offers first, per family.
 
 Like the dataset generator, this tool imports the station (scenario, objects,
 suction) to rebuild scenes; the rest of perception does not.
@@ -314,21 +319,7 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
     data = Path(data)
     if samples < 2:
         raise PerceptionError(f"expected at least 2 samples, got {samples}", key="--samples")
-    index_path = data / "index.json"
-    if not index_path.is_file():
-        raise PerceptionError("expected a dataset directory with an index.json",
-                              path=str(index_path))
-    try:
-        index = json.loads(index_path.read_text())
-        entries = index["scenes"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as error:
-        raise PerceptionError(f"not a dataset index ({error})", path=str(index_path)) from None
-    if not entries:
-        raise PerceptionError("expected at least one scene", path=str(index_path), key="scenes")
-    if scenario_path is None:
-        snapshot = data / SCENARIO_SNAPSHOT
-        scenario_path = snapshot if snapshot.is_file() else index.get("scenario")
-    scenario = load_scenario(scenario_path)
+    entries, scenario, scenario_path = _dataset(data, scenario_path)
     rng = np.random.default_rng(seed)
     half = max(per_scene // 2, 1)
     plan: list[tuple[str, list[tuple[int, int, bool]]]] = []
@@ -345,10 +336,76 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
             wanted[positive] -= 1
         if pixels:
             plan.append((str(data / entry["file"]), pixels))
-    jobs = [(file, pixels) for file, pixels in plan]
+    summary, results = _run_trials(plan, scenario=scenario, scenario_path=scenario_path,
+                                   workers=workers, progress=progress)
+    summary.update({"scenes": len(plan), "seed": seed})
+    return summary, results
+
+
+def check_first_candidates(data: str | Path, *, weights: str | Path,
+                           scenario_path: str | Path | None = None, workers: int = 1,
+                           scenes: int | None = None,
+                           progress: bool = False) -> tuple[dict, list[TrialResult]]:
+    """One trial per scene (the first ``scenes``) at the detector's first candidate from
+    ``weights``; a scene with none offered counts as a failed pick."""
+    from perception.encoding import encode_scene, load_scene, points_encoding
+    from perception.evaluate import CUP_RADIUS_M, MIN_SCORE, STATION_SEAL_CHECK, predict
+    from perception.postprocess import select_candidates
+    from perception.unet import load_weights
+
+    data = Path(data)
+    entries, scenario, scenario_path = _dataset(data, scenario_path)
+    model, mode, meta = load_weights(weights)
+    plan, offered = [], 0
+    for entry in entries[:scenes]:
+        scene = load_scene(data, entry)
+        x, _, crop = encode_scene(scene, mode, points=points_encoding(meta))
+        chosen = select_candidates(predict(model, x[None])[0], crop=crop, depth=scene["depth"],
+                                   K=scene["K"], X_WC=scene["X_WC"], cup_radius_m=CUP_RADIUS_M,
+                                   k=1, workspace=(scene["workspace_min_W"],
+                                                   scene["workspace_max_W"]),
+                                   min_score=MIN_SCORE, seal_check=STATION_SEAL_CHECK)
+        if not chosen:
+            continue
+        offered += 1
+        u, v = chosen[0].pixel
+        if scene["label"][v, u] >= 0:  # Off every object: a failed pick, no trial needed.
+            plan.append((str(data / entry["file"]), [(v, u, bool(scene["mask"][v, u]))]))
+    summary, results = _run_trials(plan, scenario=scenario, scenario_path=scenario_path,
+                                   workers=workers, progress=progress)
+    n = len(entries[:scenes])
+    summary.update({"weights": str(weights), "scenes": n, "offered": offered,
+                    "first_candidate_success": sum(r.success for r in results) / max(n, 1),
+                    "first_candidate_label_positive": sum(r.positive for r in results)
+                    / max(n, 1)})
+    return summary, results
+
+
+def _dataset(data: Path, scenario_path) -> tuple[list[dict], Scenario, str | Path]:
+    """(the index's scene entries, the scenario, its path) of a dataset directory."""
+    index_path = data / "index.json"
+    if not index_path.is_file():
+        raise PerceptionError("expected a dataset directory with an index.json",
+                              path=str(index_path))
+    try:
+        index = json.loads(index_path.read_text())
+        entries = index["scenes"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as error:
+        raise PerceptionError(f"not a dataset index ({error})", path=str(index_path)) from None
+    if not entries:
+        raise PerceptionError("expected at least one scene", path=str(index_path), key="scenes")
+    if scenario_path is None:
+        snapshot = data / SCENARIO_SNAPSHOT
+        scenario_path = snapshot if snapshot.is_file() else index.get("scenario")
+    return entries, load_scenario(scenario_path), scenario_path
+
+
+def _run_trials(plan: list[tuple[str, list[tuple[int, int, bool]]]], *, scenario: Scenario,
+                scenario_path, workers: int, progress: bool) -> tuple[dict, list[TrialResult]]:
+    """Runs the planned trials (here or in ``workers`` processes); (summary, trials)."""
     start = time.perf_counter()
     results: list[TrialResult] = []
-    total = sum(len(pixels) for _, pixels in jobs)
+    total = sum(len(pixels) for _, pixels in plan)
 
     def report(part: list[TrialResult]) -> None:
         results.extend(part)
@@ -358,17 +415,19 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
                   file=sys.stderr, flush=True)
 
     if workers == 1:
-        for file, pixels in jobs:
+        for file, pixels in plan:
             report(check_scene(scenario, read_scene(file), file=file, pixels=pixels))
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                  initializer=_init_worker, initargs=(str(scenario_path),)) as pool:
-            for part in pool.map(_check_job, jobs):
+            for part in pool.map(_check_job, plan):
                 report(part)
     summary = agreement(results)
-    summary["families"] = {family: agreement([r for r in results if r.family == family])
+    summary["families"] = {family: {**agreement([r for r in results if r.family == family]),
+                                    "success_rate": float(np.mean([r.success for r in results
+                                                                   if r.family == family]))}
                            for family in sorted({r.family for r in results})}
-    summary.update({"trials": len(results), "scenes": len(plan), "seed": seed,
+    summary.update({"trials": len(results),
                     "wall_s": round(time.perf_counter() - start, 1),
                     "s_per_trial": round(float(np.mean([r.seconds for r in results])), 3)
                     if results else None})
@@ -401,13 +460,24 @@ def main(argv: list[str] | None = None) -> int:
                         "the one index.json names)")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes")
     parser.add_argument("--out", help="write the summary and every trial to this JSON file")
+    parser.add_argument("--weights", help="try each scene's first candidate from these U-net "
+                        "weights instead of sampled pixels")
+    parser.add_argument("--scenes", type=int, help="with --weights: the first N scenes "
+                        "(default: all)")
     args = parser.parse_args(argv)
     if args.workers < 1:
         raise PerceptionError(f"expected at least 1 worker, got {args.workers}",
                               key="--workers")
-    summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
-                                     scenario_path=args.scenario, workers=args.workers,
-                                     progress=True)
+    if args.scenes is not None and args.scenes < 1:
+        raise PerceptionError(f"expected at least 1 scene, got {args.scenes}", key="--scenes")
+    if args.weights:
+        summary, results = check_first_candidates(
+            args.data, weights=args.weights, scenario_path=args.scenario,
+            workers=args.workers, scenes=args.scenes, progress=True)
+    else:
+        summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
+                                         scenario_path=args.scenario, workers=args.workers,
+                                         progress=True)
     if args.out:
         report = {"summary": summary, "trials": [asdict(r) for r in results]}
         write_text(Path(args.out), json.dumps(report, indent=1) + "\n")

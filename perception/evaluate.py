@@ -208,23 +208,36 @@ def candidate_scores(prob: np.ndarray, views: list[dict],
                      seal_check: SealCheck | None) -> dict:
     """The detector's first candidate per image: on a graspable pixel, none offered, and
     per family of the object it lands on."""
-    hits, empty, by_family = [], 0, {}
+    return summarise_candidates(first_candidates(prob, views, seal_check))
+
+
+def first_candidates(prob: np.ndarray, views: list[dict],
+                     seal_check: SealCheck | None) -> list[tuple[bool, str | None]]:
+    """Per image: (its first candidate is on a graspable pixel, the family of the object it
+    lands on, or None when none is offered)."""
+    result = []
     for p, view in zip(prob, views, strict=True):
         chosen = select_candidates(p, crop=view["crop"], depth=view["depth"], K=view["K"],
                                    X_WC=view["X_WC"], cup_radius_m=CUP_RADIUS_M, k=1,
                                    workspace=view["workspace"], min_score=MIN_SCORE,
                                    seal_check=seal_check)
         if not chosen:
-            hits.append(False)
-            empty += 1
+            result.append((False, None))
             continue
         u, v = chosen[0].pixel
-        hit = bool(view["mask"][v, u] > 0)
-        hits.append(hit)
-        family = view["family_of_body"].get(int(view["label"][v, u]), "none")
-        by_family.setdefault(family, []).append(hit)
-    return {"top1": float(np.mean(hits)) if hits else None,
-            "empty": empty / max(len(hits), 1),
+        result.append((bool(view["mask"][v, u] > 0),
+                       view["family_of_body"].get(int(view["label"][v, u]), "none")))
+    return result
+
+
+def summarise_candidates(firsts: list[tuple[bool, str | None]]) -> dict:
+    """:func:`candidate_scores` from :func:`first_candidates`."""
+    by_family: dict[str, list[bool]] = {}
+    for hit, family in firsts:
+        if family is not None:
+            by_family.setdefault(family, []).append(hit)
+    return {"top1": float(np.mean([hit for hit, _ in firsts])) if firsts else None,
+            "empty": sum(family is None for _, family in firsts) / max(len(firsts), 1),
             "families": {name: {"top1_landing": float(np.mean(h)), "images": len(h)}
                          for name, h in sorted(by_family.items())}}
 
@@ -250,15 +263,16 @@ def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray
     return result
 
 
-def dataset_scores(prob: np.ndarray, gaussian_maps: np.ndarray, masks: np.ndarray,
-                   views: list[dict]) -> dict:
+def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict],
+                   checked: list[tuple[bool, str | None]]) -> dict:
     """Per dataset directory: top-1 and precision at 0.98 with the Gaussian, and the first
-    candidate with the seal check, on that directory's images alone."""
+    candidate with the seal check (``checked``, from :func:`first_candidates`), on that
+    directory's images alone."""
     result = {}
     for name in dict.fromkeys(view["dataset"] for view in views):
         mine = np.array([view["dataset"] == name for view in views])
-        picked = [view for view, keep in zip(views, mine, strict=True) if keep]
-        candidates = candidate_scores(prob[mine], picked, STATION_SEAL_CHECK)
+        candidates = summarise_candidates([c for c, keep in zip(checked, mine, strict=True)
+                                           if keep])
         result[name] = {"images": int(mine.sum()),
                         "top1": top1_precision(gaussian_maps[mine], masks[mine]),
                         "precision_0.98": threshold_precision(gaussian_maps[mine], masks[mine],
@@ -283,14 +297,15 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
             cache[key] = _load_test(data_dirs, *key, splits=splits)
         x, masks, families, views = cache[key]
         prob = predict(model, x, batch_size=batch_size)
+        checked = first_candidates(prob, views, STATION_SEAL_CHECK)
         candidates = {"unchecked": candidate_scores(prob, views, None),
-                      "seal_check": candidate_scores(prob, views, STATION_SEAL_CHECK)}
+                      "seal_check": summarise_candidates(checked)}
         gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
         models.append({"weights": str(path), "name": Path(path).name, "mode": mode,
                        "width": model.width, "points": key[1], "meta": meta,
                        "images": len(x), **score_maps(prob, masks),
                        "families": family_scores(gaussian_maps, masks, families),
-                       "datasets": dataset_scores(prob, gaussian_maps, masks, views),
+                       "datasets": dataset_scores(gaussian_maps, masks, views, checked),
                        "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),

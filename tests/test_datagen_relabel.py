@@ -107,3 +107,5 @@ def test_families_relabels_only_the_objects_of_those_families(household_scene, t
     np.testing.assert_array_equal(relabelled[chosen], scene["mask"][chosen])
     assert not relabelled[~chosen].any()  # the other families keep their (zeroed) labels
     assert json.loads((data / RECORD).read_text())["rules"].endswith(f"+families:{family}")
+    with pytest.raises(PerceptionError, match="elipsoid"):  # misspelt: refused, not a no-op
+        relabel_dataset(data, families=["elipsoid"])

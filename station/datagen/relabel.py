@@ -43,7 +43,7 @@ from perception.errors import PerceptionError, cli_entry
 from perception.scene_files import SCENARIO_SNAPSHOT, object_family, read_scene, write_npz
 from station.datagen.dataset import label_params, label_tilt
 from station.datagen.physics_labels import label_tester, physics_mask
-from station.objects import add_welded_bin, object_sdf, spec_from_dict
+from station.objects import FAMILIES, add_welded_bin, object_sdf, spec_from_dict
 from station.scenario import Scenario, load_scenario
 
 # Bumped whenever the seal rules change; scenes relabelled with an older version are
@@ -100,28 +100,28 @@ def relabel_scene(scenario: Scenario, scene: dict[str, np.ndarray], *,
     """(the scene's new mask, counts of positive pixels before and after on the objects
     relabelled: the meshes, with ``every_object`` all objects, or with ``families``
     those of the named families)."""
-    query, geometries_of, meshes, _diagram = scene_geometry(scenario, scene)
+    query, geometries_of, chosen, _diagram = scene_geometry(scenario, scene)  # the meshes
     if every_object:
-        meshes = set(geometries_of)
+        chosen = set(geometries_of)
     elif families:
         records = json.loads(str(scene["objects_json"]))
-        meshes = {int(i) for record, i in zip(records, scene["object_specs"][:, 3],
+        chosen = {int(i) for record, i in zip(records, scene["object_specs"][:, 3],
                                               strict=True)
                   if object_family(record) in families}
     mask = np.asarray(scene["mask"]).copy()
     label = np.asarray(scene["label"])
-    on_mesh = np.isin(label, sorted(meshes))
-    before = int(mask[on_mesh].sum())
-    if meshes:
+    on_chosen = np.isin(label, sorted(chosen))
+    before = int(mask[on_chosen].sum())
+    if chosen:
         tester = label_tester(scenario.suction, label_params(scenario),
                               {g: i for i, ids in geometries_of.items() for g in ids})
         fresh = physics_mask(query=query, depth=scene["depth_ground_truth"], label=label,
                              K=scene["K"], X_WC=scene["X_WC"], tester=tester,
                              geometries_of=geometries_of, params=label_params(scenario),
-                             max_tilt_deg=label_tilt(scenario), bodies=meshes)
-        mask[on_mesh] = fresh[on_mesh]
-    return mask, {"pixels": int(on_mesh.sum()), "before": before,
-                  "after": int(mask[on_mesh].sum())}
+                             max_tilt_deg=label_tilt(scenario), bodies=chosen)
+        mask[on_chosen] = fresh[on_chosen]
+    return mask, {"pixels": int(on_chosen.sum()), "before": before,
+                  "after": int(mask[on_chosen].sum())}
 
 
 def _rules(every_object: bool, families: list[str] | None = None) -> str:
@@ -179,6 +179,10 @@ def relabel_dataset(data: str | Path, *, workers: int = 1, every_object: bool = 
         raise PerceptionError("expected the dataset's scenario copy", path=str(snapshot))
     if workers < 1:
         raise PerceptionError(f"expected at least 1 worker, got {workers}", key="--workers")
+    unknown = sorted(set(families or ()) - set(FAMILIES))
+    if unknown:  # A misspelt family would relabel nothing and record the set as done.
+        raise PerceptionError(f"expected families among {', '.join(FAMILIES)}, got "
+                              f"{', '.join(unknown)}", key="--families")
     load_scenario(snapshot)  # A bad snapshot fails here, in one line, before any work.
     files = [entry["file"] for entry in json.loads(index_path.read_text())["scenes"]]
     rules = _rules(every_object, families)

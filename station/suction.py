@@ -187,13 +187,21 @@ def strict_seal_config(config: SuctionConfig, *, lip_margin_m: float,
                        curvature_margin: float = 0.01) -> SuctionConfig:
     """The same seal rules with safety margins, for labels and the oracle: a lip wider by
     ``lip_margin_m`` (so a point stays clear of an edge the pushing cup could slide over),
-    less tilt, a tighter rim gap, and a curvature limit kept per the real cup radius."""
+    less tilt, a tighter rim gap, and the curvature and rim-gap limits kept per the real
+    cup radius.
+
+    A smooth surface sags under a lip of radius a by about a^2 / 2R, so the wider lip's
+    rim-gap limit grows by ((a + margin) / a)^2: otherwise the lip margin, meant for
+    edges, would also reject every ball the real cup seals with less than that much
+    room (a 1.5 mm margin moved the smallest labelled ball from 26 to 34 mm radius,
+    where the gripper seals from 23.5 mm)."""
     radius = config.cup_diameter / 2
+    widening = (radius + lip_margin_m) / radius
     return dataclasses.replace(
         config,
         cup_diameter=config.cup_diameter + 2 * lip_margin_m,
         max_seal_angle_deg=max(config.max_seal_angle_deg - tilt_margin_deg, 0.0),
-        max_rim_gap=config.max_rim_gap * (1.0 - rim_gap_margin),
+        max_rim_gap=config.max_rim_gap * (1.0 - rim_gap_margin) * widening**2,
         min_radius_of_curvature_factor=max(1.0, config.min_radius_of_curvature_factor
                                            * (1.0 + curvature_margin) * radius
                                            / (radius + lip_margin_m)))

@@ -198,3 +198,34 @@ def test_an_ellipsoid_seals_everywhere_on_its_gently_curved_top():
             sealed.append(tester.seal_at(query, _cup_above([x, y, z], axis_W=-n)).sealed)
     # Radii of curvature 50-67 mm there, tilts under 20 degrees: every cup seals.
     assert all(sealed), f"{sealed.count(False)} of {len(sealed)} cups did not seal"
+
+
+def _strict_seals(spec, p_W) -> bool:
+    tester, query = _tester_on(spec)
+    strict = suction.strict_seal_config(CONFIG, lip_margin_m=0.0015)
+    return SealTester(strict, geometry_to_body=tester._geometry_to_body).seal_at(
+        query, _cup_above(p_W)).sealed
+
+
+@pytest.mark.parametrize(("radius", "gripper", "strict"), [
+    (0.022, False, False),  # the gripper's rim gap fails: so must the margins'
+    (0.025, True, False),  # sealed, but within the 10% rim-gap margin
+    (0.028, True, True),  # sealed with room: the wider lip must not reject it
+    (0.032, True, True),
+])
+def test_the_strict_rules_keep_balls_the_cup_seals_with_room(radius, gripper, strict):
+    """The margins' wider lip is for edges: on a smooth ball its rim-gap limit follows the
+    real cup, so only the 10% rim-gap margin separates the two rules (it once rejected
+    every ball under 34 mm radius, where the gripper seals from 23.5 mm)."""
+    ball = EllipsoidSpec("ball", (radius,) * 3, 0.1, RGBA, family="sphere")
+    assert _seals(ball, [0.0, 0.0, radius]) is gripper
+    assert _strict_seals(ball, [0.0, 0.0, radius]) is strict
+
+
+def test_the_strict_rules_still_keep_clear_of_an_edge():
+    """A cup 10.8 mm from a box's edge seals (its lip is 10 mm), but the margins' lip
+    (11.5 mm) overhangs the edge: no label there."""
+    box = BoxSpec("box", (0.06, 0.05, 0.04), 0.1, RGBA)
+    p_W = [0.03 - 0.0108, 0.0, 0.02]
+    assert _seals(box, p_W)
+    assert not _strict_seals(box, p_W)

@@ -56,7 +56,7 @@ class FamilyConfig:
     density_range: list[float] = field(default_factory=list)
     colors: list[list[float]] = field(default_factory=list)  # RGBA; empty: clutter.colors
     friction: float = 0.0  # Coulomb coefficient; 0 means clutter.friction
-    # Procedural kinds to draw from: bottle, jar, bevelled_box, convex_hull.
+    # Procedural kinds to draw from (the default leaves out the flat "puck").
     kinds: list[str] = field(default_factory=lambda: ["bottle", "jar", "bevelled_box",
                                                       "convex_hull"])
     file: str = ""  # mesh family: an OBJ or STL file

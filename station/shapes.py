@@ -28,7 +28,7 @@ import trimesh
 
 from station.checks import ConfigProblem
 
-PROCEDURAL_KINDS = ("bottle", "jar", "bevelled_box", "convex_hull")
+PROCEDURAL_KINDS = ("bottle", "jar", "bevelled_box", "convex_hull", "puck")
 
 USER_MESH_EXTENSIONS = (".obj", ".stl")
 
@@ -117,11 +117,26 @@ def _convex_hull(size: float, rng: np.random.Generator) -> np.ndarray:
     return points * (size / extent)
 
 
+def _puck(size: float, rng: np.random.Generator) -> np.ndarray:
+    # A flat part: a regular 5- to 12-sided prism, size_m across its corners and
+    # 0.2-0.45 of that tall, with a bevel round its top and bottom (nuts, pucks, tins).
+    sides = int(rng.integers(5, 13))
+    radius = 0.5 * size
+    height = rng.uniform(0.2, 0.45) * size
+    bevel = rng.uniform(0.08, 0.2) * height
+    angles = np.arange(sides) * (2 * math.pi / sides)
+    polygon = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    rings = [(radius - bevel, 0.0), (radius, bevel), (radius, height - bevel),
+             (radius - bevel, height)]
+    return np.concatenate([np.column_stack([r * polygon, np.full(sides, z)]) for r, z in rings])
+
+
 _MAKERS = {
     "bottle": _bottle,
     "jar": _jar,
     "bevelled_box": _bevelled_box,
     "convex_hull": _convex_hull,
+    "puck": _puck,
 }
 
 
@@ -129,7 +144,8 @@ def procedural_mesh(kind: str, *, size_m: float, rng: np.random.Generator) -> tr
     """A convex, watertight mesh of one of PROCEDURAL_KINDS, about size_m tall along +z.
 
     Proportions are drawn from rng (the same rng state gives the same mesh); the
-    centre of mass is at the origin. The jar is squat: height 0.6-1.0 size_m.
+    centre of mass is at the origin. The jar is squat: height 0.6-1.0 size_m. The puck
+    is flat: size_m across its corners, 0.2-0.45 size_m tall.
     Raises ValueError for an unknown kind or a size_m that is not positive.
     """
     if kind not in _MAKERS:

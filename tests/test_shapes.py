@@ -42,6 +42,10 @@ def test_procedural_mesh_is_closed_convex_centred_and_sized(kind):
         height = float(np.ptp(mesh.vertices[:, 2]))
         if kind == "jar":
             assert 0.6 * size - 1e-9 <= height <= 1.0 * size + 1e-9
+        elif kind == "puck":
+            assert 0.2 * size - 1e-9 <= height <= 0.45 * size + 1e-9
+            across = 2 * np.hypot(mesh.vertices[:, 0], mesh.vertices[:, 1]).max()
+            assert across == pytest.approx(size, rel=1e-6)  # across the corners
         else:
             assert height == pytest.approx(size, rel=1e-6)
             # The long axis is z.

@@ -229,3 +229,12 @@ def test_the_strict_rules_still_keep_clear_of_an_edge():
     p_W = [0.03 - 0.0108, 0.0, 0.02]
     assert _seals(box, p_W)
     assert not _strict_seals(box, p_W)
+
+
+def test_a_puck_seals_on_its_flat_top_and_not_over_its_bevel():
+    puck = shapes.procedural_mesh("puck", size_m=0.06, rng=np.random.default_rng(2))
+    tester, query = _tester_on(_mesh_spec(puck, "puck"))
+    top = float(puck.bounds[1][2])
+    assert tester.seal_at(query, _cup_above([0.0, 0.0, top])).sealed
+    # Centred on a corner: half the lip hangs over the edge.
+    assert not tester.seal_at(query, _cup_above([float(puck.bounds[1][0]), 0.0, top])).sealed

@@ -379,9 +379,25 @@ def points_encoding(meta: dict) -> str:
 
 def encode_scene(scene: dict[str, np.ndarray], mode: str, *,
                  points: str = "metric") -> tuple[np.ndarray, np.ndarray, Crop]:
-    """(input (C, 128, 128), target mask (64, 64) uint8, crop) for one scene."""
+    """(input (C, 128, 128), target mask (64, 64) uint8, crop) for one scene.
+
+    The target is graspable where the camera saw depth: a cell whose graspable surface
+    the sensor returned no depth for over most of its pixels (a dark or shiny face, a
+    shadow) is 0, since a candidate there has no 3-D point to offer. Trained on such
+    cells as positives, a network learns to fire on dark regions without depth, such
+    as a dark spot on the tote floor."""
     x, crop = encode(scene["rgb"], scene["depth"], mode=mode, K=scene["K"], X_WC=scene["X_WC"],
                      workspace_min_W=scene["workspace_min_W"],
                      workspace_max_W=scene["workspace_max_W"], points=points)
-    target = (encode_mask(scene["mask"].astype(np.uint8), crop) > 0).astype(np.uint8)
+    graspable = encode_mask(scene["mask"].astype(np.uint8), crop) > 0
+    target = (graspable & (sensed_fraction(scene["depth"], crop) >= 0.5)).astype(np.uint8)
     return x, target, crop
+
+
+def sensed_fraction(depth: np.ndarray, crop: Crop, *, size: int = OUTPUT_SIZE) -> np.ndarray:
+    """The fraction of each size x size cell's pixels with valid depth (an area average)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim == 3:
+        depth = depth[:, :, 0]
+    valid = np.ascontiguousarray(crop.cut(valid_depth(depth).astype(np.float32)))
+    return cv2.resize(valid, (size, size), interpolation=cv2.INTER_AREA)

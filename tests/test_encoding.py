@@ -225,6 +225,24 @@ def test_mask_target_is_64x64_nearest():
     assert np.all(labels[target == 1] >= 0)  # graspable pixels lie on bodies
 
 
+def test_the_target_is_graspable_only_where_the_camera_saw_depth():
+    """A graspable face the sensor returned no depth for (dark, shiny) is no target: a
+    candidate there would have no 3-D point."""
+    scene = make_synthetic_scene(np.random.default_rng(3))
+    _, before, crop = encode_scene(scene, "rgbpoints")
+    rows, cols = np.nonzero(before)
+    u, v = crop.grid_to_image(rows[0], cols[0])
+    blind = dict(scene, depth=scene["depth"].copy())
+    blind["depth"][v - 12:v + 13, u - 12:u + 13] = 0.0  # about 3x3 output cells
+    _, after, _ = encode_scene(blind, "rgbpoints")
+    assert after[rows[0], cols[0]] == 0
+    assert after.sum() < before.sum() and np.all(after <= before)
+    # Scattered single-pixel dropout (most of each cell still seen) keeps the target.
+    sparse = dict(scene, depth=scene["depth"].copy())
+    sparse["depth"][::3, ::3] = 0.0
+    np.testing.assert_array_equal(encode_scene(sparse, "rgbpoints")[1], before)
+
+
 def test_bad_inputs_raise():
     scene = _scene()
     with pytest.raises(ValueError, match="unknown input mode"):

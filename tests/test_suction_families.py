@@ -238,3 +238,20 @@ def test_a_puck_seals_on_its_flat_top_and_not_over_its_bevel():
     assert tester.seal_at(query, _cup_above([0.0, 0.0, top])).sealed
     # Centred on a corner: half the lip hangs over the edge.
     assert not tester.seal_at(query, _cup_above([float(puck.bounds[1][0]), 0.0, top])).sealed
+
+
+def test_the_labels_keep_a_curvature_margin_on_lying_cylinders():
+    """The labels ask 10% over the cup's curvature limit, as the station's seal check does:
+    a 21 mm cylinder lying down seals, but no label marks it (a network cannot tell it from
+    the 19 mm one that does not); 23 mm is labelled."""
+    from station.datagen.labels import LabelParams
+    from station.datagen.physics_labels import label_tester
+
+    lying = RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2))
+    for radius, labelled in ((0.021, False), (0.023, True)):
+        spec = CylinderSpec("can", radius, 0.1, 0.1, RGBA)
+        tester, query = _tester_on(spec, lying)
+        labels = label_tester(CONFIG, LabelParams.from_suction(CONFIG),
+                              tester._geometry_to_body)
+        assert tester.seal_at(query, _cup_above([0.0, 0.0, radius])).sealed
+        assert labels.seal_at(query, _cup_above([0.0, 0.0, radius])).sealed is labelled

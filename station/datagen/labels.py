@@ -56,7 +56,9 @@ class LabelParams:
     approach_W: tuple[float, float, float] = (0.0, 0.0, 1.0)
     # Safety margins: labels stay a little inside the gripper's limits.
     tilt_margin_deg: float = 1.0
-    curvature_margin: float = 0.01  # fraction of the minimum radius of curvature
+    # fraction of the minimum radius of curvature: the station's seal check asks 10% too
+    # (a network cannot tell a 19 mm cylinder from a 21 mm one, and the cup seals from 20)
+    curvature_margin: float = 0.1
     rim_gap_margin: float = 0.1  # fraction of max_rim_gap
     clearance_margin_m: float = 0.002  # corridor radius beyond the cup
     # Resolution of the top-down map for the corridor test (m).

@@ -48,7 +48,7 @@ from station.scenario import Scenario, load_scenario
 
 # Bumped whenever the seal rules change; scenes relabelled with an older version are
 # done again.
-RULES_VERSION = "seal-rays-cross-3"
+RULES_VERSION = "seal-rays-cross-4"
 RECORD = "relabel.json"
 # What a scene file must hold to be relabelled (the first, cylinder-only generator's
 # scenes lack the object specs).

@@ -30,8 +30,9 @@ def _mesh_spec(mesh, name: str) -> MeshSpec:
                     extents=tuple(mesh.extents), mass=0.1, rgba=RGBA)
 
 
-def _tester_on(spec, X_WO: RigidTransform | None = None):
-    """(tester, query) for one object welded at X_WO (default: the identity)."""
+def _tester_on(spec, X_WO: RigidTransform | None = None, *, make_tester=None):
+    """(tester, query) for one object welded at X_WO (default: the identity); the tester
+    is ``make_tester(geometry_to_body)`` if given, else the gripper's own."""
     X_WO = X_WO or RigidTransform()
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
@@ -43,7 +44,9 @@ def _tester_on(spec, X_WO: RigidTransform | None = None):
     context = diagram.CreateDefaultContext()
     query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
     geometry_to_body = {g: int(body.index()) for g in plant.GetCollisionGeometriesForBody(body)}
-    return SealTester(CONFIG, geometry_to_body=geometry_to_body), query
+    if make_tester is None:
+        return SealTester(CONFIG, geometry_to_body=geometry_to_body), query
+    return make_tester(geometry_to_body), query
 
 
 def _cup_above(p_W, *, axis_W=(0.0, 0.0, -1.0), gap: float = 0.001) -> RigidTransform:
@@ -201,10 +204,10 @@ def test_an_ellipsoid_seals_everywhere_on_its_gently_curved_top():
 
 
 def _strict_seals(spec, p_W) -> bool:
-    tester, query = _tester_on(spec)
     strict = suction.strict_seal_config(CONFIG, lip_margin_m=0.0015)
-    return SealTester(strict, geometry_to_body=tester._geometry_to_body).seal_at(
-        query, _cup_above(p_W)).sealed
+    tester, query = _tester_on(
+        spec, make_tester=lambda g: SealTester(strict, geometry_to_body=g))
+    return tester.seal_at(query, _cup_above(p_W)).sealed
 
 
 @pytest.mark.parametrize(("radius", "gripper", "strict"), [
@@ -231,7 +234,7 @@ def test_the_strict_rules_still_keep_clear_of_an_edge():
     assert not _strict_seals(box, p_W)
 
 
-def test_a_puck_seals_on_its_flat_top_and_not_over_its_bevel():
+def test_a_puck_seals_on_its_flat_top_and_not_on_a_corner():
     puck = shapes.procedural_mesh("puck", size_m=0.06, rng=np.random.default_rng(2))
     tester, query = _tester_on(_mesh_spec(puck, "puck"))
     top = float(puck.bounds[1][2])
@@ -250,8 +253,9 @@ def test_the_labels_keep_a_curvature_margin_on_lying_cylinders():
     lying = RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2))
     for radius, labelled in ((0.021, False), (0.023, True)):
         spec = CylinderSpec("can", radius, 0.1, 0.1, RGBA)
-        tester, query = _tester_on(spec, lying)
-        labels = label_tester(CONFIG, LabelParams.from_suction(CONFIG),
-                              tester._geometry_to_body)
-        assert tester.seal_at(query, _cup_above([0.0, 0.0, radius])).sealed
-        assert labels.seal_at(query, _cup_above([0.0, 0.0, radius])).sealed is labelled
+        cup = _cup_above([0.0, 0.0, radius])
+        gripper, query = _tester_on(spec, lying)
+        assert gripper.seal_at(query, cup).sealed
+        labels, query = _tester_on(spec, lying, make_tester=lambda g: label_tester(
+            CONFIG, LabelParams.from_suction(CONFIG), g))
+        assert labels.seal_at(query, cup).sealed is labelled

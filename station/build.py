@@ -44,6 +44,9 @@ from station.suction import SuctionGripper
 ROBOT_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 TIP_FRAME = "suction_tip"
 
+# The table, and the room's floor 0.75 m below it: collision only (the camera and the
+# training images never see it). An object flung off the table comes to rest there,
+# instead of falling for ever and spinning up until the discrete solver diverges.
 _TABLE_SDF = """<?xml version="1.0"?>
 <sdf version="1.9" xmlns:drake="http://drake.mit.edu">
 <model name="table"><static>true</static><link name="table">
@@ -52,6 +55,11 @@ _TABLE_SDF = """<?xml version="1.0"?>
     <material><diffuse>0.55 0.45 0.35 1</diffuse></material></visual>
   <collision name="collision"><pose>0.15 0.1 -0.05 0 0 0</pose>
     <geometry><box><size>1.2 1.0 0.1</size></box></geometry>
+    <drake:proximity_properties><drake:rigid_hydroelastic/>
+      <drake:mu_dynamic>0.5</drake:mu_dynamic><drake:mu_static>0.5</drake:mu_static>
+    </drake:proximity_properties></collision>
+  <collision name="room_floor"><pose>0 0 -1.25 0 0 0</pose>
+    <geometry><box><size>20 20 1</size></box></geometry>
     <drake:proximity_properties><drake:rigid_hydroelastic/>
       <drake:mu_dynamic>0.5</drake:mu_dynamic><drake:mu_static>0.5</drake:mu_static>
     </drake:proximity_properties></collision>

@@ -6,6 +6,8 @@
 
 Ctrl-C or SIGTERM stops the run cleanly: the outputs so far are written, with
 ``stopped: interrupted`` in ``summary.json``, and the exit status is 130 or 143.
+A task phase whose physics diverges (Drake meets a non-finite pose) also writes what it
+has, with ``stopped: diverged`` and ``diverged_at_s``, and exits with status 3.
 """
 
 import argparse
@@ -56,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         name = signal.Signals(stop.signum).name
         print(f"interrupted by {name}: wrote the run so far to {out}/", file=sys.stderr)
         return 128 + stop.signum
+    if summary["stopped"] == "diverged":
+        return 3
     return 0
 
 
@@ -159,7 +163,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
 
     ``live`` serves a Meshcat view that moves with the simulation; ``realtime`` paces it
     to wall time. When ``stop_requested()`` turns true the run stops at the next step and
-    writes what it has, with ``stopped: interrupted``.
+    writes what it has, with ``stopped: interrupted``; a task phase that diverges does
+    the same with ``stopped: diverged``.
     """
     prepare_out(out, replay_name=scenario.replay.path if replay else None,
                 scenario_path=str(scenario_path))
@@ -206,12 +211,17 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     rgb, depth = _check_frame(station, station_context, scenario_path=scenario_path)
     sealable = sealable_objects(station, station_context, scenario)
     supervisor_context = supervisor.GetMyContextFromRoot(simulator.get_context())
+    diverged_at = None
     if not stop_requested():
-        _advance_with_progress(
-            simulator, end, label="task", wall_start=wall_start,
-            stop=lambda: supervisor.status(supervisor_context)[0] == "done",
-            describe=lambda: _describe_progress(supervisor, supervisor_context),
-            show=progress, interrupted=stop_requested)
+        try:
+            _advance_with_progress(
+                simulator, end, label="task", wall_start=wall_start,
+                stop=lambda: supervisor.status(supervisor_context)[0] == "done",
+                describe=lambda: _describe_progress(supervisor, supervisor_context),
+                show=progress, interrupted=stop_requested)
+        except SimulationDiverged as error:
+            diverged_at = error.time_s
+            print(f"warning: {error}; writing the run so far", file=sys.stderr, flush=True)
     wall = time.perf_counter() - wall_start
 
     out.mkdir(parents=True, exist_ok=True)
@@ -242,6 +252,8 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     mode, reason = supervisor.status(supervisor_context)
     if stop_requested():
         reason = "interrupted"
+    elif diverged_at is not None:
+        reason = "diverged"
     summary = {
         "scenario": str(scenario_path),
         "seed": scenario.random_seed,
@@ -254,6 +266,7 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
         "detector_source": scenario.detector.source,
         "detector_precision": precision,
         "stopped": reason or "simulation_duration",
+        **({"diverged_at_s": round(diverged_at, 6)} if diverged_at is not None else {}),
         "picked": sum(o["location"] == "drop_bin" for o in objects),
         "remaining": sum(o["location"] == "tote" for o in objects),
         "attempts": attempts,
@@ -294,6 +307,19 @@ def _check_frame(station: StationDiagram, context, *, scenario_path: str
     return rgb, depth
 
 
+# What Drake's errors say when the state went non-finite: SceneGraph refusing a pose, or
+# the SAP solver meeting NaN in its own terms.
+_DIVERGENCE_SIGNS = ("encountered a non-finite value", "is NaN")
+
+
+class SimulationDiverged(RuntimeError):
+    """The plant's state went non-finite: Drake refused a NaN or infinite pose."""
+
+    def __init__(self, time_s: float, cause: str):
+        super().__init__(f"the simulation diverged at sim t = {time_s:.3f} s ({cause})")
+        self.time_s = time_s
+
+
 def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
                            wall_start: float, step: float = 0.1,
                            stop=lambda: False, describe=lambda: "", show: bool = True,
@@ -301,7 +327,7 @@ def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
     """Advances the simulator in small steps, printing one updating progress line.
 
     Stops early, half a second after ``stop()`` turns true, or at once when
-    ``interrupted()`` does.
+    ``interrupted()`` does. Raises :class:`SimulationDiverged` when the physics does.
     """
     context = simulator.get_context()
     stop_at = None
@@ -310,7 +336,14 @@ def _advance_with_progress(simulator: Simulator, until: float, *, label: str,
             stop_at = context.get_time() + 0.5
         if stop_at is not None and context.get_time() >= stop_at - 1e-9:
             break
-        simulator.AdvanceTo(min(until, context.get_time() + step))
+        try:
+            simulator.AdvanceTo(min(until, context.get_time() + step))
+        except RuntimeError as error:
+            if not any(sign in str(error) for sign in _DIVERGENCE_SIGNS):
+                raise
+            if show:
+                print(file=sys.stderr)
+            raise SimulationDiverged(context.get_time(), str(error).split(". ")[0]) from None
         if not show:
             continue
         wall = time.perf_counter() - wall_start

@@ -19,15 +19,23 @@ def object_report(handles: StationHandles, plant_context: Context, *, tote: BinC
     plant = handles.plant
     report = []
     for spec, body in zip(handles.objects, handles.object_bodies, strict=True):
-        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
-        V_WO = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
-        p = X_WO.translation()
-        where = "tote" if in_bin(p, tote) else "drop_bin" if in_bin(p, drop_bin) else "elsewhere"
-        report.append({
+        entry = {
             "name": spec.name,
             "family": spec.family,
             **{key: _rounded(value) for key, value in spec.size().items()},
             "mass_kg": round(spec.mass, 6),
+        }
+        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
+        V_WO = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
+        if not (np.isfinite(X_WO.GetAsMatrix4()).all()
+                and np.isfinite(V_WO.get_coeffs()).all()):  # A diverged body: no pose.
+            report.append({**entry, "p_WO": None, "quaternion_wxyz": None, "rpy_deg": None,
+                           "speed_m_per_s": None, "location": "elsewhere"})
+            continue
+        p = X_WO.translation()
+        where = "tote" if in_bin(p, tote) else "drop_bin" if in_bin(p, drop_bin) else "elsewhere"
+        report.append({
+            **entry,
             "p_WO": [round(float(v), 6) for v in p],
             "quaternion_wxyz": [round(float(v), 6) for v in X_WO.rotation().ToQuaternion().wxyz()],
             "rpy_deg": [round(float(np.degrees(v)), 3)

@@ -85,3 +85,25 @@ def test_in_bin_geometry():
     assert not in_bin(centre + [0.2, 0, 0], scenario.bin)
     assert in_bin(centre + [0, 0, 0.15], scenario.bin)  # A pile above the rim.
     assert not in_bin(centre + [0, 0, 0.3], scenario.bin)
+
+
+def test_an_object_flung_off_the_table_comes_to_rest_on_the_room_floor():
+    """Without a floor it would fall for ever, spin up and end the run in NaN."""
+    from pydrake.math import RigidTransform
+
+    scenario = load_scenario(CYLINDERS)
+    station = build_station(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    plant = station.plant()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    body = station.handles.object_bodies[0]
+    plant.SetFreeBodyPose(plant_context, body, RigidTransform([0.3, 1.2, 0.2]))  # Past y 0.6.
+    simulator.AdvanceTo(1.5)
+    report = object_report(station.handles, plant_context, tote=scenario.bin,
+                           drop_bin=scenario.drop_bin)[0]
+    radius = station.handles.objects[0].radius
+    assert report["location"] == "elsewhere"
+    assert -0.75 < report["p_WO"][2] < -0.75 + 1.05 * max(radius, report["length_m"] / 2)
+    assert report["speed_m_per_s"] < 0.05

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from station import run as run_module
@@ -204,3 +205,50 @@ def test_a_delivery_that_leaves_the_drop_bin_later_is_listed():
     objects = [{"name": "a", "location": "drop_bin"}, {"name": "b", "location": "elsewhere"},
                {"name": "c", "location": "elsewhere"}, {"name": "d", "location": "tote"}]
     assert run_module.left_drop_bin(attempts, objects) == ["b"]
+
+
+def _plant_of(system):
+    """The MultibodyPlant inside a diagram, however deep."""
+    from pydrake.multibody.plant import MultibodyPlant
+    if isinstance(system, MultibodyPlant):
+        return system
+    for child in getattr(system, "GetSystems", list)():
+        if (plant := _plant_of(child)) is not None:
+            return plant
+    return None
+
+
+@pytest.mark.parametrize("poison", ["velocity", "pose"])
+def test_a_diverging_task_phase_writes_the_run_so_far_and_exits_3(
+        tiny_scenario, tmp_path, monkeypatch, capsys, poison):
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.math import SpatialVelocity
+
+    class PoisonedSimulator(run_module.Simulator):
+        """Gives the cylinder a NaN velocity or pose 0.1 s into the task, so the physics
+        fails as a real blow-up does (the solver's or SceneGraph's own error)."""
+
+        def AdvanceTo(self, t):
+            if self.get_context().get_time() >= 0.3 and not getattr(self, "poisoned", False):
+                self.poisoned = True
+                plant = _plant_of(self.get_system())
+                context = plant.GetMyMutableContextFromRoot(self.get_mutable_context())
+                body = plant.GetBodyByName("cylinder_00")
+                if poison == "velocity":
+                    plant.SetFreeBodySpatialVelocity(
+                        context, body, SpatialVelocity(np.full(3, np.nan), np.zeros(3)))
+                else:
+                    plant.SetFreeBodyPose(context, body, RigidTransform(np.full(3, np.nan)))
+            return super().AdvanceTo(t)
+
+    monkeypatch.setattr(run_module, "Simulator", PoisonedSimulator)
+    out = tmp_path / "out"
+    assert main([str(tiny_scenario), "--out", str(out), "--duration", "2", "--no-replay"]) == 3
+    assert "the simulation diverged at sim t = 0." in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text(),  # Strict JSON: no NaN.
+                         parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))
+    assert summary["stopped"] == "diverged"
+    assert 0.3 <= summary["diverged_at_s"] < 0.5
+    (cylinder,) = summary["objects"]
+    assert cylinder["location"] == "elsewhere" and cylinder["p_WO"] is None
+    assert (out / "camera_rgb.png").is_file()

@@ -11,9 +11,15 @@ Python, :func:`predict` does the same on arrays, for a user's own camera loop.
 The world frame: ``--pose`` gives the camera's pose X_WC (z forward, x right,
 y down, as Drake's camera frame). Without it, the support plane (the tote floor
 or the table) is fitted by RANSAC and becomes the world: z along its normal,
-toward the camera, origin under the image centre. The workspace box (world
-frame) is what the network looks at; without ``--workspace`` it is the box of
-the points from just above the support plane to 30 cm over it.
+toward the camera, origin under the image centre. The workspace box is what
+the network looks at; without ``--workspace`` it is the box of the points from
+just above the support plane to 30 cm over it, in the frame L of the support
+plane: with a pose whose world z is up to 15 degrees off the fitted plane's
+normal (a tote standing askew, or a pose a little off), L is the world turned,
+about its origin, by the least rotation that levels the plane, so the network
+sees heights above the floor as it did in training (every simulated floor is
+level). Candidates are always reported in the world frame. ``--workspace``
+(world frame) keeps L = W.
 """
 
 import argparse
@@ -49,19 +55,24 @@ PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
 # Candidates lower than this above the support plane are on the plane itself (the tote
 # floor or the table), not on an object, and are not offered.
 MIN_OBJECT_HEIGHT_M = 0.005
+# A support plane at most this far (degrees) off the world's z is levelled (see the doc).
+LEVEL_MAX_TILT_DEG = 15.0
 # A 20 mm bellows cup's: it follows a curve down to its own radius.
 DEFAULT_SEAL_CHECK = SealCheck(min_radius_m=0.01)
 
 
 @dataclass
 class Prediction:
-    """One capture's probability map, crop, candidates (best first) and frames."""
+    """One capture's probability map, crop, candidates (best first, world frame) and
+    frames: the camera's X_WC, and X_WL of the frame L the network saw the workspace box
+    in (the identity unless the support plane was levelled, see the module doc)."""
 
     prob: np.ndarray  # (64, 64) in 0..1
     crop: Crop
     candidates: list[SuctionCandidate]
     X_WC: np.ndarray  # (4, 4)
-    workspace_W: tuple[np.ndarray, np.ndarray]
+    workspace_L: tuple[np.ndarray, np.ndarray]
+    X_WL: np.ndarray = field(default_factory=lambda: np.eye(4))
     notes: list[str] = field(default_factory=list)  # how the frame and box were found
 
     def as_json(self) -> dict:
@@ -76,8 +87,9 @@ class Prediction:
                          "n_W": [round(float(x), 5) for x in c.n_W],
                          "score": round(float(c.score), 5)})
         return {"X_WC": np.round(self.X_WC, 6).tolist(),
-                "workspace_min_W": np.round(self.workspace_W[0], 5).tolist(),
-                "workspace_max_W": np.round(self.workspace_W[1], 5).tolist(),
+                "X_WL": np.round(self.X_WL, 6).tolist(),
+                "workspace_min_L": np.round(self.workspace_L[0], 5).tolist(),
+                "workspace_max_L": np.round(self.workspace_L[1], 5).tolist(),
                 "notes": self.notes, "candidates": rows}
 
 
@@ -127,6 +139,22 @@ def frame_from_plane(n_C: np.ndarray, d: float) -> np.ndarray:
     return np.linalg.inv(X_CW)
 
 
+def levelling_frame(n_W: np.ndarray) -> np.ndarray:
+    """X_WL: the world turned about its origin by the least rotation that takes its z to
+    the unit plane normal ``n_W`` (so the plane is level in L, and L keeps W's heading)."""
+    n = np.asarray(n_W, dtype=float) / np.linalg.norm(n_W)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, n)
+    sin, cos = float(np.linalg.norm(axis)), float(z @ n)
+    X_WL = np.eye(4)
+    if sin < 1e-12:
+        return X_WL
+    k = axis / sin
+    k_hat = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    X_WL[:3, :3] = np.eye(3) + sin * k_hat + (1.0 - cos) * k_hat @ k_hat  # Rodrigues
+    return X_WL
+
+
 def workspace_from_points(points_W: np.ndarray, *, floor_z: float,
                           floor_points_W: np.ndarray | None = None) -> tuple[np.ndarray,
                                                                              np.ndarray]:
@@ -159,6 +187,56 @@ def workspace_from_points(points_W: np.ndarray, *, floor_z: float,
     return lo, hi
 
 
+@dataclass
+class EncodingFrame:
+    """Where a capture is encoded: the camera's X_WC (the given pose, or the support
+    plane's frame), X_WL of the frame L the network sees, the support plane (n_C, d) and,
+    unless the user gave one, the workspace box in L."""
+
+    X_WC: np.ndarray
+    X_WL: np.ndarray
+    plane_C: tuple[np.ndarray, float]
+    workspace_L: tuple[np.ndarray, np.ndarray] | None
+    notes: list[str]
+
+    @property
+    def X_LC(self) -> np.ndarray:
+        return np.linalg.inv(self.X_WL) @ self.X_WC
+
+
+def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
+                   workspace_W: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> EncodingFrame:
+    """Fits the support plane to camera-frame points and picks the encoding frame L and,
+    without ``workspace_W``, the box in it (see the module doc)."""
+    n_C, d = fit_support_plane(points_C)
+    X_WL, notes = np.eye(4), []
+    if X_WC is None:
+        X_WC = frame_from_plane(n_C, d)
+        notes.append("world frame: the RANSAC support plane (z up from it)")
+    else:
+        X_WC = np.asarray(X_WC, dtype=float)
+        n_W = X_WC[:3, :3] @ n_C
+        tilt_deg = float(np.degrees(np.arccos(np.clip(n_W[2], -1.0, 1.0))))
+        notes.append(f"support plane normal in the world {np.round(n_W, 3).tolist()} "
+                     f"({tilt_deg:.1f} deg off z)")
+        if workspace_W is None and tilt_deg <= LEVEL_MAX_TILT_DEG:
+            X_WL = levelling_frame(n_W)
+            if tilt_deg > 0.1:
+                notes.append("encoded in the frame that levels the support plane")
+    frame = EncodingFrame(X_WC=X_WC, X_WL=X_WL, plane_C=(n_C, d), workspace_L=None,
+                          notes=notes)
+    if workspace_W is None:
+        X_LC = frame.X_LC
+        points_L = points_C @ X_LC[:3, :3].T + X_LC[:3, 3]
+        on_plane = np.abs(points_C @ n_C + d) < PLANE_INLIER_M
+        floor_z = float(np.median(points_L[on_plane, 2]))
+        frame.workspace_L = workspace_from_points(points_L, floor_z=floor_z,
+                                                  floor_points_W=points_L[on_plane])
+        notes.append("workspace: over the support plane's extent, up to the points on it")
+    return frame
+
+
 def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             X_WC: np.ndarray | None = None,
             workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
@@ -171,32 +249,16 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     ``seal_check`` skips candidates whose cup footprint the depth shows cannot seal
     (None: offer the map's best pixels as they are)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
-    notes = []
     valid = valid_depth(depth)
     v, u = np.nonzero(valid)
     step = max(1, len(v) // 20000)
     points_C = backproject(depth, K=K)[v[::step], u[::step]]
-    if X_WC is None:
-        n_C, d = fit_support_plane(points_C)
-        X_WC = frame_from_plane(n_C, d)
-        notes.append("world frame: the RANSAC support plane (z up from it)")
-        floor_z = 0.0
-    else:
-        X_WC = np.asarray(X_WC, dtype=float)
-        points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
-        n_C, d = fit_support_plane(points_C)
-        n_W = X_WC[:3, :3] @ n_C
-        on_plane = points_W[np.abs(points_C @ n_C + d) < PLANE_INLIER_M]
-        floor_z = float(np.median(on_plane[:, 2]))
-        notes.append(f"support plane normal in the world {np.round(n_W, 3).tolist()}, "
-                     f"at z = {floor_z:.3f} m")
-    if workspace_W is None:
-        points_W = points_C @ X_WC[:3, :3].T + X_WC[:3, 3]
-        on_plane = np.abs(points_C @ n_C + d) < PLANE_INLIER_M
-        workspace_W = workspace_from_points(points_W, floor_z=floor_z,
-                                            floor_points_W=points_W[on_plane])
-        notes.append("workspace: over the support plane's extent, up to the points on it")
-    lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in workspace_W)
+    frame = encoding_frame(points_C, X_WC=X_WC, workspace_W=workspace_W)
+    X_WC, X_WL, X_LC = frame.X_WC, frame.X_WL, frame.X_LC
+    n_C, d = frame.plane_C
+    notes = list(frame.notes)
+    workspace_L = workspace_W if frame.workspace_L is None else frame.workspace_L
+    lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in workspace_L)
     if not np.all(hi > lo):
         raise PerceptionError(f"expected workspace min < max, got {lo.tolist()} "
                               f"{hi.tolist()}", key="--workspace")
@@ -204,20 +266,23 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     fast = prepare_for_inference(model, precision)
     notes.append(f"precision: {fast.precision}")
     try:
-        crop = compute_crop(K=K, X_WC=X_WC, workspace_min_W=lo, workspace_max_W=hi,
+        crop = compute_crop(K=K, X_WC=X_LC, workspace_min_W=lo, workspace_max_W=hi,
                             image_width=rgb.shape[1], image_height=rgb.shape[0])
     except ValueError as error:
         raise PerceptionError(str(error), key="--workspace") from None
-    x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_WC, workspace_min_W=lo,
+    x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_LC, workspace_min_W=lo,
                   workspace_max_W=hi, crop=crop, points=points_encoding(meta))
     prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
-    candidates = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_WC,
-                                   cup_radius_m=cup_radius_m, k=top_k,
-                                   nms_radius_m=nms_radius_m, workspace=(lo, hi),
-                                   seal_check=seal_check,
-                                   keep_C=lambda p_C: p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M)
+    candidates_L = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_LC,
+                                     cup_radius_m=cup_radius_m, k=top_k,
+                                     nms_radius_m=nms_radius_m, workspace=(lo, hi),
+                                     seal_check=seal_check,
+                                     keep_C=lambda p_C: p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M)
+    R_WL, p_WL = X_WL[:3, :3], X_WL[:3, 3]
+    candidates = [SuctionCandidate(p_W=R_WL @ c.p_W + p_WL, n_W=R_WL @ c.n_W, score=c.score,
+                                   pixel=c.pixel) for c in candidates_L]
     return Prediction(prob=prob, crop=crop, candidates=candidates, X_WC=X_WC,
-                      workspace_W=(lo, hi), notes=notes)
+                      workspace_L=(lo, hi), X_WL=X_WL, notes=notes)
 
 
 def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:

@@ -10,8 +10,10 @@ from perception.bench_detector import render_discs, synthetic_camera
 from perception.encoding import backproject
 from perception.errors import PerceptionError
 from perception.predict import (
+    encoding_frame,
     fit_support_plane,
     frame_from_plane,
+    levelling_frame,
     main,
     predict,
     workspace_from_points,
@@ -46,9 +48,10 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
     rgb, depth, K, X_WC = _capture()
     prediction = predict(rgb, depth, K, X_WC=X_WC, top_k=3)
     assert prediction.prob.shape == (64, 64) and 1 <= len(prediction.candidates) <= 3
+    assert np.allclose(prediction.X_WL, np.eye(4), atol=1e-3)  # A level floor: L is W.
     for c in prediction.candidates:
-        assert np.all(c.p_W >= prediction.workspace_W[0] - 1e-6)
-        assert np.all(c.p_W <= prediction.workspace_W[1] + 1e-6)
+        assert np.all(c.p_W >= prediction.workspace_L[0] - 1e-3)
+        assert np.all(c.p_W <= prediction.workspace_L[1] + 1e-3)
         # On a disc (3-4 cm tall), never on the floor.
         assert c.p_W[2] > 0.02
     # The CLI on the same capture, written as a user's files.
@@ -106,3 +109,50 @@ def test_the_auto_workspace_spans_the_support_plane_not_everything_above_it():
     assert 0.07 < hi[2] < 0.12 and lo[2] < 0.0
     wide_lo, wide_hi = workspace_from_points(points, floor_z=0.0)  # no inliers given
     assert wide_hi[0] > 0.5
+
+
+def _rotation_x(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    X = np.eye(4)
+    X[1:3, 1:3] = [[c, -s], [s, c]]
+    return X
+
+
+def test_the_levelling_frame_turns_z_onto_the_normal_and_keeps_the_heading():
+    n_W = _rotation_x(0.1)[:3, :3] @ [0.0, 0.0, 1.0]
+    X_WL = levelling_frame(n_W)
+    R = X_WL[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(R[:, 2], n_W)
+    assert np.allclose(R[:, 0], [1.0, 0.0, 0.0])  # Tilted about x: x stays put.
+    assert np.allclose(levelling_frame([0.0, 0.0, 1.0]), np.eye(4))
+
+
+def test_a_support_plane_askew_in_the_given_world_is_levelled_before_encoding():
+    """A pose 6 degrees off (or a tote standing askew): the network sees the floor level,
+    the same box as with the true pose, and the candidates come back in the world the pose
+    was given in."""
+    rgb, depth, K, X_WC = _capture()
+    points_C = backproject(depth, K=K)[depth > 0][::7]
+    X_AW = _rotation_x(np.radians(6.0))  # A, the askew world the user's pose is in.
+    askew = encoding_frame(points_C, X_WC=X_AW @ X_WC)
+    n_C, d = askew.plane_C
+    floor_C = points_C[np.abs(points_C @ n_C + d) < 0.002]
+    X_LC = askew.X_LC
+    floor_L = floor_C @ X_LC[:3, :3].T + X_LC[:3, 3]
+    assert np.ptp(floor_L[:, 2]) < 0.006  # Level in L (in A it slopes by centimetres).
+    floor_A = floor_C @ (X_AW @ X_WC)[:3, :3].T
+    assert np.ptp(floor_A[:, 2]) > 0.02
+    true = encoding_frame(points_C, X_WC=X_WC)
+    for a, t in zip(askew.workspace_L, true.workspace_L, strict=True):
+        assert np.allclose(a, t, atol=2e-3)
+    assert any("levels the support plane" in note for note in askew.notes)
+    # predict() reports the candidates in A.
+    t_pred = predict(rgb, depth, K, X_WC=X_WC, top_k=3)
+    a_pred = predict(rgb, depth, K, X_WC=X_AW @ X_WC, top_k=3)
+    assert [c.pixel for c in a_pred.candidates] == [c.pixel for c in t_pred.candidates]
+    for a, t in zip(a_pred.candidates, t_pred.candidates, strict=True):
+        assert np.allclose(a.p_W, X_AW[:3, :3] @ t.p_W, atol=2e-3)
+    # Beyond 15 degrees the plane is not taken for the floor, and the world is kept.
+    steep = encoding_frame(points_C, X_WC=_rotation_x(np.radians(20.0)) @ X_WC)
+    assert np.allclose(steep.X_WL, np.eye(4))

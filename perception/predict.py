@@ -190,13 +190,13 @@ def workspace_from_points(points_W: np.ndarray, *, floor_z: float,
 @dataclass
 class EncodingFrame:
     """Where a capture is encoded: the camera's X_WC (the given pose, or the support
-    plane's frame), X_WL of the frame L the network sees, the support plane (n_C, d) and,
-    unless the user gave one, the workspace box in L."""
+    plane's frame), X_WL of the frame L the network sees, the support plane (n_C, d) and
+    the workspace box in L (the user's, in W = L, or the one over the plane)."""
 
     X_WC: np.ndarray
     X_WL: np.ndarray
     plane_C: tuple[np.ndarray, float]
-    workspace_L: tuple[np.ndarray, np.ndarray] | None
+    workspace_L: tuple[np.ndarray, np.ndarray]
     notes: list[str]
 
     @property
@@ -224,17 +224,17 @@ def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
             X_WL = levelling_frame(n_W)
             if tilt_deg > 0.1:
                 notes.append("encoded in the frame that levels the support plane")
-    frame = EncodingFrame(X_WC=X_WC, X_WL=X_WL, plane_C=(n_C, d), workspace_L=None,
-                          notes=notes)
+    workspace_L = workspace_W  # The user's box: L is W.
     if workspace_W is None:
-        X_LC = frame.X_LC
+        X_LC = np.linalg.inv(X_WL) @ X_WC
         points_L = points_C @ X_LC[:3, :3].T + X_LC[:3, 3]
         on_plane = np.abs(points_C @ n_C + d) < PLANE_INLIER_M
         floor_z = float(np.median(points_L[on_plane, 2]))
-        frame.workspace_L = workspace_from_points(points_L, floor_z=floor_z,
-                                                  floor_points_W=points_L[on_plane])
+        workspace_L = workspace_from_points(points_L, floor_z=floor_z,
+                                            floor_points_W=points_L[on_plane])
         notes.append("workspace: over the support plane's extent, up to the points on it")
-    return frame
+    return EncodingFrame(X_WC=X_WC, X_WL=X_WL, plane_C=(n_C, d), workspace_L=workspace_L,
+                         notes=notes)
 
 
 def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
@@ -257,8 +257,7 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     X_WC, X_WL, X_LC = frame.X_WC, frame.X_WL, frame.X_LC
     n_C, d = frame.plane_C
     notes = list(frame.notes)
-    workspace_L = workspace_W if frame.workspace_L is None else frame.workspace_L
-    lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in workspace_L)
+    lo, hi = (np.asarray(w, dtype=float).reshape(3) for w in frame.workspace_L)
     if not np.all(hi > lo):
         raise PerceptionError(f"expected workspace min < max, got {lo.tolist()} "
                               f"{hi.tolist()}", key="--workspace")

@@ -14,14 +14,20 @@ EXPORTED = ["robot.desired_state", "robot.state", "plant.state", "plant.body_pos
             "camera.depth_image_ground_truth", "camera.label_image", "camera.X_WC"]
 
 
-@pytest.fixture(scope="module")
-def settled():
-    """The cylinders scenario simulated through its settle time, arm held at home."""
+def _held_at_home():
+    """(scenario, station, simulator) of the cylinders scenario, the arm held at home."""
     scenario = load_scenario(CYLINDERS)
     station = build_station(scenario)
     simulator = Simulator(station)
-    context = simulator.get_mutable_context()
-    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    station.GetInputPort("robot.desired_state").FixValue(simulator.get_mutable_context(),
+                                                         home_desired_state(scenario))
+    return scenario, station, simulator
+
+
+@pytest.fixture(scope="module")
+def settled():
+    """The cylinders scenario simulated through its settle time, arm held at home."""
+    scenario, station, simulator = _held_at_home()
     simulator.AdvanceTo(scenario.clutter.settle_time)
     return scenario, station, simulator
 
@@ -91,13 +97,9 @@ def test_an_object_flung_off_the_table_comes_to_rest_on_the_room_floor():
     """Without a floor it would fall for ever, spin up and end the run in NaN."""
     from pydrake.math import RigidTransform
 
-    scenario = load_scenario(CYLINDERS)
-    station = build_station(scenario)
-    simulator = Simulator(station)
-    context = simulator.get_mutable_context()
-    station.GetInputPort("robot.desired_state").FixValue(context, home_desired_state(scenario))
+    scenario, station, simulator = _held_at_home()
     plant = station.plant()
-    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant_context = plant.GetMyMutableContextFromRoot(simulator.get_mutable_context())
     body = station.handles.object_bodies[0]
     plant.SetFreeBodyPose(plant_context, body, RigidTransform([0.3, 1.2, 0.2]))  # Past y 0.6.
     simulator.AdvanceTo(1.5)

@@ -60,11 +60,15 @@ def agreement(scene_files: list[Path], *, check: SealCheck, cup_radius_m: float,
 RADIUS_BANDS_M = ((0.012, 0.016), (0.016, 0.02), (0.02, 0.024), (0.024, 0.03), (0.03, 0.045))
 
 
+LYING_CLASSES = ("CylinderSpec", "CapsuleSpec")  # a capsule's middle is a cylinder too
+
+
 def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
-                         depth_key: str = "depth") -> np.ndarray:
-    """(N, 2): each lying cylinder's true radius and the footprint's fitted curvature
-    radius at the visible top of its middle (axis within about 12 degrees of level, that
-    pixel showing it), from the scenes' saved specs and poses."""
+                         depth_key: str = "depth", curvature_patch: float = 1.0) -> np.ndarray:
+    """(N, 2): each lying cylinder's (or capsule's) true radius and the curvature radius
+    fitted to the depth at the visible top of its middle (axis within about 12 degrees of
+    level, that pixel showing it) over a disc of ``curvature_patch`` cup radii, from the
+    scenes' saved specs and poses."""
     rows = []
     for path in scene_files:
         scene = read_scene(path)
@@ -78,7 +82,7 @@ def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
         X_CW = np.linalg.inv(X_WC)
         for record, X_WO, body in zip(records, poses, bodies, strict=True):
             axis_W = X_WO[:3, 2]
-            if record.get("class") != "CylinderSpec" or abs(axis_W[2]) > 0.2:
+            if record.get("class") not in LYING_CLASSES or abs(axis_W[2]) > 0.2:
                 continue
             up_W = np.array([0.0, 0.0, 1.0]) - axis_W * axis_W[2]
             p_W = X_WO[:3, 3] + record["radius"] * up_W / np.linalg.norm(up_W)
@@ -94,7 +98,7 @@ def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
             n_C = fit_normal(depth, u=u, v=v, p_C=p_C, K=K, radius_m=cup_radius_m)
             if n_C is not None:
                 rows.append((record["radius"], footprint_curvature_radius(
-                    depth, K=K, p_C=p_C, n_C=n_C, radius_m=cup_radius_m)))
+                    depth, K=K, p_C=p_C, n_C=n_C, radius_m=curvature_patch * cup_radius_m)))
     return np.array(rows, dtype=float).reshape(-1, 2)
 
 
@@ -129,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="(m): the footprint's largest distance from the plane")
     parser.add_argument("--min-on-plane", type=float, default=SealCheck.min_on_plane,
                         help="share of footprint samples that must lie within the tolerance")
+    parser.add_argument("--curvature-patch", type=float, default=SealCheck.curvature_patch,
+                        help="radius of the disc the curvature is fitted over, in cup radii")
     parser.add_argument("--cylinder-radii", action="store_true",
                         help="instead: the fitted curvature radius of lying cylinders "
                              "against their true radius, and the share passing the limit "
@@ -148,11 +154,16 @@ def main(argv: list[str] | None = None) -> int:
     if not args.min_curvature_radius >= 0:
         raise UserError(f"expected a radius >= 0 (m), got {args.min_curvature_radius}",
                         key="--min-curvature-radius")
+    if not args.curvature_patch >= 1:
+        raise UserError(f"expected at least 1 cup radius, got {args.curvature_patch}",
+                        key="--curvature-patch")
     check = SealCheck(tolerance_m=args.seal_tolerance, min_on_plane=args.min_on_plane,
-                      min_radius_m=args.min_curvature_radius)
+                      min_radius_m=args.min_curvature_radius,
+                      curvature_patch=args.curvature_patch)
     if args.cylinder_radii:
         files = [Path(d) / e["file"] for d in args.data for e in read_index(d)[-args.scenes:]]
-        rows = lying_cylinder_radii(files, cup_radius_m=args.cup_diameter / 2)
+        rows = lying_cylinder_radii(files, cup_radius_m=args.cup_diameter / 2,
+                                    curvature_patch=args.curvature_patch)
         limit = args.min_curvature_radius
         lines = radius_report(rows, (limit, CURVATURE_MARGIN * limit))
         print("\n".join(lines) if lines else "no lying cylinder is seen in these scenes "

@@ -32,11 +32,20 @@ _RIM_SAMPLES = 16
 _INNER_SAMPLES = 8
 _INNER_RADIUS = 0.5  # of the cup radius
 _MIN_FIT_POINTS = 12
+# The quadric is refitted to the points within this many robust sigmas of the last fit
+# (never closer than the floor), so a neighbour's surface at the disc's edge, or a depth
+# artefact, does not flatten it.
+_FIT_ROUNDS = 5
+_INLIER_SIGMAS = 2.5
+_INLIER_FLOOR_M = 0.0005
 # The curvature radius fitted to the depth scatters by about a tenth, so a detector asks
 # this much over the gripper's limit: on the randomised depth of four datasets, 19% of
 # 88 lying 16-20 mm cylinders passed a 20 mm limit at 1.0, 10% at 1.1 (python -m
 # perception.seal_agreement --cylinder-radii).
 CURVATURE_MARGIN = 1.1
+# The curvature is fitted over this many cup radii: past the lip a curved surface falls
+# further from the plane, so the fit scatters less than over the lip's disc alone.
+CURVATURE_PATCH = 1.5
 
 
 @dataclass(frozen=True)
@@ -54,18 +63,24 @@ class SealCheck:
         min_radius_m: the smallest principal radius of curvature (m) the cup can
             seal on (the gripper's min_radius_of_curvature_factor x cup radius);
             0 turns the curvature test off. Valid: >= 0.
+        curvature_patch: the radius of the disc the curvature is fitted over, in cup
+            radii. Past the lip the surface bends further from the plane, so a wider
+            disc measures the curvature with less scatter. Valid: >= 1.
     """
 
     tolerance_m: float = 0.003
     min_on_plane: float = 0.9
     min_known: float = 0.5
     min_radius_m: float = 0.02
+    curvature_patch: float = CURVATURE_PATCH
 
     def __post_init__(self) -> None:
         if not self.tolerance_m > 0 or not 0 < self.min_on_plane <= 1 \
-                or not 0 <= self.min_known <= 1 or not self.min_radius_m >= 0:
+                or not 0 <= self.min_known <= 1 or not self.min_radius_m >= 0 \
+                or not self.curvature_patch >= 1:
             raise ValueError("SealCheck expects tolerance_m > 0, 0 < min_on_plane <= 1, "
-                             f"0 <= min_known <= 1 and min_radius_m >= 0, got {self}")
+                             "0 <= min_known <= 1, min_radius_m >= 0 and curvature_patch "
+                             f">= 1, got {self}")
 
 
 def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:
@@ -117,8 +132,9 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
                                near_C: np.ndarray | None = None) -> float:
     """The smaller principal radius of curvature (m) of the measured surface within
     ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x + f y + g fitted in
-    the tangent frame; inf for a plane, NaN with too few points. ``near_C``: the points
-    about p_C (:func:`perception.encoding.points_near`), if already gathered."""
+    the tangent frame, refitted to its inliers and corrected for a circle's sag (exact
+    on a cylinder or a sphere); inf for a plane, NaN with too few points. ``near_C``:
+    the points about p_C (:func:`perception.encoding.points_near`), if already gathered."""
     p_C = np.asarray(p_C, dtype=float)
     if near_C is None:
         uvw = np.asarray(K, dtype=float) @ p_C
@@ -132,10 +148,31 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
     if len(d) < _MIN_FIT_POINTS:
         return float("nan")
     design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
-    (qa, qb, qc, *_), *_ = np.linalg.lstsq(design, d, rcond=None)
-    curvatures = np.linalg.eigvalsh(np.array([[2 * qa, qb], [qb, 2 * qc]]))
-    largest = float(np.max(np.abs(curvatures)))
+    inliers = np.ones(len(d), dtype=bool)
+    target = d
+    for _ in range(_FIT_ROUNDS):
+        coefficients = np.linalg.lstsq(design[inliers], target[inliers], rcond=None)[0]
+        # A circle of curvature k through the origin, tangent to the plane, satisfies
+        # d - k d^2 / 2 = k x^2 / 2 exactly: fitting the quadric to that target instead
+        # of d takes out the bias of a parabola fitted to a circle (a tenth low at 1.5
+        # cup radii on a 20 mm cylinder).
+        target = d - _largest_curvature(coefficients) * d * d / 2
+        residual = np.abs(target - design @ coefficients)
+        spread = 1.4826 * np.median(residual[inliers])  # the residuals' robust sigma
+        refit = residual <= max(_INLIER_SIGMAS * spread, _INLIER_FLOOR_M)
+        if refit.sum() >= _MIN_FIT_POINTS:
+            inliers = refit
+    coefficients = np.linalg.lstsq(design[inliers], target[inliers], rcond=None)[0]
+    largest = abs(_largest_curvature(coefficients))
     return float("inf") if largest < 1e-9 else 1.0 / largest
+
+
+def _largest_curvature(coefficients: np.ndarray) -> float:
+    """The principal curvature of largest magnitude (signed, 1/m) of the quadric
+    d = a x^2 + b xy + c y^2 + ... at the origin."""
+    qa, qb, qc = coefficients[:3]
+    curvatures = np.linalg.eigvalsh(np.array([[2 * qa, qb], [qb, 2 * qc]]))
+    return float(curvatures[np.argmax(np.abs(curvatures))])
 
 
 def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: np.ndarray,
@@ -150,7 +187,8 @@ def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: n
     if float(np.mean(np.abs(d[known]) <= check.tolerance_m)) < check.min_on_plane:
         return False
     if check.min_radius_m > 0:
-        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m,
-                                            near_C=near_C)
+        patch_m = check.curvature_patch * radius_m
+        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=patch_m,
+                                            near_C=near_C if patch_m == radius_m else None)
         return not radius < check.min_radius_m  # NaN (too few points) passes: on-plane did
     return True

@@ -15,7 +15,7 @@ from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
-from perception.seal_check import CURVATURE_MARGIN, SealCheck
+from perception.seal_check import CURVATURE_MARGIN, CURVATURE_PATCH, SealCheck
 from perception.shipped import shipped_weights_path
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
@@ -60,6 +60,9 @@ class DetectorConfig:
     # The fit scatters by about a tenth: at 1.0, 19% of lying 16-20 mm cylinders passed
     # a 20 mm limit, at 1.1 10%. 0 turns the curvature test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
+    # The disc the curvature is fitted over, in cup radii (>= 1). Wider than the lip, the
+    # surface falls further from the plane, so the fit scatters less.
+    seal_curvature_patch: float = CURVATURE_PATCH
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.
     precision: str = "auto"
@@ -102,6 +105,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if not detector.seal_curvature_margin >= 0:
         raise ConfigProblem("seal_curvature_margin", f"expected >= 0 (0: no curvature test), "
                             f"got {detector.seal_curvature_margin}")
+    if not detector.seal_curvature_patch >= 1:
+        raise ConfigProblem("seal_curvature_patch", f"expected >= 1 (cup radii), got "
+                            f"{detector.seal_curvature_patch}")
     weights = detector_weights_path(detector, scenario_path)
     if detector.source == "unet" and not weights.is_file():
         raise ConfigProblem("weights", f"weights file not found: {weights} (expected a file "
@@ -175,7 +181,8 @@ def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
                      min_on_plane=config.seal_min_on_plane,
                      min_radius_m=(config.seal_curvature_margin
                                    * suction.min_radius_of_curvature_factor
-                                   * suction.cup_diameter / 2))
+                                   * suction.cup_diameter / 2),
+                     curvature_patch=config.seal_curvature_patch)
 
 
 def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:

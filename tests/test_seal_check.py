@@ -127,6 +127,73 @@ def test_bad_settings_are_refused():
         SealCheck(min_on_plane=1.5)
     with pytest.raises(ValueError, match="min_radius_m"):
         SealCheck(min_radius_m=-0.01)
+    with pytest.raises(ValueError, match="curvature_patch"):
+        SealCheck(curvature_patch=0.9)
+
+
+def test_a_detector_section_with_a_patch_under_the_lip_is_refused():
+    from station.checks import ConfigProblem
+    from station.sources import DetectorConfig, check_detector_config, seal_check_of
+    from station.suction import SuctionConfig
+
+    assert seal_check_of(DetectorConfig(seal_curvature_patch=2.0),
+                         SuctionConfig()).curvature_patch == 2.0
+    with pytest.raises(ConfigProblem, match="seal_curvature_patch"):
+        check_detector_config(DetectorConfig(source="oracle", seal_curvature_patch=0.5))
+
+
+def _lying_cylinder(radius: float, *, neighbour_above_m: float | None = None) -> np.ndarray:
+    """Depth of a cylinder lying along camera y, its crest 0.5 m away, on a floor; with
+    ``neighbour_above_m``, a block beside it (x > 12 mm) whose top stands that far proud
+    of the crest."""
+    axis_z = 0.5 + radius
+
+    def solid(p):
+        inside = ((np.abs(p[..., 0]) < radius) & (
+            p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0)))) \
+            | (p[..., 2] > axis_z + radius)
+        if neighbour_above_m is not None:
+            inside |= (p[..., 0] > 0.012) & (p[..., 2] > 0.5 - neighbour_above_m)
+        return inside
+
+    return _render(solid)
+
+
+def _fitted_radius(depth: np.ndarray, patch: float) -> float:
+    p_C = np.linalg.solve(K, [320, 240, 1.0]) * np.median(depth[238:243, 318:323])
+    return footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
+                                      radius_m=patch * RADIUS)
+
+
+@pytest.mark.parametrize("patch", [1.0, 1.5])
+@pytest.mark.parametrize("radius", [0.015, 0.02, 0.03])
+def test_the_fitted_radius_of_a_cylinder_or_a_sphere_has_no_parabola_bias(radius, patch):
+    # A parabola fitted to a circle over 1.5 cup radii reads a 20 mm cylinder a tenth
+    # narrow, a sphere more; the fit's circle correction takes that out on any disc.
+    assert _fitted_radius(_lying_cylinder(radius), patch) == pytest.approx(radius, rel=0.02)
+    sphere = _render(lambda p: (np.sum((p - [0.0, 0.0, 0.5 + radius]) ** 2, axis=-1)
+                                < radius ** 2) | (p[..., 2] > 0.5 + radius))
+    assert _fitted_radius(sphere, patch) == pytest.approx(radius, rel=0.03)
+
+
+def test_a_wider_patch_scatters_less_under_depth_noise():
+    clean = _lying_cylinder(0.02)
+    rng = np.random.default_rng(3)
+    fits = {1.0: [], 1.5: []}
+    for _ in range(12):
+        noisy = clean + rng.normal(0, 0.001, clean.shape).astype(np.float32)
+        for patch, found in fits.items():
+            found.append(_fitted_radius(noisy, patch))
+    spread = {patch: np.std(found) / 0.02 for patch, found in fits.items()}
+    assert spread[1.5] < 0.6 * spread[1.0]
+    assert np.median(fits[1.5]) == pytest.approx(0.02, rel=0.05)
+
+
+def test_a_taller_neighbour_at_the_edge_of_the_patch_does_not_flatten_the_fit():
+    # An 18 mm cylinder (too tight for the 20 mm limit) with a block standing 6 mm proud
+    # of its crest from 12 mm off its axis: about a tenth of the patch is on the block.
+    depth = _lying_cylinder(0.018, neighbour_above_m=0.006)
+    assert _fitted_radius(depth, 1.5) == pytest.approx(0.018, rel=0.1)
 
 
 def test_a_plane_has_no_curvature_and_a_sphere_its_radius():

@@ -39,9 +39,9 @@ _FIT_ROUNDS = 5
 _INLIER_SIGMAS = 2.5
 _INLIER_FLOOR_M = 0.0005
 # The curvature radius fitted to the depth scatters by about a tenth, so a detector asks
-# this much over the gripper's limit: on the randomised depth of four datasets, 19% of
-# 88 lying 16-20 mm cylinders passed a 20 mm limit at 1.0, 10% at 1.1 (python -m
-# perception.seal_agreement --cylinder-radii).
+# this much over the gripper's limit: on the randomised depth of four datasets, 20% of
+# 123 lying 16-20 mm cylinders and capsules passed a 20 mm limit at 1.0, 8% at 1.1
+# (python -m perception.seal_agreement --cylinder-radii, over 1.5 cup radii).
 CURVATURE_MARGIN = 1.1
 # The curvature is fitted over this many cup radii: past the lip a curved surface falls
 # further from the plane, so the fit scatters less than over the lip's disc alone.

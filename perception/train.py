@@ -16,6 +16,10 @@ per epoch (ExponentialLR). Augmentation: random horizontal / vertical flips
 and 90-degree rotations, the same for input and target; and, on the colour
 channels only, a random brightness, contrast, white balance, sometimes grey,
 and pixel noise, so the network leans on geometry where colour misleads.
+Before the first epoch the network's input standardisation is set to the
+train split's per-channel mean and standard deviation
+(:class:`perception.unet.SuctionUNet`; ``--no-input-statistics`` leaves it
+off).
 ``--points`` picks the depth and point scaling (:mod:`perception.encoding`;
 "metric", the default, does not tie the network to one box size) and is
 recorded in the weights' meta, which the detector and evaluation read.
@@ -89,6 +93,7 @@ class TrainConfig:
     precision: str = "auto"
     points: str = "metric"
     color_jitter: bool = True
+    input_statistics: bool = True
 
     def positive_weight(self) -> float:
         return float(ALPHA[self.mode] if self.alpha is None else self.alpha)
@@ -163,6 +168,13 @@ def load_split(data_dir: str | Path | list, split: str, mode: str, *, workers: i
     return x, y
 
 
+def input_statistics(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and standard deviation (C,) of inputs (N, C, H, W), over every
+    pixel; a std under 1e-3 (a channel that hardly varies) is taken as 1e-3."""
+    flat = x.transpose(0, 1).reshape(x.shape[1], -1).double()
+    return flat.mean(dim=1).float(), flat.std(dim=1).clamp(min=1e-3).float()
+
+
 class _Progress:
     """A one-line progress bar on stderr."""
 
@@ -202,7 +214,7 @@ def _evaluate_loss(model: SuctionUNet, x: torch.Tensor, y: torch.Tensor, *, alph
 
 
 _RESUME_KEYS = ("mode", "width", "batch_size", "seed", "lr", "lr_decay", "weight_decay",
-                "points", "color_jitter")
+                "points", "color_jitter", "input_statistics")
 
 
 def train(config: TrainConfig) -> dict:
@@ -267,6 +279,8 @@ def train(config: TrainConfig) -> dict:
     if len(x_train) == 0:
         raise PerceptionError("expected at least one scene with split 'train'",
                               path=str(Path(config.data[0]) / "index.json"))
+    if start_epoch == 0 and config.input_statistics:
+        model.set_input_statistics(*input_statistics(x_train))
     n_batches = -(-len(x_train) // config.batch_size)
     for epoch in range(start_epoch, config.epochs):
         started = time.perf_counter()
@@ -308,6 +322,7 @@ def train(config: TrainConfig) -> dict:
     meta = {"epochs": config.epochs, "alpha": alpha, "seed": config.seed,
             "data": [str(d) for d in config.data], "points": config.points,
             "color_jitter": config.color_jitter, "n_train": len(x_train), "n_val": len(x_val),
+            "input_mean": model.input_mean.tolist(), "input_std": model.input_std.tolist(),
             "train_loss": last.get("train_loss"), "val_loss": last.get("val_loss"),
             "optimiser": OPTIMISER.format(lr=config.lr, decay=config.lr_decay,
                                           wd=config.weight_decay),
@@ -351,6 +366,10 @@ def _parser() -> argparse.ArgumentParser:
                              "(normalised in the workspace box, the first weights')")
     parser.add_argument("--no-color-jitter", dest="color_jitter", action="store_false",
                         help="train without the colour augmentation")
+    parser.add_argument("--no-input-statistics", dest="input_statistics",
+                        action="store_false",
+                        help="leave the inputs unstandardised (as weights from before "
+                             "the standardisation were trained)")
     return parser
 
 

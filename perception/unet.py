@@ -96,7 +96,13 @@ def _deconv_bn(c_in: int, c_out: int) -> nn.Sequential:
 
 
 class SuctionUNet(nn.Module):
-    """Table 1's U-net: (B, C, 128, 128) in 0..1 -> (B, 1, 64, 64) suction probabilities."""
+    """Table 1's U-net: (B, C, 128, 128) in 0..1 -> (B, 1, 64, 64) suction probabilities.
+
+    Each input channel is first standardised, (x - input_mean) / input_std, with the
+    training data's per-channel statistics (buffers saved with the weights; 0 and 1,
+    i.e. none, until :meth:`set_input_statistics`). A point channel's few millimetres of
+    curvature are then as large to conv1 as a colour edge, and survive its bf16 cast.
+    """
 
     def __init__(self, in_channels: int, width: float = 1.0):
         super().__init__()
@@ -118,9 +124,23 @@ class SuctionUNet(nn.Module):
         self.conv8 = _conv_bn(c["conv7"], c["conv8"], 3)
         self.conv9 = nn.Conv2d(c["conv8"], 1, 5, padding=2)
         self.pool = nn.MaxPool2d(2, 2)
+        self.register_buffer("input_mean", torch.zeros(in_channels))
+        self.register_buffer("input_std", torch.ones(in_channels))
+
+    def set_input_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Sets the per-channel standardisation (C,) of the inputs; std must be > 0."""
+        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float32).reshape(-1)
+        if mean.numel() != self.in_channels or std.numel() != self.in_channels \
+                or not bool(torch.all(std > 0)):
+            raise ValueError(f"expected {self.in_channels} means and positive stds, got "
+                             f"{mean.tolist()} and {std.tolist()}")
+        self.input_mean.copy_(mean)
+        self.input_std.copy_(std)
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         """Pre-sigmoid scores (B, 1, H/2, W/2), for a numerically stable loss."""
+        x = (x - self.input_mean.view(1, -1, 1, 1)) / self.input_std.view(1, -1, 1, 1)
         x = self.conv2(self.conv1(x))
         skip_b = self.conv3(self.pool(x))
         skip_a = self.conv4(self.pool(skip_b))
@@ -195,6 +215,9 @@ def save_weights(model: SuctionUNet, path: str | Path, *, mode: str,
     atomic_torch_save(payload, path)
 
 
+_INPUT_STATISTICS = ("input_mean", "input_std")  # weights from before have none: identity
+
+
 def _first_line(error: BaseException) -> str:
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(error)).strip().splitlines()
     return text[0].strip().split(". ")[0] if text else type(error).__name__  # not torch's advice
@@ -240,6 +263,8 @@ def load_weights(path: str | Path, *, mode: str | None = None,
         raise PerceptionError("expected a state_dict mapping names to tensors", path=where,
                               key="state_dict")
     expected = model.state_dict()
+    if not any(name in state for name in _INPUT_STATISTICS):  # a file from before them
+        state = {**state, **{name: expected[name] for name in _INPUT_STATISTICS}}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:

@@ -57,8 +57,8 @@ class DetectorConfig:
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
     # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii).
-    # The fit scatters by about a tenth: at 1.0, 19% of lying 16-20 mm cylinders passed
-    # a 20 mm limit, at 1.1 10%. 0 turns the curvature test off.
+    # The fit scatters by about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed
+    # a 20 mm limit, at 1.1 8%. 0 turns the curvature test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
     # The disc the curvature is fitted over, in cup radii (>= 1). Wider than the lip, the
     # surface falls further from the plane, so the fit scatters less.

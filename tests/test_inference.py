@@ -76,6 +76,8 @@ def _random_bn_model(width: float = 0.25, seed: int = 0) -> SuctionUNet:
                 module.weight.uniform_(0.5, 1.5)
                 module.bias.uniform_(-0.3, 0.3)
             assert module.running_mean.shape == (n,)
+    # And an input standardisation far from none, which the fast path must keep.
+    model.set_input_statistics(torch.linspace(0.1, 0.6, 6), torch.linspace(0.05, 0.3, 6))
     return model.eval()
 
 

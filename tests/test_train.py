@@ -13,6 +13,7 @@ from perception.train import (
     ALPHA,
     TrainConfig,
     augment,
+    input_statistics,
     jitter_colors,
     load_split,
     main,
@@ -96,6 +97,12 @@ def test_train_writes_weights_log_and_checkpoint(dataset, tmp_path):
     assert mode == "rgbpoints" and model.width == 0.25 and meta["alpha"] == 2.0
     assert meta["n_train"] == 4 and meta["n_val"] == 1
     assert meta["points"] == "metric" and meta["color_jitter"] is True
+    # The input standardisation is the train split's, saved with the weights.
+    x_train, _ = load_split(str(dataset), "train", "rgbpoints")
+    mean, std = input_statistics(x_train)
+    assert torch.allclose(model.input_mean, mean) and torch.allclose(model.input_std, std)
+    assert meta["input_mean"] == pytest.approx(mean.tolist(), abs=1e-6)
+    assert float(std[3:].min()) < 0.5 and float(std[:3].min()) > 0  # points vary less
     on_disk = json.loads((tmp_path / "w.pt.log.json").read_text())
     assert [h["epoch"] for h in on_disk["history"]] == [1, 2] == [h["epoch"]
                                                                    for h in log["history"]]
@@ -106,6 +113,23 @@ def test_train_writes_weights_log_and_checkpoint(dataset, tmp_path):
     assert {"model", "optimizer", "scheduler", "epoch", "rng", "history"} <= set(ckpt)
     assert ckpt["epoch"] == 1
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_no_input_statistics_leaves_the_inputs_as_they_are(dataset, tmp_path):
+    out = tmp_path / "plain.pt"
+    train(_config(dataset, out, epochs=1, input_statistics=False))
+    model, _, meta = load_weights(out)
+    assert model.input_mean.tolist() == [0.0] * 6 == meta["input_mean"]
+    assert model.input_std.tolist() == [1.0] * 6
+
+
+def test_input_statistics_are_per_channel_over_every_pixel():
+    x = torch.zeros(2, 3, 4, 4)
+    x[:, 0] = 1.0  # constant: its std is floored
+    x[0, 1], x[1, 1] = 0.0, 2.0
+    mean, std = input_statistics(x)
+    assert mean.tolist() == pytest.approx([1.0, 1.0, 0.0])
+    assert std.tolist() == pytest.approx([1e-3, (32 / 31) ** 0.5, 1e-3])
 
 
 def test_resume_continues_exactly(dataset, tmp_path):

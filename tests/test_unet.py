@@ -128,3 +128,26 @@ def test_main_prints_the_size_table(capsys):
     main(["--widths", "1.0"])
     out = capsys.readouterr().out
     assert "| rgb | 3 | 1 | 1,998,893 | 10.28 |" in out
+
+
+def test_input_standardisation_is_applied_saved_and_absent_in_old_files(tmp_path):
+    torch.manual_seed(0)
+    model = SuctionUNet(6, width=0.25).eval()
+    x = torch.rand(2, 6, 128, 128)
+    mean, std = torch.rand(6), 0.1 + torch.rand(6)
+    plain = model((x - mean.view(1, -1, 1, 1)) / std.view(1, -1, 1, 1))
+    model.set_input_statistics(mean, std)
+    assert torch.allclose(model(x), plain, atol=1e-6)
+    path = tmp_path / "w.pt"
+    save_weights(model, path, mode="rgbpoints")
+    loaded, _, _ = load_weights(path)
+    assert torch.allclose(loaded(x), plain, atol=1e-6)
+    # A file written before the standardisation existed has no statistics: identity.
+    payload = torch.load(path, weights_only=True)
+    for name in ("input_mean", "input_std"):
+        del payload["state_dict"][name]
+    torch.save(payload, path)
+    old, _, _ = load_weights(path)
+    assert old.input_mean.tolist() == [0.0] * 6 and old.input_std.tolist() == [1.0] * 6
+    with pytest.raises(ValueError, match="positive stds"):
+        model.set_input_statistics(mean, torch.zeros(6))

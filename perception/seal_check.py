@@ -154,7 +154,7 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
         coefficients = np.linalg.lstsq(design[inliers], target[inliers], rcond=None)[0]
         # A circle of curvature k through the origin, tangent to the plane, satisfies
         # d - k d^2 / 2 = k x^2 / 2 exactly: fitting the quadric to that target instead
-        # of d takes out the bias of a parabola fitted to a circle (a tenth low at 1.5
+        # of d takes out the bias of a parabola fitted to a circle (13% low at 1.5
         # cup radii on a 20 mm cylinder).
         target = d - _largest_curvature(coefficients) * d * d / 2
         residual = np.abs(target - design @ coefficients)

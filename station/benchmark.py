@@ -467,33 +467,10 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
     print(file=sys.stderr)
     interrupted = stop.signum is not None
-    reports, texts = {}, []
-    for k, source in enumerate(sources):
-        summaries = [done[k * len(seeds) + i] for i in range(len(seeds))
-                     if k * len(seeds) + i in done]
-        if not summaries:
-            continue
-        result = aggregate(summaries)
-        finished = [s["seed"] for s in summaries]
-        reports[source] = {"scenario": args.scenario, "source": source, "seeds": finished,
-                           "episodes_requested": len(seeds), "interrupted": interrupted,
-                           **result, "worker_memory": _worker_memory(summaries),
-                           "per_episode": [_episode_row(s) for s in summaries]}
-        texts.append(markdown(result, title=f"{args.scenario}, source {source}, seeds "
-                              f"{_seed_span(finished)}"
-                              + (" (interrupted)" if interrupted else "")))
-    if len(sources) == 1:
-        report = reports.get(sources[0], {"scenario": args.scenario, "source": sources[0],
-                                          "seeds": [], "interrupted": interrupted})
-    else:
-        report = {"scenario": args.scenario, "sources": sources, "seeds": seeds,
-                  "interrupted": interrupted, "by_source": reports}
-    text = "\n".join(texts)
-    write_atomically(out / "benchmark.json", (json.dumps(report, indent=2) + "\n").encode())
-    write_atomically(out / "benchmark.md", text.encode())
-    if reports:
-        plot_benchmark(reports, out / "benchmark.png",
-                       title=f"{args.scenario}, seeds {_seed_span(seeds)}")
+    by_source = {source: [done[k * len(seeds) + i] for i in range(len(seeds))
+                          if k * len(seeds) + i in done]
+                 for k, source in enumerate(sources)}
+    text = write_report(out, args.scenario, by_source, seeds=seeds, interrupted=interrupted)
     print(text)
     if interrupted:
         name = signal.Signals(stop.signum).name
@@ -501,6 +478,39 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 128 + stop.signum
     return 0
+
+
+def write_report(out: Path, scenario_path: str, by_source: dict[str, list[dict]], *,
+                 seeds: list[int], interrupted: bool) -> str:
+    """Writes ``benchmark.json``, ``.md`` and ``.png`` for the episode summaries of each
+    source (``seeds``: the seeds asked for); returns the Markdown."""
+    sources = list(by_source)
+    reports, texts = {}, []
+    for source, summaries in by_source.items():
+        if not summaries:
+            continue
+        result = aggregate(summaries)
+        finished = [s["seed"] for s in summaries]
+        reports[source] = {"scenario": scenario_path, "source": source, "seeds": finished,
+                           "episodes_requested": len(seeds), "interrupted": interrupted,
+                           **result, "worker_memory": _worker_memory(summaries),
+                           "per_episode": [_episode_row(s) for s in summaries]}
+        texts.append(markdown(result, title=f"{scenario_path}, source {source}, seeds "
+                              f"{_seed_span(finished)}"
+                              + (" (interrupted)" if interrupted else "")))
+    if len(sources) == 1:
+        report = reports.get(sources[0], {"scenario": scenario_path, "source": sources[0],
+                                          "seeds": [], "interrupted": interrupted})
+    else:
+        report = {"scenario": scenario_path, "sources": sources, "seeds": seeds,
+                  "interrupted": interrupted, "by_source": reports}
+    text = "\n".join(texts)
+    write_atomically(out / "benchmark.json", (json.dumps(report, indent=2) + "\n").encode())
+    write_atomically(out / "benchmark.md", text.encode())
+    if reports:
+        plot_benchmark(reports, out / "benchmark.png",
+                       title=f"{scenario_path}, seeds {_seed_span(seeds)}")
+    return text
 
 
 def _seed_span(seeds: list[int]) -> str:

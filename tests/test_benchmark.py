@@ -5,7 +5,7 @@ import json
 import cv2
 import pytest
 
-from station import benchmark
+from station import benchmark, pool_benchmark
 from station.benchmark import aggregate, main, wilson_interval
 from tests.conftest import CYLINDERS
 
@@ -117,7 +117,7 @@ def _fake_episode(scenario_path: str, seed: int, source: str | None) -> dict:
     if source == "heuristic":
         outcomes = ["dropped", "unreachable", "success"]
     summary = _summary(outcomes, 1)
-    summary.update(seed=seed, wall_time_s=0.1, detector_source=source)
+    summary.update(scenario=scenario_path, seed=seed, wall_time_s=0.1, detector_source=source)
     return summary
 
 
@@ -184,3 +184,41 @@ def test_keep_episodes_writes_each_episode_and_clears_an_earlier_run(monkeypatch
     assert main([str(CYLINDERS), "--episodes", "1", "--workers", "1", "--source", "oracle",
                  "--out", str(out)]) == 0
     assert not list((out / "episodes").glob("*/*.json"))  # Not kept: none left stale.
+
+
+def test_pooled_runs_report_as_one_run_of_all_their_seeds(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    whole, first, second = tmp_path / "whole", tmp_path / "first", tmp_path / "second"
+    common = [str(CYLINDERS), "--workers", "1", "--source", "unet", "heuristic",
+              "--keep-episodes"]
+    assert main([*common, "--episodes", "4", "--seed", "0", "--out", str(whole)]) == 0
+    assert main([*common, "--episodes", "2", "--seed", "0", "--out", str(first)]) == 0
+    assert main([*common, "--episodes", "2", "--seed", "2", "--out", str(second)]) == 0
+    pooled = tmp_path / "pooled"
+    assert pool_benchmark.main([str(second), str(first), "--out", str(pooled)]) == 0
+    expected = json.loads((whole / "benchmark.json").read_text())
+    pooled_report = json.loads((pooled / "benchmark.json").read_text())
+    assert pooled_report == {**expected, "sources": ["heuristic", "unet"]}  # Sorted by name.
+    assert expected["by_source"]["heuristic"]["seeds"] == [0, 1, 2, 3]
+    assert (pooled / "benchmark.png").stat().st_size > 5000
+    capsys.readouterr()
+    # A seed kept twice, a run without kept episodes and an --out that is a run: refused.
+    assert pool_benchmark.main([str(first), str(first), "--out", str(pooled)]) == 2
+    assert "kept twice" in capsys.readouterr().err
+    assert pool_benchmark.main([str(tmp_path / "none"), "--out", str(pooled)]) == 2
+    assert "--keep-episodes" in capsys.readouterr().err
+    before = (first / "benchmark.json").read_bytes()
+    assert pool_benchmark.main([str(first), str(second), "--out", str(first)]) == 2
+    assert (first / "benchmark.json").read_bytes() == before
+
+
+def test_pooling_refuses_episodes_of_two_scenarios(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for seed, run in enumerate(runs):
+        assert main([str(CYLINDERS), "--episodes", "1", "--seed", str(seed), "--workers", "1",
+                     "--source", "oracle", "--keep-episodes", "--out", str(run)]) == 0
+    episode = runs[1] / "episodes" / "oracle" / "seed_1.json"
+    episode.write_text(episode.read_text().replace('"scenario": ', '"scenario": "other", "x": '))
+    assert pool_benchmark.main([*map(str, runs), "--out", str(tmp_path / "p")]) == 2
+    assert "one scenario" in capsys.readouterr().err

@@ -68,11 +68,17 @@ def main(argv: list[str] | None = None) -> int:
                         path=str(args.out), key="--out")
     by_source = kept_episodes(args.runs)
     scenario = _one_scenario(by_source)
-    if args.out.exists() and not args.out.is_dir():
-        raise UserError("exists and is not a directory", path=str(args.out), key="--out")
-    args.out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s["seed"] for summaries in by_source.values() for s in summaries})
-    print(write_report(args.out, scenario, by_source, seeds=seeds, interrupted=False))
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        text = write_report(args.out, scenario, by_source, seeds=seeds, interrupted=False)
+    except KeyError as error:  # Raised while aggregating, before any file is written.
+        raise UserError(f"expected episode summaries as station.benchmark keeps them "
+                        f"(one lacks {error})", key="RUN") from None
+    except OSError as error:
+        raise UserError(f"cannot write the report ({error.strerror or error})",
+                        path=str(args.out), key="--out") from None
+    print(text)
     return 0
 
 

@@ -222,3 +222,23 @@ def test_pooling_refuses_episodes_of_two_scenarios(monkeypatch, tmp_path, capsys
     episode.write_text(episode.read_text().replace('"scenario": ', '"scenario": "other", "x": '))
     assert pool_benchmark.main([*map(str, runs), "--out", str(tmp_path / "p")]) == 2
     assert "one scenario" in capsys.readouterr().err
+
+
+def test_pooling_a_summary_without_its_attempts_or_into_a_file_is_one_line(
+        monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(benchmark, "run_episode", _fake_episode)
+    run = tmp_path / "run"
+    assert main([str(CYLINDERS), "--episodes", "1", "--workers", "1", "--source", "oracle",
+                 "--keep-episodes", "--out", str(run)]) == 0
+    taken = tmp_path / "taken"
+    taken.write_text("a file")
+    assert pool_benchmark.main([str(run), "--out", str(taken)]) == 2
+    assert "--out" in capsys.readouterr().err and taken.read_text() == "a file"
+    episode = run / "episodes" / "oracle" / "seed_0.json"
+    summary = json.loads(episode.read_text())
+    del summary["attempts"]
+    episode.write_text(json.dumps(summary))
+    out = tmp_path / "pooled"
+    assert pool_benchmark.main([str(run), "--out", str(out)]) == 2
+    assert "lacks 'attempts'" in capsys.readouterr().err
+    assert not (out / "benchmark.json").exists()  # Nothing half-written.

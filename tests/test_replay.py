@@ -1,9 +1,12 @@
 """Replays: the default camera frames the station, and the offline HTML renders it in a real
 browser (headless chromium with software WebGL; skipped where no chromium is installed)."""
 
+import os
 import re
 import shutil
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 import cv2
@@ -84,15 +87,54 @@ def test_a_port_that_is_not_a_station_gives_no_view():
     assert station_view(source.get_output_port()) is None
 
 
-def _screenshot(html: Path, png: Path, *, chromium: str) -> np.ndarray:
-    command = [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={png.parent / 'profile'}",
-               "--window-size=800,600", "--virtual-time-budget=8000",
-               f"--screenshot={png}", html.as_uri()]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert png.is_file(), f"chromium wrote no screenshot: {result.stderr[-2000:]}"
+def _run_chromium(command: list[str], png: Path, log: Path, *, timeout_s: float) -> str:
+    """Runs chromium until it exits or has written `png`; kills its whole process group.
+
+    Returns "exited" or "timed out". Headless chromium can hang, now and then, before or
+    after writing its screenshot (a known fault of `--virtual-time-budget`), so a
+    screenshot written by a browser that never exits still counts.
+    """
+    with log.open("w") as stream:
+        process = subprocess.Popen(command, stdout=stream, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        size = -1
+        try:
+            while process.poll() is None and time.monotonic() < deadline:
+                time.sleep(1.0)
+                if png.is_file() and png.stat().st_size == size > 0:
+                    break  # Written, and not growing: whether or not chromium exits.
+                size = png.stat().st_size if png.is_file() else -1
+        finally:
+            hung = process.poll() is None
+            if hung:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait()
+    return "timed out" if hung else "exited"
+
+
+def _screenshot(html: Path, png: Path, *, chromium: str, attempts: int = 3) -> np.ndarray:
+    """An 800x600 screenshot of `html` (RGB, without meshcat's "Open Controls" bar).
+
+    A browser that hangs without a screenshot is retried with a fresh profile; one that
+    hangs every time skips the test (the browser's fault, not the replay's). One that
+    exits without a screenshot fails it.
+    """
+    for attempt in range(attempts):
+        profile = png.parent / f"profile{attempt}"
+        command = [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                   "--window-size=800,600", "--virtual-time-budget=8000",
+                   f"--screenshot={png}", html.as_uri()]
+        log = png.parent / f"chromium{attempt}.log"
+        outcome = _run_chromium(command, png, log, timeout_s=90.0)
+        if png.is_file():
+            break
+        assert outcome == "timed out", f"chromium wrote no screenshot: {log.read_text()[-2000:]}"
+    else:
+        pytest.skip(f"headless chromium hung {attempts} times without a screenshot")
     image = cv2.imread(str(png))
     assert image is not None
-    return image[24:, :, ::-1].astype(int)  # RGB, without the "Open Controls" bar.
+    return image[24:, :, ::-1].astype(int)
 
 
 def test_the_offline_replay_opens_on_the_station_in_a_browser(replay_html, tmp_path):

@@ -3,6 +3,9 @@
     python -m perception.predict --color C.png --depth D.png --depth-scale S \
         --intrinsics K.txt [--pose X_WC.txt] [--workspace X0 Y0 Z0 X1 Y1 Z1] --out DIR
 
+The intrinsics and pose may be text, JSON or YAML in the forms cameras and
+datasets write them (:mod:`perception.capture_files`).
+
 Writes ``DIR/overlay.png`` (the probability map over the colour image, the top
 candidates ringed, the best crossed) and ``DIR/candidates.json`` (per
 candidate: pixel, point in the camera and world frames, normal, score). From
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 
 from perception.candidates import SuctionCandidate
+from perception.capture_files import read_depth, read_intrinsics, read_pose
 from perception.encoding import (
     Crop,
     backproject,
@@ -320,26 +324,6 @@ def _check_inputs(rgb, depth_m, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rgb[:, :, :3].astype(np.uint8), depth, K
 
 
-def _read_matrix(path: str, shape: tuple[int, int], key: str) -> np.ndarray:
-    file = Path(path)
-    if not file.is_file():
-        raise PerceptionError("file not found", path=path, key=key)
-    try:
-        if file.suffix == ".json":
-            data = json.loads(file.read_text())
-            values = np.asarray(data.get("K", data) if isinstance(data, dict) else data,
-                                dtype=float)
-        else:
-            values = np.loadtxt(file, dtype=float)
-    except (ValueError, OSError) as error:
-        raise PerceptionError(f"cannot read a matrix ({str(error).splitlines()[0]})",
-                              path=path, key=key) from None
-    if values.shape != shape:
-        raise PerceptionError(f"expected a {shape[0]}x{shape[1]} matrix, got shape "
-                              f"{values.shape}", path=path, key=key)
-    return values
-
-
 def _read_image(path: str, key: str, *, flags: int) -> np.ndarray:
     if not Path(path).is_file():
         raise PerceptionError("file not found", path=path, key=key)
@@ -355,13 +339,15 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split("\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--color", required=True, help="colour image (PNG/JPEG)")
-    parser.add_argument("--depth", required=True, help="depth image (16-bit PNG), registered "
-                        "to the colour image; 0 = no depth")
+    parser.add_argument("--depth", required=True, help="depth image (16-bit PNG, float TIFF "
+                        "or .npy), registered to the colour image; 0 = no depth")
     parser.add_argument("--depth-scale", type=float, required=True,
                         help="metres per depth unit (0.001 for millimetres, 0.0001 for the "
                         "ARC captures)")
-    parser.add_argument("--intrinsics", required=True, help="3x3 K as text or JSON")
-    parser.add_argument("--pose", help="4x4 X_WC as text; default: the support plane's frame")
+    parser.add_argument("--intrinsics", required=True, help="K as text, JSON or YAML: the 3x3 "
+                        "matrix, 9 values, fx fy cx cy, or a camera_info-like mapping")
+    parser.add_argument("--pose", help="4x4 X_WC as text, JSON or YAML; default: the support "
+                        "plane's frame")
     parser.add_argument("--workspace", type=float, nargs=6,
                         metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                         help="workspace box in the world frame (m); default: the points "
@@ -397,17 +383,14 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.top_k <= 100:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
-    raw = _read_image(args.depth, "--depth", flags=cv2.IMREAD_UNCHANGED)
-    if raw.ndim != 2:
-        raise PerceptionError(f"expected a one-channel depth image, got shape {raw.shape}",
-                              path=args.depth, key="--depth")
-    K = _read_matrix(args.intrinsics, (3, 3), "--intrinsics")
-    X_WC = _read_matrix(args.pose, (4, 4), "--pose") if args.pose else None
+    raw = read_depth(args.depth)
+    K = read_intrinsics(args.intrinsics)
+    X_WC = read_pose(args.pose) if args.pose else None
     workspace = None
     if args.workspace:
         workspace = (np.array(args.workspace[:3]), np.array(args.workspace[3:]))
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    prediction = predict(rgb, raw.astype(np.float32) * args.depth_scale, K, X_WC=X_WC,
+    prediction = predict(rgb, raw * args.depth_scale, K, X_WC=X_WC,
                          workspace_W=workspace, weights=args.weights, top_k=args.top_k,
                          cup_radius_m=args.cup_diameter / 2, precision=args.precision,
                          seal_check=(None if args.no_seal_check

@@ -32,7 +32,7 @@ from pathlib import Path
 
 from station.errors import ScenarioError, UserError, cli_entry
 from station.replay import write_atomically
-from station.scenario import load_scenario, validate_scenario
+from station.scenario import load_scenario, scenario_warnings, validate_scenario
 from station.sources import DETECTOR_SOURCES
 
 MAX_EPISODES = 10_000  # a week of episodes on one machine; split bigger studies
@@ -438,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     for source in sources:  # Each override is checked like the file's own value.
         scenario.detector.source = source
         validate_scenario(scenario, path=args.scenario)
+    for warning in scenario_warnings(scenario, path=args.scenario):
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
     if args.episodes < 1 or args.workers < 1 or args.max_tasks_per_child < 0:
         raise ScenarioError("expected --episodes and --workers of at least 1 and "
                             "--max-tasks-per-child of at least 0", path=args.scenario)

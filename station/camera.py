@@ -241,6 +241,27 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
                             f"{camera.width}x{camera.height} image")
 
 
+def tote_floor_in_view(section: CameraSection, *, tote: BinConfig, samples: int = 11) -> float:
+    """The share of the tote's inner floor, as a grid of ``samples`` x ``samples`` points,
+    that lies in front of the camera and projects inside its image (the walls' shadow on
+    a tilted view is not counted: this is the share the camera could ever see)."""
+    camera = section.config
+    X_CW = (camera.X_PB.GetDeterministicValue() @ camera.X_BC.GetDeterministicValue()).inverse()
+    X_WT = tote.pose.GetDeterministicValue()
+    intrinsics = camera.MakeCameras()[0].core().intrinsics()
+    s = np.linspace(-0.5, 0.5, samples)
+    x, y = np.meshgrid(s * tote.inner_size[0], s * tote.inner_size[1])
+    p_T = np.stack([x.ravel(), y.ravel(), np.full(x.size, tote.floor_thickness)])
+    X_CT = (X_CW @ X_WT).GetAsMatrix4()
+    p_C = X_CT[:3, :3] @ p_T + X_CT[:3, 3:]
+    ahead = p_C[2] > 1e-6
+    z = np.where(ahead, p_C[2], 1.0)
+    u = intrinsics.focal_x() * p_C[0] / z + intrinsics.center_x()
+    v = intrinsics.focal_y() * p_C[1] / z + intrinsics.center_y()
+    inside = ahead & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    return float(inside.mean())
+
+
 def _check_depth_noise(noise: DepthNoiseConfig) -> None:
     for key in ("stddev_m", "stddev_quadratic", "dropout_fraction", "edge_dropout",
                 "edge_threshold_m", "min_range_m", "max_range_m"):

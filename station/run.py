@@ -30,7 +30,7 @@ from station.errors import ScenarioError, UserError, cli_entry
 from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, find_detector, write_attempt_images
-from station.scenario import Scenario, load_scenario, validate_scenario
+from station.scenario import Scenario, load_scenario, scenario_warnings, validate_scenario
 from station.sources import DETECTOR_SOURCES, sealable_objects
 from station.summary import object_report
 
@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.source is not None:  # The override is checked like the file's own value.
         scenario.detector.source = args.source
         validate_scenario(scenario, path=args.scenario)
+    for warning in scenario_warnings(scenario, path=args.scenario):
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
     out = Path(args.out) if args.out else Path("runs") / Path(args.scenario).stem
     with StopOnSignal() as stop:
         summary = run(scenario, scenario_path=args.scenario, out=out,

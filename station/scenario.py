@@ -27,7 +27,7 @@ from pydrake.visualization import VisualizationConfig
 
 from planning.pick_and_place import PlannerConfig, TaskConfig
 from station.bins import BinConfig, check_bin_config, schema_transform
-from station.camera import CameraSection, check_camera_section
+from station.camera import CameraSection, check_camera_section, tote_floor_in_view
 from station.checks import ConfigProblem, at_least_one, non_negative, one_of, positive
 from station.errors import ScenarioError
 from station.objects import ClutterConfig, check_clutter_config, resolve_mesh_file
@@ -306,6 +306,22 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
         except ConfigProblem as problem:
             key = f"{name}.{problem.key}" if name else problem.key
             raise ScenarioError(problem.message, path=path, key=key) from None
+
+
+# Below this share of the tote's floor in the camera's image, a run is warned.
+MIN_FLOOR_IN_VIEW = 0.9
+
+
+def scenario_warnings(scenario: Scenario, *, path: str = "<scenario>") -> list[str]:
+    """Valid but likely unintended settings, one line each (``path: key: what``): a
+    camera that sees only part of the tote's floor never picks what lies outside it."""
+    warnings = []
+    seen = tote_floor_in_view(scenario.camera, tote=scenario.bin)
+    if seen < MIN_FLOOR_IN_VIEW:
+        warnings.append(f"{path}: camera.config.X_PB: the camera sees {seen:.0%} of the "
+                        f"tote's floor (expected all of it); objects outside its image are "
+                        f"never picked")
+    return warnings
 
 
 def _check_top_level(scenario: Scenario) -> None:

@@ -3,7 +3,7 @@
 import pytest
 
 from station.errors import ScenarioError
-from station.scenario import Scenario, load_scenario, validate_scenario
+from station.scenario import Scenario, load_scenario, scenario_warnings, validate_scenario
 from tests.conftest import CYLINDERS, REPO
 
 
@@ -111,6 +111,24 @@ def test_camera_looking_away(write_scenario):
             "      rotation: !Rpy { deg: [0, 0, 0] }\n")
     message = _error(write_scenario(text))
     assert "camera.config.X_PB" in message
+
+
+def test_shipped_scenarios_see_the_whole_tote():
+    for path in sorted((REPO / "scenarios").glob("*.yaml")):
+        assert scenario_warnings(load_scenario(path), path=str(path)) == [], path
+
+
+def test_a_camera_that_sees_part_of_the_tote_is_warned(write_scenario):
+    # The overhead camera moved 12 cm along the tote: valid (it sees the tote's centre),
+    # but a strip of the floor is out of the image.
+    text = ("camera:\n  config:\n    X_PB:\n      translation: [0.42, 0, 0.45]\n"
+            "      rotation: !Rpy { deg: [180, 0, 90] }\n")
+    path = write_scenario(text)
+    scenario = load_scenario(path)
+    (warning,) = scenario_warnings(scenario, path=str(path))
+    assert str(path) in warning and "camera.config.X_PB" in warning
+    share = int(warning.split("sees ")[1].split("%")[0])
+    assert 40 <= share < 90
 
 
 def test_validate_defaults_pass():

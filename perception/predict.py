@@ -61,6 +61,8 @@ PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
 MIN_OBJECT_HEIGHT_M = 0.005
 # A support plane at most this far (degrees) off the world's z is levelled (see the doc).
 LEVEL_MAX_TILT_DEG = 15.0
+# Median depths (m) of a camera over a bin or a table; outside, --depth-scale is doubted.
+PLAUSIBLE_DEPTH_M = (0.15, 3.0)
 # A 20 mm bellows cup's: it follows a curve down to its own radius.
 DEFAULT_SEAL_CHECK = SealCheck(min_radius_m=0.01)
 
@@ -303,6 +305,21 @@ def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
     return image
 
 
+def depth_scale_warning(raw: np.ndarray, scale: float) -> str | None:
+    """A line when ``raw * scale`` puts the scene implausibly near or far for a camera over
+    a bin or a table (median depth outside ``PLAUSIBLE_DEPTH_M``): most often a wrong
+    --depth-scale. None when plausible, or when no pixel has depth."""
+    valid = valid_depth(raw)
+    if not valid.any():
+        return None
+    median = float(np.median(raw[valid])) * scale
+    low, high = PLAUSIBLE_DEPTH_M
+    if low <= median <= high:
+        return None
+    return (f"the median depth is {median:.3g} m with a scale of {scale:g} (expected "
+            f"{low:g}-{high:g} m; 0.001 reads millimetres, 0.0001 tenths of a millimetre)")
+
+
 def _check_inputs(rgb, depth_m, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rgb = np.asarray(rgb)
     depth = np.asarray(depth_m, dtype=np.float32)
@@ -384,6 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
     raw = read_depth(args.depth)
+    if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
+        print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)
     K = read_intrinsics(args.intrinsics)
     X_WC = read_pose(args.pose) if args.pose else None
     workspace = None

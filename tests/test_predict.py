@@ -10,6 +10,7 @@ from perception.bench_detector import render_discs, synthetic_camera
 from perception.encoding import backproject
 from perception.errors import PerceptionError
 from perception.predict import (
+    depth_scale_warning,
     encoding_frame,
     fit_support_plane,
     frame_from_plane,
@@ -156,3 +157,19 @@ def test_a_support_plane_askew_in_the_given_world_is_levelled_before_encoding():
     # Beyond 15 degrees the plane is not taken for the floor, and the world is kept.
     steep = encoding_frame(points_C, X_WC=_rotation_x(np.radians(20.0)) @ X_WC)
     assert np.allclose(steep.X_WL, np.eye(4))
+
+
+def test_a_depth_scale_that_puts_the_scene_metres_away_is_warned(tmp_path, capsys):
+    rgb, depth, K, _ = _capture()
+    depth_tenth_mm = np.round(depth * 10000).astype(np.uint16)  # ARC-style units
+    assert depth_scale_warning(depth_tenth_mm, 0.0001) is None
+    assert "median depth" in depth_scale_warning(depth_tenth_mm, 0.001)  # ~6 m: too far
+    assert depth_scale_warning(np.zeros((4, 4)), 0.001) is None
+    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))
+    np.savetxt(tmp_path / "K.txt", K)
+    assert main(["--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
+                 "--depth-scale", "0.01", "--intrinsics", str(tmp_path / "K.txt"),
+                 "--out", str(tmp_path / "out")]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and "--depth-scale" in warnings[0] and "d.png" in warnings[0]

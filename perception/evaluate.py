@@ -130,14 +130,30 @@ def pr_curve(maps: np.ndarray, masks: np.ndarray,
             "recall": recall}
 
 
-def predict(model: SuctionUNet, x: np.ndarray, *, batch_size: int = 8) -> np.ndarray:
-    """Probabilities (N, 64, 64) for encoded inputs (N, C, 128, 128)."""
+def predict(model: SuctionUNet, x: np.ndarray, *, batch_size: int = 8,
+            dihedral: bool = False) -> np.ndarray:
+    """Probabilities (N, 64, 64) for encoded inputs (N, C, 128, 128).
+
+    ``dihedral``: test-time augmentation, the mean of the maps of the 8 flips and quarter
+    turns that training augments with (each map turned back), so 8 passes an image.
+    """
     out = []
     with torch.inference_mode():
         for start in range(0, len(x), batch_size):
             batch = torch.from_numpy(x[start:start + batch_size])
-            out.append(model(batch)[:, 0].numpy())
+            out.append((_dihedral_mean(model, batch) if dihedral else model(batch))[:, 0]
+                       .numpy())
     return np.concatenate(out) if out else np.zeros((0, 64, 64), dtype=np.float32)
+
+
+def _dihedral_mean(model: SuctionUNet, batch: torch.Tensor) -> torch.Tensor:
+    total = 0
+    for turns in range(4):
+        for flip in (False, True):
+            x = torch.rot90(batch, turns, (-2, -1))
+            y = model(torch.flip(x, (-1,)) if flip else x)
+            total = total + torch.rot90(torch.flip(y, (-1,)) if flip else y, -turns, (-2, -1))
+    return total / 8
 
 
 def score_maps(prob: np.ndarray, masks: np.ndarray) -> dict:
@@ -283,9 +299,10 @@ def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dic
 
 
 def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size: int = 8,
-             splits: tuple[str, ...] = ("test",)) -> dict:
+             splits: tuple[str, ...] = ("test",), dihedral: bool = False) -> dict:
     """Scores every weights file on the test split (or ``splits``: "all" of a dataset no
-    model trained on) and writes the reports; returns the JSON."""
+    model trained on) and writes the reports; returns the JSON. ``dihedral``: with
+    test-time augmentation (see :func:`predict`)."""
     splits = SPLITS if "all" in splits else tuple(splits)
     data_dirs = [data] if isinstance(data, str | Path) else list(data)
     cache: dict[tuple[str, str], tuple] = {}
@@ -296,7 +313,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
         if key not in cache:
             cache[key] = _load_test(data_dirs, *key, splits=splits)
         x, masks, families, views = cache[key]
-        prob = predict(model, x, batch_size=batch_size)
+        prob = predict(model, x, batch_size=batch_size, dihedral=dihedral)
         checked = first_candidates(prob, views, STATION_SEAL_CHECK)
         candidates = {"unchecked": candidate_scores(prob, views, None),
                       "seal_check": summarise_candidates(checked)}
@@ -309,6 +326,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
                        "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
+              "test_time_augmentation": "dihedral" if dihedral else None,
               "definition": "precision = #(pred >= t AND label = 1) / #(pred >= t) on the "
                             "min-max-normalised 64x64 map; per_image = mean over images that "
                             "select a pixel, pooled = over all pixels",
@@ -334,7 +352,9 @@ def markdown_report(report: dict) -> str:
     heads = [f"{MODE_TITLES[m['mode']]} ({m['name']})" for m in models]
     split = report.get("split", "test")
     lines = [f"# Suction-region precision on the {split} split ({n} images)", "",
-             f"Data: {report.get('data')}.", "",
+             f"Data: {report.get('data')}."
+             + (" Maps with test-time augmentation (the mean over 8 flips and quarter "
+                "turns)." if report.get("test_time_augmentation") else ""), "",
              "precision = #(pred >= t AND label = 1) / #(pred >= t) on each image's "
              "min-max-normalised 64x64 map, averaged over images (pooled over all pixels in "
              "brackets); the paper's eq. 4 is ambiguous, this is the standard precision.", ""]
@@ -449,10 +469,13 @@ def main(argv: list[str] | None = None) -> int:
                              "no model trained on)")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--test-time-augmentation", action="store_true",
+                        help="score the mean map over the 8 flips and quarter turns that "
+                             "training augments with (8 passes an image)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size,
-             splits=tuple(args.splits))
+             splits=tuple(args.splits), dihedral=args.test_time_augmentation)
     print((Path(args.out) / "metrics.md").read_text())
     return 0
 

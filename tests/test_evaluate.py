@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from perception.bench_detector import make_red_threshold_model, write_synthetic_dataset
@@ -16,6 +17,7 @@ from perception.evaluate import (
     family_scores,
     main,
     pr_curve,
+    predict,
     threshold_precision,
     top1_precision,
     top_fraction_precision,
@@ -184,3 +186,20 @@ def test_each_dataset_is_also_scored_on_its_own(tmp_path):
         assert mine["candidate_top1"] == alone["models"][0]["candidates"]["seal_check"]["top1"]
     assert "Per dataset" in (tmp_path / "both" / "metrics.md").read_text()
     assert "Per dataset" not in (tmp_path / "alone" / "metrics.md").read_text()
+
+
+def test_test_time_augmentation_makes_the_map_turn_with_the_image():
+    """The mean over the 8 flips and quarter turns is exactly equivariant: a turned or
+    flipped input gives the turned or flipped map, which one pass of an untrained network
+    does not."""
+    torch.manual_seed(0)
+    model = SuctionUNet(in_channels=6, width=0.25).eval()
+    x = np.random.default_rng(0).normal(size=(2, 6, 128, 128)).astype(np.float32)
+    mean = predict(model, x, dihedral=True)
+    turned = predict(model, np.ascontiguousarray(np.rot90(x, 1, (-2, -1))), dihedral=True)
+    flipped = predict(model, np.ascontiguousarray(x[..., ::-1]), dihedral=True)
+    assert np.allclose(turned, np.rot90(mean, 1, (-2, -1)), atol=1e-5)
+    assert np.allclose(flipped, mean[..., ::-1], atol=1e-5)
+    one_pass = predict(model, x)
+    one_pass_turned = predict(model, np.ascontiguousarray(np.rot90(x, 1, (-2, -1))))
+    assert not np.allclose(one_pass_turned, np.rot90(one_pass, 1, (-2, -1)), atol=1e-5)

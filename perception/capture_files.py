@@ -6,8 +6,9 @@ Intrinsics K (``read_intrinsics``):
 - text: the 3x3 matrix, its 9 values on one line, or ``fx fy cx cy``;
 - JSON or YAML: the matrix itself (3x3 or 9 values), or a mapping holding it under
   ``K``, ``k``, ``camera_matrix``, ``intrinsic_matrix`` or ``intrinsics`` (a ROS or
-  OpenCV ``{rows, cols, data}`` block included), or ``fx``, ``fy`` and ``cx``, ``cy``
-  (``ppx``, ``ppy`` as the RealSense SDK names them).
+  OpenCV ``{rows, cols, data}`` block included, and OpenCV's own ``%YAML:1.0``
+  calibration files), or ``fx``, ``fy`` and ``cx``, ``cy`` (``ppx``, ``ppy`` as the
+  RealSense SDK names them).
 
 Nine values are read row by row (``fx 0 cx 0 fy cy 0 0 1``) unless they are the
 transpose (``fx 0 0 0 fy 0 cx cy 1``, Open3D's column-major ``intrinsic_matrix``):
@@ -104,7 +105,7 @@ def _load(path: str, key: str):
         if file.suffix.lower() == ".json":
             return json.loads(file.read_text())
         if file.suffix.lower() in (".yaml", ".yml"):
-            return yaml.safe_load(file.read_text())
+            return _load_yaml(file.read_text())
         return np.loadtxt(file, dtype=float, delimiter=_delimiter(file))
     except (ValueError, OSError, yaml.YAMLError) as error:
         raise PerceptionError(f"cannot read a matrix ({str(error).splitlines()[0]})",
@@ -112,8 +113,26 @@ def _load(path: str, key: str):
 
 
 def _delimiter(file: Path) -> str | None:
-    """',' for comma-separated numbers, else None (any whitespace)."""
-    return "," if "," in file.read_text() else None
+    """',' for comma-separated numbers, else None (any whitespace); comments do not count."""
+    lines = [line.split("#")[0] for line in file.read_text().splitlines()]
+    return "," if any("," in line for line in lines) else None
+
+
+class _CalibrationLoader(yaml.SafeLoader):
+    """YAML as calibration tools write it: OpenCV's ``!!opencv-matrix`` blocks read as
+    mappings (their ``data`` is the matrix)."""
+
+
+_CalibrationLoader.add_constructor(
+    "tag:yaml.org,2002:opencv-matrix",
+    lambda loader, node: loader.construct_mapping(node, deep=True))
+
+
+def _load_yaml(text: str):
+    # OpenCV's FileStorage writes a "%YAML:1.0" directive that YAML itself does not accept.
+    if text.startswith("%YAML:"):
+        text = text.split("\n", 1)[1] if "\n" in text else ""
+    return yaml.load(text, Loader=_CalibrationLoader)  # noqa: S506 (a SafeLoader)
 
 
 def _intrinsics_from_mapping(data: dict, *, path: str, key: str):

@@ -33,6 +33,12 @@ FX, FY, CX, CY = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     ("K_ros.yaml", yaml.safe_dump({"image_width": 640, "camera_matrix": {
         "rows": 3, "cols": 3, "data": K.ravel().tolist()}})),
     ("K_ros2.yaml", yaml.safe_dump({"k": K.ravel().tolist()})),
+    ("K_opencv.yml", "%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n"
+     f"   dt: d\n   data: [ {', '.join(str(v) for v in K.ravel())} ]\n"
+     "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+     "   data: [ 0., 0., 0., 0., 0. ]\n"),
+    ("K_commented.txt", "# fx, 0, cx / 0, fy, cy / 0, 0, 1\n"
+     + "\n".join(" ".join(str(v) for v in row) for row in K)),
 ])
 def test_every_form_of_the_intrinsics_reads_as_the_same_matrix(tmp_path, name, text):
     (tmp_path / name).write_text(text)
@@ -100,3 +106,12 @@ def test_predict_takes_a_realsense_json_and_a_npy_depth(tmp_path):
         results.append(json.loads((tmp_path / (depth_file + "_out") / "candidates.json")
                                   .read_text())["candidates"])
     assert results[0] and results[0] == results[1]
+
+
+def test_a_calibration_written_by_opencv_reads_as_its_matrix(tmp_path):
+    path = tmp_path / "calibration.yml"
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("camera_matrix", K)
+    storage.write("distortion_coefficients", np.zeros((1, 5)))
+    storage.release()
+    assert np.allclose(read_intrinsics(str(path)), K)

@@ -32,6 +32,7 @@ from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, find_detector, write_attempt_images
 from station.scenario import Scenario, load_scenario, scenario_warnings, validate_scenario
 from station.sources import DETECTOR_SOURCES, sealable_objects
+from station.suction import heavy_objects_warning
 from station.summary import object_report
 
 # The files a run writes directly in its output directory (besides the replay and attempts/).
@@ -179,6 +180,9 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
             raise
         raise ScenarioError(error.message, path=str(scenario_path), key=error.key) from None
     clear_old_outputs(out)
+    heavy = heavy_objects_warning(scenario.suction, [o.mass for o in station.handles.objects])
+    if heavy and progress:
+        print(f"warning: {scenario_path}: {heavy}", file=sys.stderr, flush=True)
     event_log = builder.AddSystem(SuctionEventLog(period_s=scenario.suction.update_period_s))
     builder.Connect(station.GetOutputPort("suction.state"), event_log.suction_state_input_port())
     recorder = None

@@ -410,6 +410,27 @@ class SealTester:
         return t_outside, outside
 
 
+# An object heavier than the cup's pull divided by this is likely to drop: the carry's
+# accelerations and a grasp off the centre of mass take the rest.
+HOLDING_MARGIN = 2.0
+
+
+def heavy_objects_warning(config: SuctionConfig, masses_kg: list[float], *,
+                          gravity: float = 9.81) -> str | None:
+    """A line when some objects weigh more than 1 / HOLDING_MARGIN of what the cup holds
+    at full vacuum (Δp · A); None when every object is light enough."""
+    pull = config.vacuum_kpa * 1e3 * math.pi * (config.cup_diameter / 2) ** 2
+    limit = pull / (gravity * HOLDING_MARGIN)
+    heavy = [m for m in masses_kg if m > limit]
+    if not heavy:
+        return None
+    return (f"suction: {len(heavy)} of {len(masses_kg)} objects weigh more than "
+            f"{limit:.2f} kg (the heaviest {max(heavy):.2f} kg), half of what the "
+            f"{config.cup_diameter * 1000:g} mm cup holds at {config.vacuum_kpa:g} kPa "
+            f"({pull:.1f} N); they are likely to drop (raise suction.vacuum_kpa or "
+            f"suction.cup_diameter, or lighten the clutter)")
+
+
 class SuctionGripper(LeafSystem):
     """Suction cup force element for a MultibodyPlant.
 

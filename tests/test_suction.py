@@ -37,7 +37,12 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.primitives import TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
-from station.suction import SuctionConfig, SuctionGripper, SuctionState
+from station.suction import (
+    SuctionConfig,
+    SuctionGripper,
+    SuctionState,
+    heavy_objects_warning,
+)
 
 _CUP_RADIUS = 0.010
 _CUP_LENGTH = 0.020
@@ -503,3 +508,14 @@ def test_does_not_lift_heavy_object() -> None:
     assert np.max(np.abs(log.object_z - 0.04)) < 0.002
     assert log.gap[-1] > 0.09
     assert log.force[-1] == 0.0
+
+
+def test_objects_heavier_than_half_the_cups_pull_are_warned():
+    config = SuctionConfig()  # 20 mm at 60 kPa: 18.8 N, so 0.96 kg with the margin of 2
+    assert heavy_objects_warning(config, [0.02, 0.15, 0.9]) is None
+    warning = heavy_objects_warning(config, [0.15, 1.2, 2.0])
+    assert warning.startswith("suction: 2 of 3 objects") and "2.00 kg" in warning
+    assert "18.8 N" in warning
+    # A stronger vacuum holds them.
+    stronger = SuctionConfig(cup_diameter=0.04, vacuum_kpa=80.0)
+    assert heavy_objects_warning(stronger, [0.15, 1.2, 2.0]) is None

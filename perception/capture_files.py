@@ -102,19 +102,26 @@ def _load(path: str, key: str):
     if not file.is_file():
         raise PerceptionError("file not found", path=path, key=key)
     try:
-        if file.suffix.lower() == ".json":
-            return json.loads(file.read_text())
-        if file.suffix.lower() in (".yaml", ".yml"):
-            return _load_yaml(file.read_text())
-        return np.loadtxt(file, dtype=float, delimiter=_delimiter(file))
+        text = file.read_text()
+        if not text.strip():
+            data = None
+        elif file.suffix.lower() == ".json":
+            data = json.loads(text)
+        elif file.suffix.lower() in (".yaml", ".yml"):
+            data = _load_yaml(text)
+        else:
+            data = np.loadtxt(file, dtype=float, delimiter=_delimiter(text))
     except (ValueError, OSError, yaml.YAMLError) as error:
         raise PerceptionError(f"cannot read a matrix ({str(error).splitlines()[0]})",
                               path=path, key=key) from None
+    if data is None:  # An empty file, or a YAML document of nothing.
+        raise PerceptionError("the file is empty (expected a matrix)", path=path, key=key)
+    return data
 
 
-def _delimiter(file: Path) -> str | None:
+def _delimiter(text: str) -> str | None:
     """',' for comma-separated numbers, else None (any whitespace); comments do not count."""
-    lines = [line.split("#")[0] for line in file.read_text().splitlines()]
+    lines = [line.split("#")[0] for line in text.splitlines()]
     return "," if any("," in line for line in lines) else None
 
 

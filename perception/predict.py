@@ -401,10 +401,11 @@ def main(argv: list[str] | None = None) -> int:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
     raw = read_depth(args.depth)
-    if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
-        print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)
     K = read_intrinsics(args.intrinsics)
     X_WC = read_pose(args.pose) if args.pose else None
+    # Warned once every file has been read, so a bad file is one line alone.
+    if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
+        print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)
     workspace = None
     if args.workspace:
         workspace = (np.array(args.workspace[:3]), np.array(args.workspace[3:]))

@@ -207,15 +207,13 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
     if camera.X_PB.base_frame not in (None, "", "world"):
         raise ConfigProblem("config.X_PB.base_frame",
                             "expected the camera mounted in the world frame")
-    X_WC = camera.X_PB.GetDeterministicValue() @ camera.X_BC.GetDeterministicValue()
-    X_WT = tote.pose.GetDeterministicValue()
     # The inner floor centre and the rim corners, in the camera frame.
-    points_T = [np.array([0.0, 0.0, tote.floor_thickness])] + [
-        np.array([sx * tote.inner_size[0] / 2, sy * tote.inner_size[1] / 2,
-                  tote.floor_thickness + tote.wall_height])
-        for sx in (-1, 1) for sy in (-1, 1)]
-    depths = [float((X_WC.inverse() @ (X_WT @ p))[2]) for p in points_T]
-    deepest, nearest = depths[0], min(depths)
+    hx, hy = tote.inner_size[0] / 2, tote.inner_size[1] / 2
+    rim = tote.floor_thickness + tote.wall_height
+    p_C = _tote_points_in_camera(camera, tote, np.array(
+        [[0.0, 0.0, tote.floor_thickness]]
+        + [[sx * hx, sy * hy, rim] for sx in (-1, 1) for sy in (-1, 1)]).T)
+    deepest, nearest = float(p_C[2, 0]), float(p_C[2].min())
     near = max(camera.clipping_near, camera.z_near)
     far = min(camera.clipping_far, camera.z_far)
     if deepest <= 0:
@@ -226,18 +224,15 @@ def check_camera_section(section: CameraSection, *, tote: BinConfig) -> None:
             "config.clipping_far" if deepest > far else "config.clipping_near",
             f"expected a clipping and depth range that sees the tote ({nearest:.3f}.."
             f"{deepest:.3f} m from the camera), got {near:.3f}..{far:.3f} m")
-    p_C = X_WC.inverse() @ (X_WT @ points_T[0])
     try:
-        color, _ = camera.MakeCameras()
+        camera.MakeCameras()
     except Exception as e:  # Drake checks the intrinsics (focal, center) and raises.
         raise ConfigProblem("config.focal", f"expected valid camera intrinsics: "
                             f"{(str(e).splitlines() or [type(e).__name__])[0]}") from None
-    intrinsics = color.core().intrinsics()
-    u = intrinsics.focal_x() * p_C[0] / p_C[2] + intrinsics.center_x()
-    v = intrinsics.focal_y() * p_C[1] / p_C[2] + intrinsics.center_y()
-    if not (0 <= u < camera.width and 0 <= v < camera.height):
+    u, v, inside = _project(camera, p_C[:, :1])
+    if not inside[0]:
         raise ConfigProblem("config.X_PB", f"expected the tote in view, but its centre "
-                            f"projects to pixel ({u:.0f}, {v:.0f}) outside the "
+                            f"projects to pixel ({u[0]:.0f}, {v[0]:.0f}) outside the "
                             f"{camera.width}x{camera.height} image")
 
 
@@ -245,21 +240,31 @@ def tote_floor_in_view(section: CameraSection, *, tote: BinConfig, samples: int 
     """The share of the tote's inner floor, as a grid of ``samples`` x ``samples`` points,
     that lies in front of the camera and projects inside its image (the walls' shadow on
     a tilted view is not counted: this is the share the camera could ever see)."""
-    camera = section.config
-    X_CW = (camera.X_PB.GetDeterministicValue() @ camera.X_BC.GetDeterministicValue()).inverse()
-    X_WT = tote.pose.GetDeterministicValue()
-    intrinsics = camera.MakeCameras()[0].core().intrinsics()
     s = np.linspace(-0.5, 0.5, samples)
     x, y = np.meshgrid(s * tote.inner_size[0], s * tote.inner_size[1])
     p_T = np.stack([x.ravel(), y.ravel(), np.full(x.size, tote.floor_thickness)])
-    X_CT = (X_CW @ X_WT).GetAsMatrix4()
-    p_C = X_CT[:3, :3] @ p_T + X_CT[:3, 3:]
+    _, _, inside = _project(section.config, _tote_points_in_camera(section.config, tote, p_T))
+    return float(inside.mean())
+
+
+def _tote_points_in_camera(camera: CameraConfig, tote: BinConfig,
+                           p_T: np.ndarray) -> np.ndarray:
+    """Points (3, N) of the tote's frame T in the colour camera's frame C."""
+    X_WC = camera.X_PB.GetDeterministicValue() @ camera.X_BC.GetDeterministicValue()
+    X_CT = (X_WC.inverse() @ tote.pose.GetDeterministicValue()).GetAsMatrix4()
+    return X_CT[:3, :3] @ p_T + X_CT[:3, 3:]
+
+
+def _project(camera: CameraConfig, p_C: np.ndarray):
+    """(u, v, inside) of points (3, N) in the camera frame: their pixels, and whether each
+    lies in front of the camera and inside its image."""
+    intrinsics = camera.MakeCameras()[0].core().intrinsics()
     ahead = p_C[2] > 1e-6
     z = np.where(ahead, p_C[2], 1.0)
     u = intrinsics.focal_x() * p_C[0] / z + intrinsics.center_x()
     v = intrinsics.focal_y() * p_C[1] / z + intrinsics.center_y()
     inside = ahead & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    return float(inside.mean())
+    return u, v, inside
 
 
 def _check_depth_noise(noise: DepthNoiseConfig) -> None:

@@ -410,6 +410,11 @@ class SealTester:
         return t_outside, outside
 
 
+def full_vacuum_pull(config: SuctionConfig) -> float:
+    """Δp · A (N): the cup's pull at full vacuum and contact."""
+    return config.vacuum_kpa * 1e3 * math.pi * (config.cup_diameter / 2) ** 2
+
+
 # An object heavier than the cup's pull divided by this is likely to drop: the carry's
 # accelerations and a grasp off the centre of mass take the rest.
 HOLDING_MARGIN = 2.0
@@ -419,7 +424,7 @@ def heavy_objects_warning(config: SuctionConfig, masses_kg: list[float], *,
                           gravity: float = 9.81) -> str | None:
     """A line when some objects weigh more than 1 / HOLDING_MARGIN of what the cup holds
     at full vacuum (Δp · A); None when every object is light enough."""
-    pull = config.vacuum_kpa * 1e3 * math.pi * (config.cup_diameter / 2) ** 2
+    pull = full_vacuum_pull(config)
     limit = pull / (gravity * HOLDING_MARGIN)
     heavy = [m for m in masses_kg if m > limit]
     if not heavy:
@@ -507,8 +512,7 @@ class SuctionGripper(LeafSystem):
         self._tool_body = tip_frame.body()
         self._X_BT = tip_frame.GetFixedPoseInBodyFrame()
         self._radius = 0.5 * config.cup_diameter
-        self._area = math.pi * self._radius**2
-        self._max_force = config.vacuum_kpa * 1e3 * self._area
+        self._max_force = full_vacuum_pull(config)
         self._tan_max_angle = math.tan(math.radians(config.max_seal_angle_deg))
         self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
 

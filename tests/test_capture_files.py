@@ -62,9 +62,12 @@ def test_every_form_of_the_pose_reads_as_the_same_matrix(tmp_path, name, text):
     ('{"K": [[1, 2], [3]]}', "numbers"),
     ("[1, 2, 3, NaN, 5, 6, 7, 8, 9]", "finite"),
     ("not numbers", "cannot read"),
+    ("", "empty"),
 ])
 def test_bad_intrinsics_name_the_file_and_what_was_expected(tmp_path, text, expected):
     path = tmp_path / ("K.json" if text.startswith(("{", "[")) else "K.txt")
+    if not text:
+        path = tmp_path / "K.yaml"  # YAML reads an empty file as a document of nothing.
     path.write_text(text)
     with pytest.raises(PerceptionError, match=expected) as error:
         read_intrinsics(str(path))
@@ -87,14 +90,11 @@ def test_depth_reads_from_a_png_a_float_tiff_and_a_npy_alike(tmp_path):
 def test_predict_takes_a_realsense_json_and_a_npy_depth(tmp_path):
     """The CLI on a synthetic capture whose K is a RealSense-style JSON and depth a .npy:
     the same candidates as with the 3x3 text and the 16-bit PNG."""
-    from tests.test_predict import _capture
+    from tests.test_predict import _capture, _write_capture
 
     rgb, depth, K_true, _ = _capture()
-    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    depth_mm = np.round(depth * 1000).astype(np.uint16)
-    cv2.imwrite(str(tmp_path / "d.png"), depth_mm)
-    np.save(tmp_path / "d.npy", depth_mm)
-    np.savetxt(tmp_path / "K.txt", K_true)
+    _write_capture(tmp_path, rgb, depth, K_true)
+    np.save(tmp_path / "d.npy", np.round(depth * 1000).astype(np.uint16))
     (tmp_path / "K.json").write_text(json.dumps({
         "fx": K_true[0, 0], "fy": K_true[1, 1], "ppx": K_true[0, 2], "ppy": K_true[1, 2]}))
     results = []

@@ -31,6 +31,16 @@ def _capture():
     return rgb, depth.astype(np.float32), K, X_WC
 
 
+def _write_capture(tmp_path, rgb, depth, K) -> list[str]:
+    """The capture as a user's files (colour PNG, millimetre depth PNG, K as text); the
+    CLI arguments that name them."""
+    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))
+    np.savetxt(tmp_path / "K.txt", K)
+    return ["--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
+            "--intrinsics", str(tmp_path / "K.txt")]
+
+
 def test_the_support_plane_and_its_frame_are_found_without_a_pose():
     rgb, depth, K, X_WC = _capture()
     points_C = backproject(depth, K=K)[depth > 0]
@@ -56,12 +66,8 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
         # On a disc (3-4 cm tall), never on the floor.
         assert c.p_W[2] > 0.02
     # The CLI on the same capture, written as a user's files.
-    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))
-    np.savetxt(tmp_path / "K.txt", K)
-    assert main(["--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
-                 "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
-                 "--out", str(tmp_path / "out")]) == 0
+    files = _write_capture(tmp_path, rgb, depth, K)
+    assert main([*files, "--depth-scale", "0.001", "--out", str(tmp_path / "out")]) == 0
     result = json.loads((tmp_path / "out" / "candidates.json").read_text())
     assert result["candidates"] and "p_C" in result["candidates"][0]
     assert (tmp_path / "out" / "overlay.png").is_file()
@@ -165,11 +171,12 @@ def test_a_depth_scale_that_puts_the_scene_metres_away_is_warned(tmp_path, capsy
     assert depth_scale_warning(depth_tenth_mm, 0.0001) is None
     assert "median depth" in depth_scale_warning(depth_tenth_mm, 0.001)  # ~6 m: too far
     assert depth_scale_warning(np.zeros((4, 4)), 0.001) is None
-    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(tmp_path / "d.png"), np.round(depth * 1000).astype(np.uint16))
-    np.savetxt(tmp_path / "K.txt", K)
-    assert main(["--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
-                 "--depth-scale", "0.01", "--intrinsics", str(tmp_path / "K.txt"),
-                 "--out", str(tmp_path / "out")]) == 0
+    files = _write_capture(tmp_path, rgb, depth, K)
+    assert main([*files, "--depth-scale", "0.01", "--out", str(tmp_path / "out")]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(warnings) == 1 and "--depth-scale" in warnings[0] and "d.png" in warnings[0]
+    # With a bad K as well, the error is the one line: no warning before it.
+    (tmp_path / "K.txt").write_text("")
+    assert main([*files, "--depth-scale", "0.01", "--out", str(tmp_path / "out2")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "K.txt" in lines[0] and "empty" in lines[0]

@@ -1,7 +1,8 @@
 """Suction points on a real RGB-D capture: the U-net on colour, depth and intrinsics alone.
 
     python -m perception.predict --color C.png --depth D.png --depth-scale S \
-        --intrinsics K.txt [--pose X_WC.txt] [--workspace X0 Y0 Z0 X1 Y1 Z1] --out DIR
+        --intrinsics K.txt [--pose X_WC.txt] [--workspace X0 Y0 Z0 X1 Y1 Z1] \
+        [--empty-depth E.png] --out DIR
 
 The intrinsics and pose may be text, JSON or YAML in the forms cameras and
 datasets write them (:mod:`perception.capture_files`).
@@ -23,6 +24,10 @@ about its origin, by the least rotation that levels the plane, so the network
 sees heights above the floor as it did in training (every simulated floor is
 level). Candidates are always reported in the world frame. ``--workspace``
 (world frame) keeps L = W.
+
+``--empty-depth``: the depth of the empty container from the same camera pose.
+Candidates are then offered only where most of the cup's footprint stands off
+it (:mod:`perception.background`), never on the tote's floor, walls or rim.
 """
 
 import argparse
@@ -35,6 +40,7 @@ import cv2
 import numpy as np
 import torch
 
+from perception.background import DEFAULT_TOLERANCE_M, MIN_MATCHING_SHARE, compare_with_empty
 from perception.candidates import SuctionCandidate
 from perception.capture_files import read_depth, read_intrinsics, read_pose
 from perception.encoding import (
@@ -80,6 +86,9 @@ class Prediction:
     workspace_L: tuple[np.ndarray, np.ndarray]
     X_WL: np.ndarray = field(default_factory=lambda: np.eye(4))
     notes: list[str] = field(default_factory=list)  # how the frame and box were found
+    # (H, W) bool: pixels matching the empty capture (None without one).
+    background: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
 
     def as_json(self) -> dict:
         """The candidates as plain data: pixel, p_C, p_W, n_W, score."""
@@ -249,12 +258,26 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             weights: str | Path | None = None, mode: str = "rgbpoints", top_k: int = 5,
             cup_radius_m: float = 0.01, nms_radius_m: float = 0.03,
             precision: str = "auto",
-            seal_check: SealCheck | None = DEFAULT_SEAL_CHECK) -> Prediction:
+            seal_check: SealCheck | None = DEFAULT_SEAL_CHECK,
+            empty_depth_m: np.ndarray | None = None,
+            empty_tolerance_m: float = DEFAULT_TOLERANCE_M) -> Prediction:
     """Runs the U-net on one capture (colour uint8 (H, W, 3), depth in metres with 0 for
     none, 3x3 K) and returns its candidates in the world frame (see the module doc).
     ``seal_check`` skips candidates whose cup footprint the depth shows cannot seal
-    (None: offer the map's best pixels as they are)."""
+    (None: offer the map's best pixels as they are). ``empty_depth_m``: the depth (m) of
+    the empty container from the same camera; candidates are then offered only where most
+    of the cup's footprint differs from it by more than ``empty_tolerance_m``
+    (:mod:`perception.background`)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
+    background, warnings = None, []
+    if empty_depth_m is not None:
+        background = _compare_with_empty(depth, empty_depth_m, K=K, cup_radius_m=cup_radius_m,
+                                         tolerance_m=empty_tolerance_m)
+        share = background.matching_share
+        if share < MIN_MATCHING_SHARE:
+            warnings.append(f"only {share:.0%} of the pixels match the empty capture within "
+                            f"{empty_tolerance_m * 1000:g} mm: was it taken from this camera "
+                            "pose, at this depth scale?")
     valid = valid_depth(depth)
     v, u = np.nonzero(valid)
     step = max(1, len(v) // 20000)
@@ -278,20 +301,54 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_LC, workspace_min_W=lo,
                   workspace_max_W=hi, crop=crop, points=points_encoding(meta))
     prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
+
+    def keep_C(p_C: np.ndarray) -> np.ndarray:
+        keep = p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M
+        if background is not None:
+            uvw = p_C @ K.T
+            keep &= background.offerable(np.rint(uvw[:, 0] / uvw[:, 2]),
+                                         np.rint(uvw[:, 1] / uvw[:, 2]))
+        return keep
+
+    if background is not None:
+        notes.append(f"empty capture: {background.matching_share:.0%} of the pixels match it "
+                     f"within {empty_tolerance_m * 1000:g} mm; candidates only where most of "
+                     "the cup's footprint is not the empty container")
     candidates_L = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_LC,
                                      cup_radius_m=cup_radius_m, k=top_k,
                                      nms_radius_m=nms_radius_m, workspace=(lo, hi),
-                                     seal_check=seal_check,
-                                     keep_C=lambda p_C: p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M)
+                                     seal_check=seal_check, keep_C=keep_C)
     R_WL, p_WL = X_WL[:3, :3], X_WL[:3, 3]
     candidates = [SuctionCandidate(p_W=R_WL @ c.p_W + p_WL, n_W=R_WL @ c.n_W, score=c.score,
                                    pixel=c.pixel) for c in candidates_L]
     return Prediction(prob=prob, crop=crop, candidates=candidates, X_WC=X_WC,
-                      workspace_L=(lo, hi), X_WL=X_WL, notes=notes)
+                      workspace_L=(lo, hi), X_WL=X_WL, notes=notes,
+                      background=None if background is None else background.matches,
+                      warnings=warnings)
+
+
+def _compare_with_empty(depth: np.ndarray, empty_depth_m, *, K: np.ndarray,
+                        cup_radius_m: float, tolerance_m: float):
+    empty = np.asarray(empty_depth_m, dtype=np.float32)
+    if empty.shape != depth.shape:
+        raise PerceptionError(f"expected the empty capture's depth to be {depth.shape} like "
+                              f"the scene's, got {empty.shape}", key="--empty-depth")
+    if not valid_depth(empty).any():
+        raise PerceptionError("the empty capture's depth has no valid pixel (all zero)",
+                              key="--empty-depth")
+    if not (np.isfinite(tolerance_m) and tolerance_m > 0):
+        raise PerceptionError(f"expected a positive distance (m), got {tolerance_m}",
+                              key="--empty-tolerance")
+    return compare_with_empty(depth, empty, K=K, cup_radius_m=cup_radius_m,
+                              tolerance_m=tolerance_m)
 
 
 def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
-    """RGB uint8: the map over the image, candidates ringed, the best one crossed."""
+    """RGB uint8: the map over the image, candidates ringed, the best one crossed; with an
+    empty capture, what matches it darkened."""
+    rgb = np.array(rgb[:, :, :3], dtype=np.uint8)
+    if prediction.background is not None:
+        rgb[prediction.background] = (rgb[prediction.background] * 0.55).astype(np.uint8)
     image = overlay_probability(rgb, prediction.prob, crop=prediction.crop,
                                 candidates=prediction.candidates)[:, :, :3].copy()
     for i, candidate in enumerate(prediction.candidates):
@@ -369,6 +426,12 @@ def main(argv: list[str] | None = None) -> int:
                         metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                         help="workspace box in the world frame (m); default: the points "
                         "above the support plane")
+    parser.add_argument("--empty-depth", help="depth image of the empty container from the "
+                        "same camera pose (same format and --depth-scale): candidates only "
+                        "where the scene differs from it")
+    parser.add_argument("--empty-tolerance", type=float, default=DEFAULT_TOLERANCE_M,
+                        help="depth difference (m) within which a pixel matches the empty "
+                        "container")
     parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
@@ -403,6 +466,13 @@ def main(argv: list[str] | None = None) -> int:
     raw = read_depth(args.depth)
     K = read_intrinsics(args.intrinsics)
     X_WC = read_pose(args.pose) if args.pose else None
+    empty_raw = None
+    if args.empty_depth:
+        empty_raw = read_depth(args.empty_depth, key="--empty-depth")
+        if empty_raw.shape != raw.shape:
+            raise PerceptionError(f"expected the size of --depth, {raw.shape}, got "
+                                  f"{empty_raw.shape}", path=args.empty_depth,
+                                  key="--empty-depth")
     # Warned once every file has been read, so a bad file is one line alone.
     if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
         print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)
@@ -416,7 +486,13 @@ def main(argv: list[str] | None = None) -> int:
                          seal_check=(None if args.no_seal_check
                                      else SealCheck(tolerance_m=args.seal_tolerance,
                                                     min_radius_m=args.min_curvature_radius
-                                                    or args.cup_diameter / 2)))
+                                                    or args.cup_diameter / 2)),
+                         empty_depth_m=None if empty_raw is None
+                         else empty_raw * args.depth_scale,
+                         empty_tolerance_m=args.empty_tolerance)
+    for warning in prediction.warnings:
+        print(f"warning: {args.empty_depth}: --empty-depth: {warning}", file=sys.stderr,
+              flush=True)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise PerceptionError("expected a directory", path=str(out), key="--out")

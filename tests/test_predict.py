@@ -180,3 +180,42 @@ def test_a_depth_scale_that_puts_the_scene_metres_away_is_warned(tmp_path, capsy
     assert main([*files, "--depth-scale", "0.01", "--out", str(tmp_path / "out2")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "K.txt" in lines[0] and "empty" in lines[0]
+
+
+def test_what_the_empty_capture_shows_is_never_offered(tmp_path, capsys):
+    rgb, depth, K, X_WC = _capture()
+    # "Empty": the floor with the first disc, as if it were part of the container (a rim,
+    # a fixture); the second disc is the only object.
+    empty, _ = render_discs([(0.04, -0.03, 0.06, 0.035)], K=K, X_WC=X_WC, width=640,
+                            height=480)
+    on_first = [c for c in predict(rgb, depth, K, X_WC=X_WC, top_k=5).candidates
+                if np.hypot(c.p_W[0] - 0.04, c.p_W[1] + 0.03) < 0.035]
+    assert on_first  # without the empty capture, the first disc is offered
+    prediction = predict(rgb, depth, K, X_WC=X_WC, top_k=5, empty_depth_m=empty)
+    assert prediction.candidates and not prediction.warnings
+    for c in prediction.candidates:
+        assert np.hypot(c.p_W[0] + 0.05, c.p_W[1] - 0.04) < 0.03  # on the second disc
+    assert prediction.background.mean() > 0.9
+    # The CLI: the same, and a wrongly sized empty capture is one line naming its file.
+    files = _write_capture(tmp_path, rgb, depth, K)
+    cv2.imwrite(str(tmp_path / "e.png"), np.round(empty * 1000).astype(np.uint16))
+    assert main([*files, "--depth-scale", "0.001", "--empty-depth", str(tmp_path / "e.png"),
+                 "--out", str(tmp_path / "out")]) == 0
+    result = json.loads((tmp_path / "out" / "candidates.json").read_text())
+    assert result["candidates"] and any("empty capture" in n for n in result["notes"])
+    cv2.imwrite(str(tmp_path / "small.png"), np.ones((240, 320), np.uint16))
+    assert main([*files, "--depth-scale", "0.001", "--empty-depth",
+                 str(tmp_path / "small.png"), "--out", str(tmp_path / "out2")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "small.png" in lines[0] and "--empty-depth" in lines[0]
+    assert not (tmp_path / "out2").exists()
+
+
+def test_an_empty_capture_from_elsewhere_is_warned(tmp_path, capsys):
+    rgb, depth, K, X_WC = _capture()
+    files = _write_capture(tmp_path, rgb, depth, K)
+    cv2.imwrite(str(tmp_path / "e.png"), np.round((depth + 0.05) * 1000).astype(np.uint16))
+    assert main([*files, "--depth-scale", "0.001", "--empty-depth", str(tmp_path / "e.png"),
+                 "--out", str(tmp_path / "out")]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and "e.png" in warnings[0] and "match" in warnings[0]

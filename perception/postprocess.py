@@ -91,6 +91,7 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
                       gaussian: bool = True, min_score: float = 0.0,
                       seal_check: SealCheck | None = None,
                       keep_C: Callable[[np.ndarray], np.ndarray] | None = None,
+                      max_tilt_deg: float | None = None,
                       ) -> list[SuctionCandidate]:
     """Up to k suction candidates in the world frame, best first.
 
@@ -104,6 +105,8 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
     pixel whose cup footprint fails it (see :mod:`perception.seal_check`) is
     skipped too, and so are the pixels near it that score lower. ``keep_C`` maps
     the (N, 3) camera-frame points to a boolean mask of those that may be offered.
+    With ``max_tilt_deg``, a pixel whose normal leans further than that from the world's
+    z (a wall, the side of a box) is skipped.
     """
     prob = np.asarray(prob_64, dtype=np.float32).squeeze()
     depth = np.asarray(depth, dtype=np.float32)
@@ -134,6 +137,7 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
         keep = np.asarray(keep_C(p_C), dtype=bool)
         order, u, v, p_C, p_W = order[keep], u[keep], v[keep], p_C[keep], p_W[keep]
     flat_scores = scores.ravel()
+    min_up = None if max_tilt_deg is None else float(np.cos(np.radians(max_tilt_deg)))
     chosen: list[SuctionCandidate] = []
     # Pixels still open: not within nms_radius_m of a chosen candidate, nor just beside a
     # footprint that failed the seal check (they would fail alike).
@@ -149,6 +153,8 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
         n_C = plane_normal(near, p_C=p_C[i], radius_m=cup_radius_m)
         if n_C is None:
             n_C = -p_C[i] / np.linalg.norm(p_C[i])
+        if min_up is not None and (X_WC[:3, :3] @ n_C)[2] < min_up:
+            continue
         if seal_check is not None:
             checks += 1
             if not footprint_seals(depth, K=K, p_C=p_C[i], n_C=n_C, radius_m=cup_radius_m,

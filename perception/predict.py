@@ -69,6 +69,9 @@ MIN_OBJECT_HEIGHT_M = 0.005
 LEVEL_MAX_TILT_DEG = 15.0
 # Median depths (m) of a camera over a bin or a table; outside, --depth-scale is doubted.
 PLAUSIBLE_DEPTH_M = (0.15, 3.0)
+# The steepest surface offered, off the support plane's normal: the station planner's
+# max_tilt_deg (a cup coming in steeper than this, or from the side, is seldom reachable).
+DEFAULT_MAX_TILT_DEG = 50.0
 # A 20 mm bellows cup's: it follows a curve down to its own radius.
 DEFAULT_SEAL_CHECK = SealCheck(min_radius_m=0.01)
 
@@ -260,14 +263,16 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             precision: str = "auto",
             seal_check: SealCheck | None = DEFAULT_SEAL_CHECK,
             empty_depth_m: np.ndarray | None = None,
-            empty_tolerance_m: float = DEFAULT_TOLERANCE_M) -> Prediction:
+            empty_tolerance_m: float = DEFAULT_TOLERANCE_M,
+            max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG) -> Prediction:
     """Runs the U-net on one capture (colour uint8 (H, W, 3), depth in metres with 0 for
     none, 3x3 K) and returns its candidates in the world frame (see the module doc).
     ``seal_check`` skips candidates whose cup footprint the depth shows cannot seal
     (None: offer the map's best pixels as they are). ``empty_depth_m``: the depth (m) of
     the empty container from the same camera; candidates are then offered only where most
     of the cup's footprint differs from it by more than ``empty_tolerance_m``
-    (:mod:`perception.background`)."""
+    (:mod:`perception.background`). ``max_tilt_deg``: candidates whose normal leans further
+    from the support plane's (a wall, a box's side) are not offered (None: any)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
     background, warnings = None, []
     if empty_depth_m is not None:
@@ -317,7 +322,8 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     candidates_L = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_LC,
                                      cup_radius_m=cup_radius_m, k=top_k,
                                      nms_radius_m=nms_radius_m, workspace=(lo, hi),
-                                     seal_check=seal_check, keep_C=keep_C)
+                                     seal_check=seal_check, keep_C=keep_C,
+                                     max_tilt_deg=max_tilt_deg)
     R_WL, p_WL = X_WL[:3, :3], X_WL[:3, 3]
     candidates = [SuctionCandidate(p_W=R_WL @ c.p_W + p_WL, n_W=R_WL @ c.n_W, score=c.score,
                                    pixel=c.pixel) for c in candidates_L]
@@ -432,6 +438,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--empty-tolerance", type=float, default=DEFAULT_TOLERANCE_M,
                         help="depth difference (m) within which a pixel matches the empty "
                         "container")
+    parser.add_argument("--max-tilt", type=float, default=DEFAULT_MAX_TILT_DEG,
+                        help="steepest surface offered, in degrees off the support plane's "
+                        "normal (90: any)")
     parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
@@ -460,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.min_curvature_radius is not None and not args.min_curvature_radius > 0:
         raise PerceptionError(f"expected a positive radius (m), got "
                               f"{args.min_curvature_radius}", key="--min-curvature-radius")
+    if not 0 < args.max_tilt <= 90:
+        raise PerceptionError(f"expected degrees in (0, 90], got {args.max_tilt}",
+                              key="--max-tilt")
     if not 1 <= args.top_k <= 100:
         raise PerceptionError(f"expected 1..100, got {args.top_k}", key="--top-k")
     bgr = _read_image(args.color, "--color", flags=cv2.IMREAD_COLOR)
@@ -489,7 +501,8 @@ def main(argv: list[str] | None = None) -> int:
                                                     or args.cup_diameter / 2)),
                          empty_depth_m=None if empty_raw is None
                          else empty_raw * args.depth_scale,
-                         empty_tolerance_m=args.empty_tolerance)
+                         empty_tolerance_m=args.empty_tolerance,
+                         max_tilt_deg=None if args.max_tilt >= 90 else args.max_tilt)
     for warning in prediction.warnings:
         print(f"warning: {args.empty_depth}: --empty-depth: {warning}", file=sys.stderr,
               flush=True)

@@ -164,3 +164,19 @@ def test_overlay_is_rgba_and_only_inside_the_crop():
     assert np.all(out[:, :, 3] == 255)
     assert np.all(out[:CROP.v0, :, :3] == 100) and np.all(out[:, CROP.u1:, :3] == 100)
     assert np.any(out[CROP.v0:CROP.v1, CROP.u0:CROP.u1, :3] != 100)
+
+
+def test_a_surface_steeper_than_max_tilt_is_not_offered():
+    # The camera looks straight down (world z up); a plane tilted 60 degrees from level.
+    X_WC = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.7])
+    steep = np.radians(60)
+    depth = _plane_depth(n_C=np.array([0.0, np.sin(steep), -np.cos(steep)]), d=-0.6)
+    prob = _blob(32, 32)
+    [c] = select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01,
+                            k=1)
+    assert np.degrees(np.arccos(c.n_W[2])) == pytest.approx(60, abs=0.5)
+    # Only the blob scores over 0.5.
+    assert select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01,
+                             k=1, min_score=0.5, max_tilt_deg=50) == []
+    assert len(select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC,
+                                 cup_radius_m=0.01, k=1, min_score=0.5, max_tilt_deg=65)) == 1

@@ -33,6 +33,9 @@ import yaml
 from perception.errors import PerceptionError
 
 _MATRIX_KEYS = ("K", "k", "camera_matrix", "intrinsic_matrix", "intrinsics")
+# A file of several streams' intrinsics (RealSense: "color" and "depth"): the colour
+# camera's, which the depth is registered to.
+_STREAM_KEYS = ("color", "colour", "rgb", "color_intrinsics", "rgb_intrinsics")
 _POSE_KEYS = ("X_WC", "pose", "T")
 
 
@@ -154,8 +157,12 @@ def _intrinsics_from_mapping(data: dict, *, path: str, key: str):
     cx, cy = data.get("cx", data.get("ppx")), data.get("cy", data.get("ppy"))
     if all(value is not None for value in (data.get("fx"), data.get("fy"), cx, cy)):
         return [data["fx"], data["fy"], cx, cy]
+    for name in _STREAM_KEYS:
+        if isinstance(data.get(name), dict):
+            return _intrinsics_from_mapping(data[name], path=path, key=key)
     raise PerceptionError(f"expected a 3x3 matrix, one of the keys {', '.join(_MATRIX_KEYS)}, "
-                          f"or fx, fy, cx, cy", path=path, key=key)
+                          f"fx, fy, cx, cy, or those under {', '.join(_STREAM_KEYS)}",
+                          path=path, key=key)
 
 
 def _as_array(data, *, path: str, key: str) -> np.ndarray:

@@ -30,6 +30,10 @@ FX, FY, CX, CY = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     ("K_realsense.json", json.dumps({"fx": FX, "fy": FY, "ppx": CX, "ppy": CY,
                                      "width": 640})),
     ("K_named.json", json.dumps({"intrinsics": {"fx": FX, "fy": FY, "cx": CX, "cy": CY}})),
+    # Per stream, as a RealSense dump: the colour camera's (the depth is registered to it).
+    ("K_streams.json", json.dumps({
+        "depth": {"fx": 385.0, "fy": 385.0, "ppx": 320.0, "ppy": 240.0},
+        "color": {"fx": FX, "fy": FY, "ppx": CX, "ppy": CY, "model": "Brown Conrady"}})),
     ("K_ros.yaml", yaml.safe_dump({"image_width": 640, "camera_matrix": {
         "rows": 3, "cols": 3, "data": K.ravel().tolist()}})),
     ("K_ros2.yaml", yaml.safe_dump({"k": K.ravel().tolist()})),

@@ -11,16 +11,19 @@ from pydrake.systems.framework import Context, LeafSystem, State, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from perception.candidates import SuctionCandidate
-from perception.encoding import OUTPUT_SIZE, Crop, compute_crop, encode, points_encoding
+from perception.encoding import OUTPUT_SIZE, Crop, points_encoding
 from perception.inference import prepare_for_inference
-from perception.postprocess import overlay_probability, select_candidates
+from perception.postprocess import overlay_maps
 from perception.seal_check import SealCheck
+from perception.tiling import MAX_MM_PER_PIXEL, plan_tiles, tile_candidates, tile_maps
 from perception.unet import load_weights
 
 
 @dataclass
 class DetectorResult:
-    """One inference: the 64x64 probabilities, their crop and the candidates."""
+    """One inference: the 64x64 probabilities, their crop and the candidates. A large
+    workspace is seen in tiles (:mod:`perception.tiling`): ``maps`` holds each tile's map
+    and crop, ``prob`` and ``crop`` the first tile's."""
 
     prob: np.ndarray = field(default_factory=lambda: np.zeros((OUTPUT_SIZE, OUTPUT_SIZE),
                                                               dtype=np.float32))
@@ -28,6 +31,11 @@ class DetectorResult:
     candidates: list[SuctionCandidate] = field(default_factory=list)
     time_s: float = -np.inf  # the context time of the frame; -inf before the first one
     rgb: np.ndarray | None = None  # the colour frame (H, W, 3) the network saw
+    maps: list[tuple[np.ndarray, Crop]] = field(default_factory=list)
+
+    def tile_maps(self) -> list[tuple[np.ndarray, Crop]]:
+        """Every tile's (map, crop): ``maps``, or the one ``prob`` and ``crop``."""
+        return self.maps or ([(self.prob, self.crop)] if self.crop is not None else [])
 
 
 class _CaptureLog(tuple):
@@ -59,6 +67,10 @@ class SuctionPointDetector(LeafSystem):
     ``probability_map`` is the colour image with the map overlaid (for
     replays).
 
+    A workspace too large to see at the training scale in one 128x128 crop is seen in
+    tiles (``max_mm_per_pixel``, :mod:`perception.tiling`); the tote of every shipped
+    scenario is one crop.
+
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
     state changes; both outputs share it.
@@ -74,7 +86,8 @@ class SuctionPointDetector(LeafSystem):
                  workspace_max_W: np.ndarray, cup_radius_m: float, top_k: int = 5,
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
                  min_score: float = 0.0, capture_log_period_s: float | None = None,
-                 precision: str = "auto", seal_check: SealCheck | None = None):
+                 precision: str = "auto", seal_check: SealCheck | None = None,
+                 max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -106,6 +119,7 @@ class SuctionPointDetector(LeafSystem):
         # GPU device keeps the eager model.
         self._fast = (prepare_for_inference(self._model, precision)
                       if self._device.type == "cpu" else None)
+        self._max_mm_per_pixel = max_mm_per_pixel
         self._num_inferences = 0
 
         self._color = self.DeclareAbstractInputPort(
@@ -177,6 +191,13 @@ class SuctionPointDetector(LeafSystem):
         return self._inference.Eval(context)
 
     # --- calculations ---
+    def _infer(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, 128, 128) inputs to (N, 1, 64, 64) probabilities on the CPU."""
+        if self._fast is not None:
+            return self._fast(x)
+        with torch.inference_mode():
+            return self._model(x.to(self._device)).cpu()
+
     def _calc_inference(self, context: Context, value: AbstractValue) -> None:
         rgb = self._color.Eval(context).data
         depth = self._depth.Eval(context).data[:, :, 0]
@@ -184,26 +205,25 @@ class SuctionPointDetector(LeafSystem):
         if rgb.shape[:2] != depth.shape:
             raise ValueError(f"SuctionPointDetector: colour {rgb.shape[:2]} and depth "
                              f"{depth.shape} image sizes differ")
-        crop = compute_crop(K=self._K, X_WC=X_WC, workspace_min_W=self._workspace[0],
-                            workspace_max_W=self._workspace[1], image_width=rgb.shape[1],
-                            image_height=rgb.shape[0])
-        x, _ = encode(rgb, depth, mode=self._mode, K=self._K, X_WC=X_WC,
-                      workspace_min_W=self._workspace[0], workspace_max_W=self._workspace[1],
-                      crop=crop, points=points_encoding(self._meta))
-        if self._fast is not None:
-            prob = self._fast(torch.from_numpy(x)[None])
-        else:
-            with torch.inference_mode():
-                prob = self._model(torch.from_numpy(x)[None].to(self._device))
-        prob = prob[0, 0].cpu().numpy()
+        X_WC = X_WC.GetAsMatrix4()
+        tiles = plan_tiles(self._workspace, depth=depth, K=self._K, X_BC=X_WC,
+                           image_width=rgb.shape[1], image_height=rgb.shape[0],
+                           max_mm_per_pixel=self._max_mm_per_pixel)
+        if not tiles:
+            raise ValueError("SuctionPointDetector: the workspace box does not project into "
+                             "the image")
+        maps = tile_maps(self._infer, tiles, rgb=rgb, depth=depth, K=self._K, X_BC=X_WC,
+                         mode=self._mode, points=points_encoding(self._meta))
         self._num_inferences += 1
-        candidates = select_candidates(
-            prob, crop=crop, depth=depth, K=self._K, X_WC=X_WC,
-            cup_radius_m=self._cup_radius_m, k=self._top_k, nms_radius_m=self._nms_radius_m,
-            workspace=self._workspace, min_score=self._min_score, seal_check=self._seal_check)
-        value.set_value(DetectorResult(prob=prob, crop=crop, candidates=candidates,
+        candidates = tile_candidates(
+            maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
+            nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,
+            min_score=self._min_score, seal_check=self._seal_check)
+        value.set_value(DetectorResult(prob=maps[0], crop=tiles[0].crop, candidates=candidates,
                                        time_s=context.get_time(),
-                                       rgb=np.array(rgb[:, :, :3])))
+                                       rgb=np.array(rgb[:, :, :3]),
+                                       maps=[(m, t.crop) for m, t in zip(maps, tiles,
+                                                                          strict=True)]))
 
     def _log_capture(self, context: Context, state: State) -> None:
         """Logs the last inference if it is new. It reads the cache entry's stored value
@@ -227,5 +247,5 @@ class SuctionPointDetector(LeafSystem):
         h, w = rgb.shape[:2]
         if (image.height(), image.width()) != (h, w):
             image.resize(w, h)
-        image.mutable_data[:] = overlay_probability(rgb, result.prob, crop=result.crop,
-                                                    candidates=result.candidates)
+        image.mutable_data[:] = overlay_maps(rgb, result.tile_maps(),
+                                             candidates=result.candidates)

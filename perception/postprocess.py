@@ -176,16 +176,29 @@ def overlay_probability(rgb: np.ndarray, prob_64: np.ndarray, *, crop: Crop,
 
     Candidates with a pixel are drawn as white rings, the best one larger.
     """
+    return overlay_maps(rgb, [(prob_64, crop)], alpha=alpha, candidates=candidates)
+
+
+def overlay_maps(rgb: np.ndarray, maps: list[tuple[np.ndarray, Crop]], *, alpha: float = 0.5,
+                 candidates: list[SuctionCandidate] | None = None) -> np.ndarray:
+    """:func:`overlay_probability` for several maps, each over its own crop (the tiles of a
+    large workspace): where crops overlap, the larger probability is shown."""
     rgb = np.asarray(rgb)
     h, w = rgb.shape[:2]
     out = np.empty((h, w, 4), dtype=np.uint8)
     out[:, :, :3] = rgb[:, :, :3]
     out[:, :, 3] = 255
-    prob = np.clip(np.nan_to_num(np.asarray(prob_64, dtype=np.float32).squeeze()), 0, 1)
-    heat = cv2.resize(prob, (crop.width, crop.height), interpolation=cv2.INTER_LINEAR)
+    heat = np.zeros((h, w), np.float32)
+    covered = np.zeros((h, w), bool)
+    for prob_64, crop in maps:
+        prob = np.clip(np.nan_to_num(np.asarray(prob_64, dtype=np.float32).squeeze()), 0, 1)
+        tile = cv2.resize(prob, (crop.width, crop.height), interpolation=cv2.INTER_LINEAR)
+        region = heat[crop.v0:crop.v1, crop.u0:crop.u1]
+        np.maximum(region, tile, out=region)
+        covered[crop.v0:crop.v1, crop.u0:crop.u1] = True
     colour = cv2.applyColorMap((heat * 255).astype(np.uint8), cv2.COLORMAP_JET)[:, :, ::-1]
-    region = out[crop.v0:crop.v1, crop.u0:crop.u1, :3]
-    region[:] = ((1 - alpha) * region + alpha * colour).astype(np.uint8)
+    blended = ((1 - alpha) * out[:, :, :3] + alpha * colour).astype(np.uint8)
+    out[:, :, :3][covered] = blended[covered]
     rgb_view = np.ascontiguousarray(out[:, :, :3])
     for i, candidate in enumerate(candidates or []):
         if candidate.pixel is not None:

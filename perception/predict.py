@@ -38,7 +38,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from perception.background import DEFAULT_TOLERANCE_M, MIN_MATCHING_SHARE, compare_with_empty
 from perception.candidates import SuctionCandidate
@@ -46,16 +45,15 @@ from perception.capture_files import read_depth, read_intrinsics, read_pose
 from perception.encoding import (
     Crop,
     backproject,
-    compute_crop,
-    encode,
     points_encoding,
     valid_depth,
 )
 from perception.errors import PerceptionError, cli_entry
 from perception.inference import prepare_for_inference
-from perception.postprocess import overlay_probability, select_candidates
+from perception.postprocess import overlay_maps
 from perception.seal_check import SealCheck
 from perception.shipped import shipped_weights_path
+from perception.tiling import MAX_MM_PER_PIXEL, plan_tiles, tile_candidates, tile_maps
 from perception.unet import load_weights
 
 # Points this far above the support plane (m) count as objects or walls, not the plane.
@@ -80,7 +78,9 @@ DEFAULT_SEAL_CHECK = SealCheck(min_radius_m=0.01)
 class Prediction:
     """One capture's probability map, crop, candidates (best first, world frame) and
     frames: the camera's X_WC, and X_WL of the frame L the network saw the workspace box
-    in (the identity unless the support plane was levelled, see the module doc)."""
+    in (the identity unless the support plane was levelled, see the module doc). A large
+    workspace is seen in tiles (:mod:`perception.tiling`): ``maps`` holds each tile's map
+    and crop, and ``prob`` and ``crop`` are the first tile's."""
 
     prob: np.ndarray  # (64, 64) in 0..1
     crop: Crop
@@ -92,6 +92,11 @@ class Prediction:
     # (H, W) bool: pixels matching the empty capture (None without one).
     background: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
+    maps: list[tuple[np.ndarray, Crop]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.maps:
+            self.maps = [(self.prob, self.crop)]
 
     def as_json(self) -> dict:
         """The candidates as plain data: pixel, p_C, p_W, n_W, score."""
@@ -264,7 +269,8 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             seal_check: SealCheck | None = DEFAULT_SEAL_CHECK,
             empty_depth_m: np.ndarray | None = None,
             empty_tolerance_m: float = DEFAULT_TOLERANCE_M,
-            max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG) -> Prediction:
+            max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG,
+            max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL) -> Prediction:
     """Runs the U-net on one capture (colour uint8 (H, W, 3), depth in metres with 0 for
     none, 3x3 K) and returns its candidates in the world frame (see the module doc).
     ``seal_check`` skips candidates whose cup footprint the depth shows cannot seal
@@ -272,7 +278,9 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     the empty container from the same camera; candidates are then offered only where most
     of the cup's footprint differs from it by more than ``empty_tolerance_m``
     (:mod:`perception.background`). ``max_tilt_deg``: candidates whose normal leans further
-    from the support plane's (a wall, a box's side) are not offered (None: any)."""
+    from the support plane's (a wall, a box's side) are not offered (None: any).
+    ``max_mm_per_pixel``: a workspace whose crop would be coarser than this is seen in
+    tiles (None: always one crop)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
     background, warnings = None, []
     if empty_depth_m is not None:
@@ -298,14 +306,16 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     model, mode, meta = load_weights(weights or shipped_weights_path(mode), mode=None)
     fast = prepare_for_inference(model, precision)
     notes.append(f"precision: {fast.precision}")
-    try:
-        crop = compute_crop(K=K, X_WC=X_LC, workspace_min_W=lo, workspace_max_W=hi,
-                            image_width=rgb.shape[1], image_height=rgb.shape[0])
-    except ValueError as error:
-        raise PerceptionError(str(error), key="--workspace") from None
-    x, _ = encode(rgb, depth, mode=mode, K=K, X_WC=X_LC, workspace_min_W=lo,
-                  workspace_max_W=hi, crop=crop, points=points_encoding(meta))
-    prob = fast(torch.from_numpy(x)[None])[0, 0].numpy()
+    tiles = plan_tiles((lo, hi), depth=depth, K=K, X_BC=X_LC, image_width=rgb.shape[1],
+                       image_height=rgb.shape[0], max_mm_per_pixel=max_mm_per_pixel)
+    if not tiles:
+        raise PerceptionError(f"the workspace box {lo.tolist()} {hi.tolist()} does not "
+                              "project into the image", key="--workspace")
+    if len(tiles) > 1:
+        notes.append(f"workspace seen in {len(tiles)} tiles, each at most "
+                     f"{max_mm_per_pixel:g} mm per input pixel")
+    maps = tile_maps(fast, tiles, rgb=rgb, depth=depth, K=K, X_BC=X_LC, mode=mode,
+                     points=points_encoding(meta))
 
     def keep_C(p_C: np.ndarray) -> np.ndarray:
         keep = p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M
@@ -319,16 +329,16 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
         notes.append(f"empty capture: {background.matching_share:.0%} of the pixels match it "
                      f"within {empty_tolerance_m * 1000:g} mm; candidates only where most of "
                      "the cup's footprint is not the empty container")
-    candidates_L = select_candidates(prob, crop=crop, depth=depth, K=K, X_WC=X_LC,
-                                     cup_radius_m=cup_radius_m, k=top_k,
-                                     nms_radius_m=nms_radius_m, workspace=(lo, hi),
-                                     seal_check=seal_check, keep_C=keep_C,
-                                     max_tilt_deg=max_tilt_deg)
+    candidates_L = tile_candidates(maps, tiles, depth=depth, K=K, X_BC=X_LC, k=top_k,
+                                   nms_radius_m=nms_radius_m, cup_radius_m=cup_radius_m,
+                                   seal_check=seal_check, keep_C=keep_C,
+                                   max_tilt_deg=max_tilt_deg)
     R_WL, p_WL = X_WL[:3, :3], X_WL[:3, 3]
     candidates = [SuctionCandidate(p_W=R_WL @ c.p_W + p_WL, n_W=R_WL @ c.n_W, score=c.score,
                                    pixel=c.pixel) for c in candidates_L]
-    return Prediction(prob=prob, crop=crop, candidates=candidates, X_WC=X_WC,
+    return Prediction(prob=maps[0], crop=tiles[0].crop, candidates=candidates, X_WC=X_WC,
                       workspace_L=(lo, hi), X_WL=X_WL, notes=notes,
+                      maps=[(m, t.crop) for m, t in zip(maps, tiles, strict=True)],
                       background=None if background is None else background.matches,
                       warnings=warnings)
 
@@ -355,8 +365,8 @@ def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
     rgb = np.array(rgb[:, :, :3], dtype=np.uint8)
     if prediction.background is not None:
         rgb[prediction.background] = (rgb[prediction.background] * 0.55).astype(np.uint8)
-    image = overlay_probability(rgb, prediction.prob, crop=prediction.crop,
-                                candidates=prediction.candidates)[:, :, :3].copy()
+    image = overlay_maps(rgb, prediction.maps,
+                         candidates=prediction.candidates)[:, :, :3].copy()
     for i, candidate in enumerate(prediction.candidates):
         if candidate.pixel is None:
             continue
@@ -441,6 +451,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-tilt", type=float, default=DEFAULT_MAX_TILT_DEG,
                         help="steepest surface offered, in degrees off the support plane's "
                         "normal (90: any)")
+    parser.add_argument("--no-tiling", action="store_true",
+                        help="one crop of the workspace, however large (default: a workspace "
+                        f"coarser than {MAX_MM_PER_PIXEL:g} mm per input pixel is seen in "
+                        "tiles)")
     parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
@@ -502,7 +516,8 @@ def main(argv: list[str] | None = None) -> int:
                          empty_depth_m=None if empty_raw is None
                          else empty_raw * args.depth_scale,
                          empty_tolerance_m=args.empty_tolerance,
-                         max_tilt_deg=None if args.max_tilt >= 90 else args.max_tilt)
+                         max_tilt_deg=None if args.max_tilt >= 90 else args.max_tilt,
+                         max_mm_per_pixel=None if args.no_tiling else MAX_MM_PER_PIXEL)
     for warning in prediction.warnings:
         print(f"warning: {args.empty_depth}: --empty-depth: {warning}", file=sys.stderr,
               flush=True)

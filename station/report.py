@@ -6,7 +6,7 @@ import cv2
 from pydrake.systems.framework import Context, Diagram
 
 from perception.detector import DetectorResult, SuctionPointDetector
-from perception.postprocess import overlay_probability
+from perception.postprocess import overlay_maps
 from station.replay import write_atomically
 
 
@@ -23,8 +23,8 @@ def write_attempt_images(captures: list[DetectorResult], attempts: list[dict],
         if not frames:
             continue
         frame = frames[-1]
-        image = overlay_probability(frame.rgb, frame.prob, crop=frame.crop,
-                                    candidates=frame.candidates)[:, :, :3].copy()
+        image = overlay_maps(frame.rgb, frame.tile_maps(),
+                             candidates=frame.candidates)[:, :, :3].copy()
         if "pixel" in attempt:
             u, v = attempt["pixel"]
             colour = (40, 220, 60) if attempt["outcome"] == "success" else (230, 30, 30)

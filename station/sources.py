@@ -17,6 +17,7 @@ from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
 from perception.seal_check import CURVATURE_MARGIN, CURVATURE_PATCH, SealCheck
 from perception.shipped import shipped_weights_path
+from perception.tiling import MAX_MM_PER_PIXEL
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
 from station.oracle import OracleCandidates
@@ -66,6 +67,10 @@ class DetectorConfig:
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.
     precision: str = "auto"
+    # A workspace whose one 128x128 crop would span more than this many millimetres per
+    # input pixel (a tote larger than the training totes) is seen in overlapping tiles at
+    # the training scale (perception.tiling); 0: always one crop.
+    max_mm_per_pixel: float = MAX_MM_PER_PIXEL
 
 
 def detector_weights_path(detector: DetectorConfig, scenario_path: str = "") -> Path:
@@ -105,6 +110,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if not detector.seal_curvature_margin >= 0:
         raise ConfigProblem("seal_curvature_margin", f"expected >= 0 (0: no curvature test), "
                             f"got {detector.seal_curvature_margin}")
+    if not detector.max_mm_per_pixel >= 0:
+        raise ConfigProblem("max_mm_per_pixel", f"expected >= 0 (0: one crop), got "
+                            f"{detector.max_mm_per_pixel}")
     if not detector.seal_curvature_patch >= 1:
         raise ConfigProblem("seal_curvature_patch", f"expected >= 1 (cup radii), got "
                             f"{detector.seal_curvature_patch}")
@@ -201,7 +209,8 @@ def _add_unet(builder: DiagramBuilder, station, scenario) -> SuctionPointDetecto
         **_camera_settings(scenario), weights_path=detector_weights_path(scenario.detector),
         mode=scenario.detector.mode,
         capture_log_period_s=scenario.planner.update_period_s,
-        precision=scenario.detector.precision))
+        precision=scenario.detector.precision,
+        max_mm_per_pixel=scenario.detector.max_mm_per_pixel or None))
     detector.set_name("suction_point_detector")
     builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())

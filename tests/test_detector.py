@@ -245,3 +245,26 @@ def test_no_log_without_a_period(weights):
     _fix(detector, context, rgb, depth, X_WC)
     detector.candidates_output_port().Eval(context)
     assert detector.captures(context) == []
+
+
+def test_a_workspace_too_large_for_one_crop_is_seen_in_tiles(weights):
+    rgb, depth, K, X_WC = _frame(tilt_rad=0.0)
+    wide = dict(workspace_min_W=np.array([-0.42, -0.31, -0.01]),
+                workspace_max_W=np.array([0.42, 0.31, 0.1]), cup_radius_m=CUP_RADIUS)
+    results = {}
+    for name, limit in (("tiled", 5.0), ("one crop", None)):
+        detector = SuctionPointDetector(weights_path=weights, K=K, max_mm_per_pixel=limit,
+                                        **wide)
+        context = detector.CreateDefaultContext()
+        _fix(detector, context, rgb, depth, X_WC)
+        results[name] = detector.eval_result(context)
+        assert detector.num_inferences == 1  # every tile in one batch
+    tiled, whole = results["tiled"], results["one crop"]
+    assert len(tiled.tile_maps()) >= 2 and len(whole.tile_maps()) == 1
+    assert tiled.candidates
+    _assert_on_disc(tiled.candidates[0])
+    # The default workspace of these tests is one crop, as every shipped scenario's tote.
+    detector = _detector(weights, K)
+    context = detector.CreateDefaultContext()
+    _fix(detector, context, rgb, depth, X_WC)
+    assert len(detector.eval_result(context).tile_maps()) == 1

@@ -3,8 +3,9 @@
 The network's input is the workspace box's image crop resampled to 128x128, so
 one input pixel spans more of the scene the larger the box: a table seen whole,
 or a tote twice the training tote's size, shows every object at half the size
-the network learned. The shipped model's training scenes span 2.8-4.7 mm per
-input pixel (5th-95th percentile, :func:`input_scale_mm` on its data), and its
+the network learned. The shipped model's training scenes span 3.4-4.6 mm per
+input pixel (5th-95th percentile of :func:`input_scale_mm` over two of its sets'
+543 scenes), and its
 first candidate lands on a graspable pixel less often the coarser the crop: on
 the one-family capsule set, 0.88 of the time with the data's own box, 0.66 with
 a box twice as wide (0.76 tiled; ``python -m perception.tiling --data DIR
@@ -30,10 +31,10 @@ from perception.candidates import SuctionCandidate, sort_candidates
 from perception.encoding import INPUT_SIZE, Crop, compute_crop, encode, valid_depth
 from perception.postprocess import select_candidates
 
-# A little over the shipped model's training data, 95% of whose scenes are at most 4.7 mm
-# per input pixel (the 5th percentile 2.8 mm; python -m perception.tiling --data DIR
-# prints them), so that the station's own totes (3.9 mm, the larger dense tote's 4.75)
-# stay one crop.
+# A little over the shipped model's training data, 95% of whose scenes are at most 4.6 mm
+# per input pixel (the 5th percentile 3.4 mm, over v5_round and dr_household: python -m
+# perception.tiling --data DIR ... prints them), so that the station's own totes (3.9 mm,
+# the larger dense tote's 4.75) stay one crop.
 MAX_MM_PER_PIXEL = 5.0
 TILE_OVERLAP_M = 0.10  # the largest household object lies whole in some tile
 MAX_TILES_PER_AXIS = 6

@@ -205,6 +205,8 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
             masks.append(target)
             families.append(np.array([""] + names, dtype=object)[index_map + 1])
             views.append({"crop": crop, "depth": scene["depth"], "K": scene["K"],
+                          "scene": entry.get("id", ""),
+                          "object_cells": encode_mask(scene["label"].astype(np.int32), crop),
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
                           "family_of_body": _families_of_bodies(scene),
@@ -279,6 +281,39 @@ def family_scores(maps: np.ndarray, masks: np.ndarray, families: list[np.ndarray
     return result
 
 
+MISS_KINDS = ("beside_a_graspable_patch", "object_without_one", "off_objects")
+
+
+def top1_misses(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict]) -> dict:
+    """Where the map's top-1 (with the Gaussian) lands when it misses: on an object beside a
+    graspable patch of that same object (with the distance in cells to it), on an object
+    with no graspable cell at all, or off every object (the tote, the table). Counts per
+    kind, and one record per miss (dataset, scene, cell)."""
+    records = []
+    for prob, mask, view in zip(gaussian_maps, masks, views, strict=True):
+        row, col = np.unravel_index(int(np.argmax(prob)), prob.shape)
+        if mask[row, col] > 0:
+            continue
+        cells = view["object_cells"]
+        body = int(cells[row, col])
+        own = np.argwhere((cells == body) & (mask > 0)) if body >= 0 else np.empty((0, 2))
+        if body < 0:
+            kind, distance = "off_objects", None
+        elif len(own):
+            kind = "beside_a_graspable_patch"
+            distance = float(np.min(np.hypot(own[:, 0] - row, own[:, 1] - col)))
+        else:
+            kind, distance = "object_without_one", None
+        records.append({"dataset": Path(view["dataset"]).name, "scene": view["scene"],
+                        "cell": [int(row), int(col)], "kind": kind,
+                        "family": view["family_of_body"].get(body) if body >= 0 else None,
+                        "cells_to_patch": distance})
+    near = [r["cells_to_patch"] for r in records if r["cells_to_patch"] is not None]
+    return {"images": len(masks), "misses": len(records),
+            "kinds": {kind: sum(r["kind"] == kind for r in records) for kind in MISS_KINDS},
+            "within_2_cells": sum(d <= 2 for d in near), "records": records}
+
+
 def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict],
                    checked: list[tuple[bool, str | None]]) -> dict:
     """Per dataset directory: top-1 and precision at 0.98 with the Gaussian, and the first
@@ -323,6 +358,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
                        "images": len(x), **score_maps(prob, masks),
                        "families": family_scores(gaussian_maps, masks, families),
                        "datasets": dataset_scores(gaussian_maps, masks, views, checked),
+                       "top1_misses": top1_misses(gaussian_maps, masks, views),
                        "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
@@ -406,6 +442,20 @@ def markdown_report(report: dict) -> str:
                                  for n, f in c["families"].items())
                 lines.append(f"| {head} | {title} | {_fmt(c['top1'])} ({c['empty']:.2f}) "
                              f"| {fams} |")
+    if models and "top1_misses" in models[0]:
+        lines += ["", "## Where top-1 misses (with the Gaussian)", "",
+                  "A miss's best cell lies on an object beside a graspable patch of that same "
+                  "object (in brackets: within 2 cells of it), on an object with no graspable "
+                  "cell, or off every object. "
+                  "Each miss is listed in metrics.json.", "",
+                  "| model | misses | beside a graspable patch (within 2 cells) | on an object "
+                  "without one | off objects |", "|---|---|---|---|---|"]
+        for head, m in zip(heads, models, strict=True):
+            t = m["top1_misses"]
+            k = t["kinds"]
+            lines.append(f"| {head} | {t['misses']} of {t['images']} | "
+                         f"{k['beside_a_graspable_patch']} ({t['within_2_cells']}) | "
+                         f"{k['object_without_one']} | {k['off_objects']} |")
     if models and len(models[0].get("datasets", {})) > 1:
         lines += ["", "## Per dataset (with the Gaussian)", "",
                   "Each directory's images alone: top-1, precision at 0.98, and the first "

@@ -19,6 +19,7 @@ from perception.evaluate import (
     pr_curve,
     predict,
     threshold_precision,
+    top1_misses,
     top1_precision,
     top_fraction_precision,
 )
@@ -118,6 +119,9 @@ def test_reports_for_two_models(tmp_path):
     assert red["gaussian"]["threshold_precision"]["0.98"]["per_image"] > 0.5
     assert grey["gaussian"]["top1"] == 0.0 and grey["gaussian"]["top1pct"] < 0.05
     assert grey["raw"]["threshold_precision"]["0.98"]["per_image"] < 0.05
+    # Where top-1 misses: never for the red model; always on the floor for the grey one.
+    assert red["top1_misses"]["misses"] == 0
+    assert grey["top1_misses"]["kinds"]["off_objects"] == grey["top1_misses"]["misses"] == 2
     md = (out / "metrics.md").read_text()
     assert "Table 2" in md and "Table 3" in md and "0.9574" in md
     assert "RGB-Points (red.pt)" in md and "RGB (grey.pt)" in md
@@ -203,3 +207,25 @@ def test_test_time_augmentation_makes_the_map_turn_with_the_image():
     one_pass = predict(model, x)
     one_pass_turned = predict(model, np.ascontiguousarray(np.rot90(x, 1, (-2, -1))))
     assert not np.allclose(one_pass_turned, np.rot90(one_pass, 1, (-2, -1)), atol=1e-5)
+
+
+def test_top1_misses_say_where_the_best_cell_lands():
+    mask = np.zeros((64, 64), np.uint8)
+    cells = np.full((64, 64), -1, np.int32)
+    cells[10:20, 10:20] = 7  # an object with a graspable patch at its middle
+    mask[14:16, 14:16] = 1
+    cells[40:50, 40:50] = 8  # an object with none
+    view = {"object_cells": cells, "dataset": "d", "scene": "s", "family_of_body": {7: "box"}}
+
+    def peak(row, col):
+        prob = np.zeros((64, 64), np.float32)
+        prob[row, col] = 1.0
+        return prob
+
+    maps = np.stack([peak(15, 15), peak(15, 17), peak(45, 45), peak(30, 30)])
+    result = top1_misses(maps, np.stack([mask] * 4), [view] * 4)
+    assert result["misses"] == 3 and result["within_2_cells"] == 1
+    assert result["kinds"] == {"beside_a_graspable_patch": 1, "object_without_one": 1,
+                               "off_objects": 1}
+    beside = result["records"][0]
+    assert beside["cells_to_patch"] == 2.0 and beside["family"] == "box"

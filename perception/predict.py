@@ -53,7 +53,13 @@ from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_maps
 from perception.seal_check import SealCheck
 from perception.shipped import shipped_weights_path
-from perception.tiling import MAX_MM_PER_PIXEL, plan_tiles, tile_candidates, tile_maps
+from perception.tiling import (
+    MAX_MM_PER_PIXEL,
+    input_scale_mm,
+    plan_tiles,
+    tile_candidates,
+    tile_maps,
+)
 from perception.unet import load_weights
 
 # Points this far above the support plane (m) count as objects or walls, not the plane.
@@ -278,7 +284,8 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     the empty container from the same camera; candidates are then offered only where most
     of the cup's footprint differs from it by more than ``empty_tolerance_m``
     (:mod:`perception.background`). ``max_tilt_deg``: candidates whose normal leans further
-    from the support plane's (a wall, a box's side) are not offered (None: any).
+    from up (a wall, a box's side) are not offered (None: any); up is the z of the frame
+    L, the levelled support plane's normal (or the world's z where L is W).
     ``max_mm_per_pixel``: a workspace whose crop would be coarser than this is seen in
     tiles (None: always one crop)."""
     rgb, depth, K = _check_inputs(rgb, depth_m, K)
@@ -312,8 +319,9 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
         raise PerceptionError(f"the workspace box {lo.tolist()} {hi.tolist()} does not "
                               "project into the image", key="--workspace")
     if len(tiles) > 1:
-        notes.append(f"workspace seen in {len(tiles)} tiles, each at most "
-                     f"{max_mm_per_pixel:g} mm per input pixel")
+        coarsest = max(input_scale_mm(t.crop, depth=depth, K=K) for t in tiles)
+        notes.append(f"workspace seen in {len(tiles)} tiles (the coarsest {coarsest:.1f} mm "
+                     "per input pixel)")
     maps = tile_maps(fast, tiles, rgb=rgb, depth=depth, K=K, X_BC=X_LC, mode=mode,
                      points=points_encoding(meta))
 
@@ -483,6 +491,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.min_curvature_radius is not None and not args.min_curvature_radius > 0:
         raise PerceptionError(f"expected a positive radius (m), got "
                               f"{args.min_curvature_radius}", key="--min-curvature-radius")
+    if not (np.isfinite(args.empty_tolerance) and args.empty_tolerance > 0):
+        raise PerceptionError(f"expected a positive distance (m), got "
+                              f"{args.empty_tolerance}", key="--empty-tolerance")
     if not 0 < args.max_tilt <= 90:
         raise PerceptionError(f"expected degrees in (0, 90], got {args.max_tilt}",
                               key="--max-tilt")
@@ -499,6 +510,9 @@ def main(argv: list[str] | None = None) -> int:
             raise PerceptionError(f"expected the size of --depth, {raw.shape}, got "
                                   f"{empty_raw.shape}", path=args.empty_depth,
                                   key="--empty-depth")
+        if not valid_depth(empty_raw).any():
+            raise PerceptionError("the empty capture's depth has no valid pixel (all zero)",
+                                  path=args.empty_depth, key="--empty-depth")
     # Warned once every file has been read, so a bad file is one line alone.
     if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
         print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)

@@ -209,6 +209,16 @@ def test_what_the_empty_capture_shows_is_never_offered(tmp_path, capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "small.png" in lines[0] and "--empty-depth" in lines[0]
     assert not (tmp_path / "out2").exists()
+    # An empty capture without depth, or a bad tolerance: one line each, even beside a
+    # depth scale that would be warned.
+    cv2.imwrite(str(tmp_path / "zeros.png"), np.zeros((480, 640), np.uint16))
+    for extra in (["--empty-depth", str(tmp_path / "zeros.png")],
+                  ["--empty-depth", str(tmp_path / "e.png"), "--empty-tolerance", "0"]):
+        assert main([*files, "--depth-scale", "0.01", *extra,
+                     "--out", str(tmp_path / "out3")]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and "--empty" in lines[0], lines
+    assert not (tmp_path / "out3").exists()
 
 
 def test_an_empty_capture_from_elsewhere_is_warned(tmp_path, capsys):

@@ -119,6 +119,8 @@ class SuctionPointDetector(LeafSystem):
         # GPU device keeps the eager model.
         self._fast = (prepare_for_inference(self._model, precision)
                       if self._device.type == "cpu" else None)
+        if max_mm_per_pixel is not None and not max_mm_per_pixel > 0:
+            raise ValueError(f"expected max_mm_per_pixel > 0 or None, got {max_mm_per_pixel}")
         self._max_mm_per_pixel = max_mm_per_pixel
         self._num_inferences = 0
 

@@ -268,3 +268,5 @@ def test_a_workspace_too_large_for_one_crop_is_seen_in_tiles(weights):
     context = detector.CreateDefaultContext()
     _fix(detector, context, rgb, depth, X_WC)
     assert len(detector.eval_result(context).tile_maps()) == 1
+    with pytest.raises(ValueError, match="max_mm_per_pixel"):
+        _detector(weights, K, max_mm_per_pixel=0.0)

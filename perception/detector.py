@@ -10,6 +10,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem, State, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
+from perception.background import DEFAULT_TOLERANCE_M, compare_with_empty
 from perception.candidates import SuctionCandidate
 from perception.encoding import OUTPUT_SIZE, Crop, points_encoding
 from perception.inference import prepare_for_inference
@@ -69,7 +70,9 @@ class SuctionPointDetector(LeafSystem):
 
     A workspace too large to see at the training scale in one 128x128 crop is seen in
     tiles (``max_mm_per_pixel``, :mod:`perception.tiling`); the tote of every shipped
-    scenario is one crop.
+    scenario is one crop. With ``empty_depth_m``, the depth of the empty tote from this
+    camera (a real cell's one-off capture), candidates are offered only where most of the
+    cup's footprint stands off it (:mod:`perception.background`).
 
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
@@ -87,7 +90,9 @@ class SuctionPointDetector(LeafSystem):
                  nms_radius_m: float = 0.03, device: str = "cpu", mode: str | None = None,
                  min_score: float = 0.0, capture_log_period_s: float | None = None,
                  precision: str = "auto", seal_check: SealCheck | None = None,
-                 max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL):
+                 max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL,
+                 empty_depth_m: np.ndarray | None = None,
+                 empty_tolerance_m: float = DEFAULT_TOLERANCE_M):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -122,6 +127,15 @@ class SuctionPointDetector(LeafSystem):
         if max_mm_per_pixel is not None and not max_mm_per_pixel > 0:
             raise ValueError(f"expected max_mm_per_pixel > 0 or None, got {max_mm_per_pixel}")
         self._max_mm_per_pixel = max_mm_per_pixel
+        self._empty = None
+        if empty_depth_m is not None:
+            self._empty = np.asarray(empty_depth_m, dtype=np.float32)
+            if self._empty.shape != (height, width):
+                raise ValueError(f"expected the empty capture's depth to be {(height, width)}, "
+                                 f"got {self._empty.shape}")
+            if not empty_tolerance_m > 0:
+                raise ValueError(f"expected empty_tolerance_m > 0, got {empty_tolerance_m}")
+        self._empty_tolerance_m = float(empty_tolerance_m)
         self._num_inferences = 0
 
         self._color = self.DeclareAbstractInputPort(
@@ -217,10 +231,20 @@ class SuctionPointDetector(LeafSystem):
         maps = tile_maps(self._infer, tiles, rgb=rgb, depth=depth, K=self._K, X_BC=X_WC,
                          mode=self._mode, points=points_encoding(self._meta))
         self._num_inferences += 1
+        keep_C = None
+        if self._empty is not None:
+            background = compare_with_empty(depth, self._empty, K=self._K,
+                                            cup_radius_m=self._cup_radius_m,
+                                            tolerance_m=self._empty_tolerance_m)
+
+            def keep_C(p_C: np.ndarray) -> np.ndarray:
+                uvw = p_C @ self._K.T
+                return background.offerable(np.rint(uvw[:, 0] / uvw[:, 2]),
+                                            np.rint(uvw[:, 1] / uvw[:, 2]))
         candidates = tile_candidates(
             maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
             nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,
-            min_score=self._min_score, seal_check=self._seal_check)
+            min_score=self._min_score, seal_check=self._seal_check, keep_C=keep_C)
         value.set_value(DetectorResult(prob=maps[0], crop=tiles[0].crop, candidates=candidates,
                                        time_s=context.get_time(),
                                        rgb=np.array(rgb[:, :, :3]),

@@ -270,3 +270,19 @@ def test_a_workspace_too_large_for_one_crop_is_seen_in_tiles(weights):
     assert len(detector.eval_result(context).tile_maps()) == 1
     with pytest.raises(ValueError, match="max_mm_per_pixel"):
         _detector(weights, K, max_mm_per_pixel=0.0)
+
+
+def test_an_empty_capture_keeps_candidates_off_what_it_shows(weights):
+    rgb, depth, K, X_WC = _frame()
+    floor, _ = render_discs([], K=K, X_WC=X_WC, width=640, height=480)
+    found = {}
+    for name, empty in (("floor", floor), ("disc too", depth)):
+        detector = _detector(weights, K, empty_depth_m=empty)
+        context = detector.CreateDefaultContext()
+        _fix(detector, context, rgb, depth, X_WC)
+        found[name] = detector.candidates_output_port().Eval(context)
+    assert found["floor"]  # the disc differs from the empty floor: offered
+    _assert_on_disc(found["floor"][0])
+    assert found["disc too"] == []  # the "empty" capture shows the disc: never offered
+    with pytest.raises(ValueError, match="empty capture"):
+        _detector(weights, K, empty_depth_m=floor[:100])

@@ -42,11 +42,13 @@ class Background:
             that is not background and has depth.
         matching_share: the share of the pixels with depth in both captures whose depths
             agree within the tolerance (low when the camera moved between them).
+        K: the camera's intrinsics, for :meth:`offerable_C`.
     """
 
     matches: np.ndarray
     object_share: np.ndarray
     matching_share: float
+    K: np.ndarray
 
     def offerable(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Per pixel (u, v): whether a candidate there may be offered."""
@@ -54,6 +56,12 @@ class Background:
         u = np.clip(np.asarray(u, dtype=int), 0, w - 1)
         v = np.clip(np.asarray(v, dtype=int), 0, h - 1)
         return ~self.matches[v, u] & (self.object_share[v, u] >= MIN_OBJECT_SHARE)
+
+    def offerable_C(self, p_C: np.ndarray) -> np.ndarray:
+        """Per camera-frame point (N, 3): whether a candidate there may be offered (the
+        ``keep_C`` of :func:`perception.postprocess.select_candidates`)."""
+        uvw = np.asarray(p_C, dtype=float) @ self.K.T
+        return self.offerable(np.rint(uvw[:, 0] / uvw[:, 2]), np.rint(uvw[:, 1] / uvw[:, 2]))
 
 
 def fill_small_holes(depth_m: np.ndarray, pixels: int = _FILL_PIXELS) -> np.ndarray:
@@ -72,32 +80,50 @@ def fill_small_holes(depth_m: np.ndarray, pixels: int = _FILL_PIXELS) -> np.ndar
     return filled
 
 
-def compare_with_empty(depth_m: np.ndarray, empty_depth_m: np.ndarray, *, K: np.ndarray,
-                       cup_radius_m: float,
-                       tolerance_m: float = DEFAULT_TOLERANCE_M) -> Background:
-    """Compares a scene's depth (m, 0 = none) with the empty container's, seen from the
-    same camera (same size, same K), for cups of ``cup_radius_m``."""
-    depth = np.asarray(depth_m, dtype=np.float32)
-    empty = fill_small_holes(np.asarray(empty_depth_m, dtype=np.float32))
-    if depth.shape != empty.shape:
-        raise ValueError(f"expected the empty capture's depth to be {depth.shape} like the "
-                         f"scene's, got {empty.shape}")
-    if not tolerance_m > 0:
-        raise ValueError(f"expected a tolerance > 0 m, got {tolerance_m}")
-    seen = valid_depth(depth)
-    both = seen & (empty > 0)
-    # Nearer than the empty capture by less than the tolerance, or behind it (the sensor
-    # saw through where the tote was, or noise): the container.
-    matches = both & (empty - depth < tolerance_m)
-    # The views agree where the depths are close either way: a camera moved back would
-    # see everything behind the empty capture.
-    agree = both & (np.abs(empty - depth) < tolerance_m)
-    matching_share = float(agree.sum() / both.sum()) if both.any() else 0.0
-    objects = (seen & ~matches).astype(np.float32)
-    # The footprint's radius in pixels at the scene's median depth (a box as wide as the
-    # disc, about the same share).
-    median_z = float(np.median(depth[seen])) if seen.any() else 1.0
-    radius_px = max(1, int(round(float(K[0, 0]) * cup_radius_m / median_z)))
-    side = 2 * radius_px + 1
-    share = cv2.blur(objects, (side, side), borderType=cv2.BORDER_CONSTANT)
-    return Background(matches=matches, object_share=share, matching_share=matching_share)
+class EmptyCapture:
+    """The depth (m, 0 = none) of the empty container, seen once from the picking camera:
+    checked and hole-filled here, then compared with every later scene (:meth:`compare`).
+
+    Raises ValueError for a tolerance that is not > 0 or a depth without a valid pixel."""
+
+    def __init__(self, depth_m: np.ndarray, *, tolerance_m: float = DEFAULT_TOLERANCE_M):
+        depth = np.asarray(depth_m, dtype=np.float32)
+        if depth.ndim != 2:
+            raise ValueError(f"expected a one-channel depth image, got shape {depth.shape}")
+        if not (np.isfinite(tolerance_m) and tolerance_m > 0):
+            raise ValueError(f"expected a tolerance > 0 m, got {tolerance_m}")
+        if not valid_depth(depth).any():
+            raise ValueError("the empty capture's depth has no valid pixel (all zero)")
+        self.depth = fill_small_holes(depth)
+        self.tolerance_m = float(tolerance_m)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth.shape
+
+    def compare(self, depth_m: np.ndarray, *, K: np.ndarray, cup_radius_m: float) -> Background:
+        """A scene's depth (m, 0 = none) from the same camera (same size, same K) against
+        the empty container, for cups of ``cup_radius_m``."""
+        depth = np.asarray(depth_m, dtype=np.float32)
+        empty, tolerance = self.depth, self.tolerance_m
+        if depth.shape != empty.shape:
+            raise ValueError(f"expected the empty capture's depth to be {depth.shape} like "
+                             f"the scene's, got {empty.shape}")
+        seen = valid_depth(depth)
+        both = seen & (empty > 0)
+        # Nearer than the empty capture by less than the tolerance, or behind it (the sensor
+        # saw through where the tote was, or noise): the container.
+        matches = both & (empty - depth < tolerance)
+        # The views agree where the depths are close either way: a camera moved back would
+        # see everything behind the empty capture.
+        agree = both & (np.abs(empty - depth) < tolerance)
+        matching_share = float(agree.sum() / both.sum()) if both.any() else 0.0
+        objects = (seen & ~matches).astype(np.float32)
+        # The footprint's radius in pixels at the scene's median depth (a box as wide as
+        # the disc, about the same share).
+        median_z = float(np.median(depth[seen])) if seen.any() else 1.0
+        radius_px = max(1, int(round(float(K[0, 0]) * cup_radius_m / median_z)))
+        side = 2 * radius_px + 1
+        share = cv2.blur(objects, (side, side), borderType=cv2.BORDER_CONSTANT)
+        return Background(matches=matches, object_share=share,
+                          matching_share=matching_share, K=np.asarray(K, dtype=float))

@@ -10,7 +10,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem, State, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
-from perception.background import DEFAULT_TOLERANCE_M, compare_with_empty
+from perception.background import DEFAULT_TOLERANCE_M, EmptyCapture
 from perception.candidates import SuctionCandidate
 from perception.encoding import OUTPUT_SIZE, Crop, points_encoding
 from perception.inference import prepare_for_inference
@@ -127,15 +127,12 @@ class SuctionPointDetector(LeafSystem):
         if max_mm_per_pixel is not None and not max_mm_per_pixel > 0:
             raise ValueError(f"expected max_mm_per_pixel > 0 or None, got {max_mm_per_pixel}")
         self._max_mm_per_pixel = max_mm_per_pixel
-        self._empty = None
-        if empty_depth_m is not None:
-            self._empty = np.asarray(empty_depth_m, dtype=np.float32)
-            if self._empty.shape != (height, width):
-                raise ValueError(f"expected the empty capture's depth to be {(height, width)}, "
-                                 f"got {self._empty.shape}")
-            if not empty_tolerance_m > 0:
-                raise ValueError(f"expected empty_tolerance_m > 0, got {empty_tolerance_m}")
-        self._empty_tolerance_m = float(empty_tolerance_m)
+        # Checked and hole-filled once: every frame compares with the same empty tote.
+        self._empty = (None if empty_depth_m is None
+                       else EmptyCapture(empty_depth_m, tolerance_m=empty_tolerance_m))
+        if self._empty is not None and self._empty.shape != (height, width):
+            raise ValueError(f"expected the empty capture's depth to be {(height, width)}, "
+                             f"got {self._empty.shape}")
         self._num_inferences = 0
 
         self._color = self.DeclareAbstractInputPort(
@@ -233,14 +230,8 @@ class SuctionPointDetector(LeafSystem):
         self._num_inferences += 1
         keep_C = None
         if self._empty is not None:
-            background = compare_with_empty(depth, self._empty, K=self._K,
-                                            cup_radius_m=self._cup_radius_m,
-                                            tolerance_m=self._empty_tolerance_m)
-
-            def keep_C(p_C: np.ndarray) -> np.ndarray:
-                uvw = p_C @ self._K.T
-                return background.offerable(np.rint(uvw[:, 0] / uvw[:, 2]),
-                                            np.rint(uvw[:, 1] / uvw[:, 2]))
+            keep_C = self._empty.compare(depth, K=self._K,
+                                         cup_radius_m=self._cup_radius_m).offerable_C
         candidates = tile_candidates(
             maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
             nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,

@@ -39,7 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.background import DEFAULT_TOLERANCE_M, MIN_MATCHING_SHARE, compare_with_empty
+from perception.background import DEFAULT_TOLERANCE_M, MIN_MATCHING_SHARE, EmptyCapture
 from perception.candidates import SuctionCandidate
 from perception.capture_files import read_depth, read_intrinsics, read_pose
 from perception.encoding import (
@@ -328,9 +328,7 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     def keep_C(p_C: np.ndarray) -> np.ndarray:
         keep = p_C @ n_C + d >= MIN_OBJECT_HEIGHT_M
         if background is not None:
-            uvw = p_C @ K.T
-            keep &= background.offerable(np.rint(uvw[:, 0] / uvw[:, 2]),
-                                         np.rint(uvw[:, 1] / uvw[:, 2]))
+            keep &= background.offerable_C(p_C)
         return keep
 
     if background is not None:
@@ -353,18 +351,12 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
 
 def _compare_with_empty(depth: np.ndarray, empty_depth_m, *, K: np.ndarray,
                         cup_radius_m: float, tolerance_m: float):
-    empty = np.asarray(empty_depth_m, dtype=np.float32)
-    if empty.shape != depth.shape:
-        raise PerceptionError(f"expected the empty capture's depth to be {depth.shape} like "
-                              f"the scene's, got {empty.shape}", key="--empty-depth")
-    if not valid_depth(empty).any():
-        raise PerceptionError("the empty capture's depth has no valid pixel (all zero)",
-                              key="--empty-depth")
-    if not (np.isfinite(tolerance_m) and tolerance_m > 0):
-        raise PerceptionError(f"expected a positive distance (m), got {tolerance_m}",
-                              key="--empty-tolerance")
-    return compare_with_empty(depth, empty, K=K, cup_radius_m=cup_radius_m,
-                              tolerance_m=tolerance_m)
+    try:
+        empty = EmptyCapture(empty_depth_m, tolerance_m=tolerance_m)
+        return empty.compare(depth, K=K, cup_radius_m=cup_radius_m)
+    except ValueError as error:
+        key = "--empty-tolerance" if "tolerance" in str(error) else "--empty-depth"
+        raise PerceptionError(str(error), key=key) from None
 
 
 def overlay_image(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:

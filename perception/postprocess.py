@@ -19,7 +19,7 @@ from perception.seal_check import SealCheck, footprint_seals
 
 GAUSSIAN_3X3 = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float32) / 16.0
 _MIN_PLANE_POINTS = 6
-_MAX_SEAL_CHECKS = 300  # footprints checked per frame, at most
+_MAX_SEAL_CHECKS = 300  # footprints checked (seal or tilt) per frame, at most
 _REJECT_RADIUS = 0.25  # lower pixels this near (in cup radii) a failed footprint are skipped
 
 
@@ -153,12 +153,14 @@ def select_candidates(prob_64: np.ndarray, *, crop: Crop, depth: np.ndarray, K: 
         n_C = plane_normal(near, p_C=p_C[i], radius_m=cup_radius_m)
         if n_C is None:
             n_C = -p_C[i] / np.linalg.norm(p_C[i])
-        if min_up is not None and (X_WC[:3, :3] @ n_C)[2] < min_up:
-            continue
-        if seal_check is not None:
+        if min_up is not None or seal_check is not None:
+            # A footprint too steep or that cannot seal is rejected alike: it counts toward
+            # the frame's budget, and the lower pixels just beside it are skipped.
             checks += 1
-            if not footprint_seals(depth, K=K, p_C=p_C[i], n_C=n_C, radius_m=cup_radius_m,
-                                   check=seal_check, near_C=near):
+            steep = min_up is not None and (X_WC[:3, :3] @ n_C)[2] < min_up
+            if steep or (seal_check is not None and not footprint_seals(
+                    depth, K=K, p_C=p_C[i], n_C=n_C, radius_m=cup_radius_m,
+                    check=seal_check, near_C=near)):
                 still_open &= (np.linalg.norm(p_W - p_W[i], axis=1)
                                >= _REJECT_RADIUS * cup_radius_m)
                 continue

@@ -180,3 +180,23 @@ def test_a_surface_steeper_than_max_tilt_is_not_offered():
                              k=1, min_score=0.5, max_tilt_deg=50) == []
     assert len(select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC,
                                  cup_radius_m=0.01, k=1, min_score=0.5, max_tilt_deg=65)) == 1
+
+
+def test_steep_footprints_count_toward_the_frames_budget(monkeypatch):
+    # A view that is all steep surface: every pixel is rejected, and the search stops at
+    # the footprint budget instead of fitting a normal at every one of the 4096 cells.
+    import perception.postprocess as postprocess
+
+    X_WC = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.7])
+    steep = np.radians(60)
+    n_C = np.array([0.0, np.sin(steep), -np.cos(steep)])
+    depth = _plane_depth(n_C=n_C, d=float(n_C @ [0, 0, 0.7]))
+    depth[(depth < 0.3) | (depth > 1.5)] = 0
+    prob = np.random.default_rng(0).random((64, 64)).astype(np.float32)
+    fits = []
+    original = postprocess.plane_normal
+    monkeypatch.setattr(postprocess, "plane_normal",
+                        lambda *a, **kw: fits.append(1) or original(*a, **kw))
+    assert select_candidates(prob, crop=CROP, depth=depth, K=K, X_WC=X_WC, cup_radius_m=0.01,
+                             k=5, max_tilt_deg=50) == []
+    assert 0 < len(fits) <= postprocess._MAX_SEAL_CHECKS

@@ -23,13 +23,27 @@ import argparse
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from perception.candidates import SuctionCandidate, sort_candidates
-from perception.encoding import INPUT_SIZE, Crop, compute_crop, encode, valid_depth
+from perception.encoding import (
+    INPUT_SIZE,
+    Crop,
+    PerceptionError,
+    compute_crop,
+    encode,
+    load_scene,
+    points_encoding,
+    split_entries,
+    valid_depth,
+)
+from perception.errors import cli_entry
+from perception.inference import prepare_for_inference
 from perception.postprocess import select_candidates
+from perception.unet import load_weights
 
 # A little over the shipped model's training data, 95% of whose scenes are at most 4.6 mm
 # per input pixel (the 5th percentile 3.4 mm, over v5_round and dr_household: python -m
@@ -166,64 +180,77 @@ def _widened(scene: dict, factor: float) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def _first_candidate_hits(scene: dict, box: tuple[np.ndarray, np.ndarray], *, infer,
+                          mode: str, points: str, max_mm_per_pixel: float | None
+                          ) -> tuple[bool, int]:
+    """(the first candidate, no seal check, lands on a graspable pixel; tiles used)."""
+    height, width = scene["rgb"].shape[:2]
+    tiles = plan_tiles(box, depth=scene["depth"], K=scene["K"], X_BC=scene["X_WC"],
+                       image_width=width, image_height=height,
+                       max_mm_per_pixel=max_mm_per_pixel)
+    maps = tile_maps(infer, tiles, rgb=scene["rgb"], depth=scene["depth"], K=scene["K"],
+                     X_BC=scene["X_WC"], mode=mode, points=points)
+    first = tile_candidates(maps, tiles, depth=scene["depth"], K=scene["K"],
+                            X_BC=scene["X_WC"], k=1, nms_radius_m=0.03, cup_radius_m=0.01)
+    if not first:
+        return False, len(tiles)
+    u, v = first[0].pixel
+    return bool(scene["mask"][v, u] > 0), len(tiles)
+
+
+@cli_entry
 def main(argv: list[str] | None = None) -> int:
     """Prints datasets' input scales; with --weights, the first candidate's top-1 with the
     workspace box widened, as one crop and tiled."""
-    from perception.encoding import load_scene, points_encoding, split_entries
-    from perception.errors import cli_entry
-    from perception.inference import prepare_for_inference
-    from perception.unet import load_weights
-
-    @cli_entry
-    def run(argv):
-        parser = argparse.ArgumentParser(prog="python -m perception.tiling",
-                                         description=main.__doc__.split("\n")[0])
-        parser.add_argument("--data", nargs="+", required=True, help="dataset directories")
-        parser.add_argument("--splits", nargs="+", default=["train", "val", "test"])
-        parser.add_argument("--scenes", type=int, default=80, help="per dataset, at most")
-        parser.add_argument("--weights", help="also score this model's first candidate")
-        parser.add_argument("--widen", type=float, nargs="+", default=[1.0, 1.5, 2.0],
-                            help="factors the box's x-y extent is widened by")
-        args = parser.parse_args(argv)
-        scenes = []
-        for data in args.data:
-            entries = [e for split in args.splits for e in split_entries(data, split)]
-            scenes += [load_scene(data, e) for e in entries[:args.scenes]]
-        scales = [input_scale_mm(compute_crop(
-            K=s["K"], X_WC=s["X_WC"], workspace_min_W=s["workspace_min_W"],
-            workspace_max_W=s["workspace_max_W"], image_width=s["rgb"].shape[1],
-            image_height=s["rgb"].shape[0]), depth=s["depth"], K=s["K"]) for s in scenes]
-        print(f"{len(scenes)} scenes: mm per input pixel 5th / 50th / 95th percentile "
-              + " / ".join(f"{v:.2f}" for v in np.percentile(scales, [5, 50, 95])))
-        if not args.weights:
-            return 0
+    parser = argparse.ArgumentParser(prog="python -m perception.tiling",
+                                     description=main.__doc__.split("\n")[0])
+    parser.add_argument("--data", nargs="+", required=True, help="dataset directories")
+    parser.add_argument("--splits", nargs="+", default=["train", "val", "test"])
+    parser.add_argument("--scenes", type=int, default=80, help="per dataset, at most")
+    parser.add_argument("--weights", help="also score this model's first candidate")
+    parser.add_argument("--widen", type=float, nargs="+", default=[1.0, 1.5, 2.0],
+                        help="factors the box's x-y extent is widened by (> 0)")
+    args = parser.parse_args(argv)
+    if args.scenes < 1:
+        raise PerceptionError(f"expected at least 1, got {args.scenes}", key="--scenes")
+    if not all(np.isfinite(f) and f > 0 for f in args.widen):
+        raise PerceptionError(f"expected factors > 0, got {args.widen}", key="--widen")
+    jobs = []
+    for data in args.data:
+        entries = [e for split in args.splits for e in split_entries(data, split)]
+        if not entries:
+            raise PerceptionError(f"expected a scene in the splits {args.splits}",
+                                  path=str(Path(data) / "index.json"), key="--splits")
+        jobs += [(data, entry) for entry in entries[:args.scenes]]
+    model = None
+    if args.weights:
         model, mode, meta = load_weights(args.weights)
-        infer = prepare_for_inference(model, "auto")
-        for factor in args.widen:
-            hits = {"one crop": [], "tiled": []}
-            count = []
-            for s in scenes:
-                box = _widened(s, factor)
-                shape = s["rgb"].shape
-                for name, limit in (("one crop", None), ("tiled", MAX_MM_PER_PIXEL)):
-                    tiles = plan_tiles(box, depth=s["depth"], K=s["K"], X_BC=s["X_WC"],
-                                       image_width=shape[1], image_height=shape[0],
-                                       max_mm_per_pixel=limit)
-                    maps = tile_maps(infer, tiles, rgb=s["rgb"], depth=s["depth"], K=s["K"],
-                                     X_BC=s["X_WC"], mode=mode, points=points_encoding(meta))
-                    first = tile_candidates(maps, tiles, depth=s["depth"], K=s["K"],
-                                            X_BC=s["X_WC"], k=1, nms_radius_m=0.03,
-                                            cup_radius_m=0.01)
-                    u, v = first[0].pixel if first else (0, 0)
-                    hits[name].append(bool(first) and bool(s["mask"][v, u] > 0))
-                    if limit is not None:
-                        count.append(len(tiles))
-            print(f"widened x{factor:g}: first candidate on a graspable pixel, one crop "
-                  f"{np.mean(hits['one crop']):.3f}, tiled {np.mean(hits['tiled']):.3f} "
-                  f"({np.mean(count):.1f} tiles a scene)", flush=True)
-        return 0
-
-    return run(argv)
+        infer, points = prepare_for_inference(model, "auto"), points_encoding(meta)
+    scales = []
+    hits = {(f, tiled): [] for f in args.widen for tiled in (False, True)}
+    tile_counts = {f: [] for f in args.widen}
+    for data, entry in jobs:  # one scene in memory at a time
+        scene = load_scene(data, entry)
+        height, width = scene["rgb"].shape[:2]
+        scales.append(input_scale_mm(compute_crop(
+            K=scene["K"], X_WC=scene["X_WC"], workspace_min_W=scene["workspace_min_W"],
+            workspace_max_W=scene["workspace_max_W"], image_width=width,
+            image_height=height), depth=scene["depth"], K=scene["K"]))
+        for factor in args.widen if model is not None else ():
+            for tiled in (False, True):
+                hit, count = _first_candidate_hits(
+                    scene, _widened(scene, factor), infer=infer, mode=mode, points=points,
+                    max_mm_per_pixel=MAX_MM_PER_PIXEL if tiled else None)
+                hits[factor, tiled].append(hit)
+                if tiled:
+                    tile_counts[factor].append(count)
+    print(f"{len(jobs)} scenes: mm per input pixel 5th / 50th / 95th percentile "
+          + " / ".join(f"{v:.2f}" for v in np.percentile(scales, [5, 50, 95])))
+    for factor in args.widen if model is not None else ():
+        print(f"widened x{factor:g}: first candidate on a graspable pixel, one crop "
+              f"{np.mean(hits[factor, False]):.3f}, tiled {np.mean(hits[factor, True]):.3f} "
+              f"({np.mean(tile_counts[factor]):.1f} tiles a scene)")
+    return 0
 
 
 if __name__ == "__main__":

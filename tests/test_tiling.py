@@ -93,3 +93,21 @@ def test_every_shipped_scenarios_tote_is_one_crop():
                            image_width=info.width(), image_height=info.height(),
                            max_mm_per_pixel=MAX_MM_PER_PIXEL)
         assert len(tiles) == 1, path.name
+
+
+def test_the_cli_measures_a_dataset_and_refuses_bad_arguments_in_one_line(tmp_path, capsys):
+    from perception.bench_detector import make_red_threshold_model, write_synthetic_dataset
+    from perception.tiling import main
+    from perception.unet import save_weights
+
+    data = write_synthetic_dataset(tmp_path / "data", n_scenes=2, seed=1)
+    weights = tmp_path / "red.pt"
+    save_weights(make_red_threshold_model(6), weights, mode="rgbpoints")
+    assert main(["--data", str(data), "--weights", str(weights), "--widen", "1", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "2 scenes: mm per input pixel" in out
+    assert "widened x1:" in out and "widened x2:" in out
+    for bad in (["--scenes", "0"], ["--widen", "-1"], ["--splits", "nosuch"]):
+        assert main(["--data", str(data), *bad]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), lines

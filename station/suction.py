@@ -55,6 +55,8 @@ _RAY_BACKOFF = 0.002
 _NORMAL_PROBE_M = 0.0005
 # Below this vacuum level the stored target is forgotten (no force).
 _VACUUM_EPSILON = 1e-4
+# A sealed target this near the cup face (m) has been drawn in: its pull-in is over.
+_SEATED_GAP_M = 2.5e-4
 
 
 @dataclass
@@ -97,6 +99,18 @@ class SuctionConfig:
             mesh, from the lip's hit points) is at least this multiple of the cup
             radius. Valid: >= 1 (a cup cannot wrap
             around something narrower than itself); 2 is a soft single-lip cup.
+        max_pull_in_acceleration: Until a sealed object first reaches the cup
+            face, the pull on it is at most its mass times this (m/s²): the
+            bellows draw it in at a finite rate. Without it, a 17 g box sealed
+            4 mm away gains metres per second in one 4 ms plant step and
+            ends several millimetres inside the cup. Valid: > 0.
+        max_pull_acceleration: Once the object is at the face, the pull on it is
+            at most its mass times this (m/s²), 30 g by default: a discrete
+            contact solver cannot hold a body against a force of many hundred
+            times its weight (at a 4 ms step, 18.8 N on 17 g passes through
+            the cup). It binds only below Δp·A / this (63 g at the defaults),
+            where 30 g of pull still holds the object against any carry.
+            Valid: >= max_pull_in_acceleration.
     """
 
     cup_diameter: float = 0.020
@@ -109,6 +123,8 @@ class SuctionConfig:
     rim_samples: int = 8
     max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
+    max_pull_in_acceleration: float = 30.0
+    max_pull_acceleration: float = 300.0
 
 
 @dataclass
@@ -145,6 +161,8 @@ class _SealMemory:
     body_index: int | None = None
     p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seal_quality: float = 0.0
+    # The target has reached the cup face since it sealed (the pull-in is over).
+    seated: bool = False
 
     def __deepcopy__(self, memo: dict) -> "_SealMemory":
         return self  # Immutable: Drake copies state often, no need to copy this.
@@ -481,6 +499,13 @@ class SuctionGripper(LeafSystem):
     added: the pull has zero stiffness at contact (where a held object sits) and
     the contact model already dissipates the approach; the only region with
     stiffness (pull-in over a few mm) is passed through once.
+
+    The pull is at most the target's mass times max_pull_in_acceleration until
+    the target first reaches the cup face after sealing, and times
+    max_pull_acceleration after. The force is explicit, and a discrete contact
+    solver only meets it once the bodies touch: a full 18.8 N on a 17 g box
+    sealed 1 mm away is an impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm
+    inside the cup, from where the box tipped until the seal broke.
     """
 
     def __init__(
@@ -522,11 +547,13 @@ class SuctionGripper(LeafSystem):
                 body for body in _free_bodies(plant) if body.model_instance() != tool_instance
             ]
         self._body_names: dict[int, str] = {}
+        self._masses: dict[int, float] = {}  # kg, what the pull's limits scale with
         self._geometry_to_body: dict[GeometryId, int] = {}
         for body in object_bodies:
             if body.index() == self._tool_body.index():
                 raise ValueError("object_bodies must not contain the tool body")
             self._body_names[int(body.index())] = body.name()
+            self._masses[int(body.index())] = float(body.default_mass())
             for geometry_id in plant.GetCollisionGeometriesForBody(body):
                 self._geometry_to_body[geometry_id] = int(body.index())
 
@@ -628,16 +655,19 @@ class SuctionGripper(LeafSystem):
         if seal.sealed:
             X_WB = poses[seal.body_index]
             p_BoBq_B = X_WB.inverse().multiply(seal.p_WC)
+            same = seal.body_index == memory.body_index
             memory = _SealMemory(
                 sealed=True,
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
+                seated=(same and memory.seated) or self._gap(poses, seal.p_WC) <= _SEATED_GAP_M,
             )
         elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
             # Seal lost: residual vacuum keeps pulling the last target while it vents.
             memory = _SealMemory(
-                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B
+                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B,
+                seated=memory.seated,
             )
         else:
             memory = _SealMemory()
@@ -690,6 +720,11 @@ class SuctionGripper(LeafSystem):
 
     # ---- Outputs (cheap) ------------------------------------------------------
 
+    def _gap(self, poses: list[RigidTransform], p_WQ: np.ndarray) -> float:
+        """Axial distance (m) of a world point in front of the cup face (< 0: pressed in)."""
+        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
+        return float((p_WQ - X_WT.translation()) @ X_WT.rotation().matrix()[:, 2])
+
     def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
         """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
         memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
@@ -702,6 +737,9 @@ class SuctionGripper(LeafSystem):
         p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
         gap = float((p_WBq - X_WT.translation()) @ z_W)
         magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
+        limit = (self._config.max_pull_acceleration if memory.seated
+                 else self._config.max_pull_in_acceleration)
+        magnitude = min(magnitude, self._masses[memory.body_index] * limit)
         return magnitude, gap, p_WBq, z_W
 
     def _calc_spatial_forces(self, context: Context, output: AbstractValue) -> None:
@@ -793,3 +831,9 @@ def check_suction_config(config: SuctionConfig) -> None:
     if config.min_radius_of_curvature_factor < 1.0:
         raise ConfigProblem("min_radius_of_curvature_factor",
                             f"expected >= 1, got {config.min_radius_of_curvature_factor}")
+    positive("max_pull_in_acceleration", config.max_pull_in_acceleration)
+    if not config.max_pull_acceleration >= config.max_pull_in_acceleration:
+        raise ConfigProblem("max_pull_acceleration",
+                            f"expected >= max_pull_in_acceleration "
+                            f"({config.max_pull_in_acceleration}), got "
+                            f"{config.max_pull_acceleration}")

@@ -67,8 +67,10 @@ def _proximity(*, compliant: bool, resolution_hint: float = 0.005) -> ProximityP
     return props
 
 
-def _add_tool(plant: MultibodyPlant) -> tuple[RigidBody, FixedOffsetFrame]:
-    """Adds a 0.5 kg tool with a 20 mm cup below its origin and a suction_tip frame."""
+def _add_tool(plant: MultibodyPlant, *, rigid_cup: bool = False
+              ) -> tuple[RigidBody, FixedOffsetFrame]:
+    """Adds a 0.5 kg tool with a 20 mm cup below its origin and a suction_tip frame
+    (``rigid_cup``: rigid hydroelastic, as the station's WidowX cup is)."""
     instance = plant.AddModelInstance("tool")
     body = plant.AddRigidBody(
         "tool_body", instance, SpatialInertia.SolidBoxWithMass(0.5, 0.04, 0.04, 0.03)
@@ -78,7 +80,7 @@ def _add_tool(plant: MultibodyPlant) -> tuple[RigidBody, FixedOffsetFrame]:
         RigidTransform([0.0, 0.0, -0.5 * _CUP_LENGTH]),
         Cylinder(_CUP_RADIUS, _CUP_LENGTH),
         "cup",
-        _proximity(compliant=True, resolution_hint=0.004),
+        _proximity(compliant=not rigid_cup, resolution_hint=0.004),
     )
     # Cup face at z = -L in the body frame; tip z points out of the cup (body -z).
     tip = plant.AddFrame(
@@ -205,6 +207,10 @@ def test_yaml_loads_config() -> None:
 def test_rejects_invalid_config(unit_rig: _UnitRig) -> None:
     with pytest.raises(ValueError):
         SuctionGripper(unit_rig.plant, tip_frame=unit_rig.tip, config=SuctionConfig(vacuum_kpa=0))
+    for bad, key in ((SuctionConfig(max_pull_in_acceleration=0.0), "max_pull_in_acceleration"),
+                     (SuctionConfig(max_pull_acceleration=10.0), "max_pull_acceleration")):
+        with pytest.raises(ValueError, match=key):
+            SuctionGripper(unit_rig.plant, tip_frame=unit_rig.tip, config=bad)
 
 
 def test_default_object_bodies_exclude_tool(unit_rig: _UnitRig) -> None:
@@ -259,18 +265,56 @@ def test_force_is_pressure_times_area_toward_cup(unit_rig: _UnitRig) -> None:
     np.testing.assert_allclose(on_box.p_BoBq_B, [0.005, -0.004, _BOX_TOP], atol=2e-5)
 
 
-def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unit_rig: _UnitRig) -> None:
-    full = unit_rig.suction.max_holding_force()
-    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
-    _update(unit_rig, context)
-    assert _state(unit_rig, context).holding_force_N == pytest.approx(0.5 * full, rel=0.01)
+@pytest.fixture(scope="module")
+def unlimited_rig() -> _UnitRig:
+    """The unit rig with the pull's acceleration limits lifted: the pull is Δp·A·f(gap)."""
+    return _build_unit_rig(SuctionConfig(max_pull_in_acceleration=1e6,
+                                         max_pull_acceleration=1e6))
 
-    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.0045]))
-    _update(unit_rig, context)
-    state = _state(unit_rig, context)
+
+def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unlimited_rig: _UnitRig) -> None:
+    rig = unlimited_rig
+    full = rig.suction.max_holding_force()
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
+    _update(rig, context)
+    assert _state(rig, context).holding_force_N == pytest.approx(0.5 * full, rel=0.01)
+
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.0045]))
+    _update(rig, context)
+    state = _state(rig, context)
     assert not state.sealed
     assert state.holding_force_N == 0.0
-    assert _forces(unit_rig, context) == []
+    assert _forces(rig, context) == []
+
+
+def test_the_pull_is_limited_by_mass_until_seated_and_after(unit_rig: _UnitRig) -> None:
+    """The 0.2 kg box: sealed 2 mm away, pulled at 30 m/s² (6 N, not half of 18.8 N); at
+    the face, at most 300 m/s² (60 N: the full 18.8 N); drawn away again, still seated."""
+    config = unit_rig.suction.config()
+    mass = 0.2
+    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
+    _update(unit_rig, context)
+    pull_in = _state(unit_rig, context).holding_force_N
+    assert pull_in == pytest.approx(mass * config.max_pull_in_acceleration)
+    assert pull_in < 0.5 * unit_rig.suction.max_holding_force()
+    # The box reaches the face: seated, full pull (the 60 N cap is above 18.8 N).
+    plant_context = unit_rig.plant.GetMyContextFromRoot(context)
+    unit_rig.plant.SetFreeBodyPose(plant_context, unit_rig.tool,
+                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP])))
+    _update(unit_rig, context, n=1)
+    assert _state(unit_rig, context).holding_force_N == pytest.approx(
+        unit_rig.suction.max_holding_force(), rel=1e-3)
+    # Knocked 2 mm off the face while sealed: no longer the pull-in limit.
+    unit_rig.plant.SetFreeBodyPose(plant_context, unit_rig.tool,
+                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP + 0.002])))
+    _update(unit_rig, context, n=1)
+    assert _state(unit_rig, context).holding_force_N == pytest.approx(
+        0.5 * unit_rig.suction.max_holding_force(), rel=0.01)
+    light = SuctionConfig(max_pull_in_acceleration=10.0, max_pull_acceleration=50.0)
+    rig = _build_unit_rig(light)
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP]))
+    _update(rig, context)
+    assert _state(rig, context).holding_force_N == pytest.approx(mass * 50.0)
 
 
 def test_vacuum_rises_and_decays_first_order(unit_rig: _UnitRig) -> None:
@@ -380,13 +424,15 @@ class _SimLog:
 
 
 def _simulate(
-    *, shape: Box | Cylinder, mass: float, height: float, off_time: float, end_time: float
+    *, shape: Box | Cylinder, mass: float, height: float, off_time: float, end_time: float,
+    time_step: float = 0.001, config: SuctionConfig | None = None,
+    approach_gap: float = _APPROACH_GAP, rigid_cup: bool = False,
 ) -> _SimLog:
     """Approach (0-0.3 s), dwell, lift 10 cm (0.6-1.6 s), hold; vacuum off at off_time."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(
-            time_step=0.001,
+            time_step=time_step,
             contact_model="hydroelastic_with_fallback",
             discrete_contact_approximation="sap",
         ),
@@ -399,7 +445,7 @@ def _simulate(
         "ground",
         _proximity(compliant=False),
     )
-    tool, tip = _add_tool(plant)
+    tool, tip = _add_tool(plant, rigid_cup=rigid_cup)
     joint = plant.AddJoint(
         PrismaticJoint("tool_z", plant.world_frame(), tool.body_frame(), [0.0, 0.0, 1.0])
     )
@@ -414,14 +460,15 @@ def _simulate(
         return height + face_above_top + _CUP_LENGTH
 
     times = [0.0, 0.3, 0.6, 1.6, end_time]
-    heights = [_FACE_START, _APPROACH_GAP, _APPROACH_GAP, _APPROACH_GAP + 0.1, _APPROACH_GAP + 0.1]
+    heights = [_FACE_START, approach_gap, approach_gap, approach_gap + 0.1, approach_gap + 0.1]
     trajectory = PiecewisePolynomial.FirstOrderHold(times, [[z_tool(h) for h in heights]])
     source = builder.AddSystem(TrajectorySource(trajectory, output_derivative_order=1))
     builder.Connect(
         source.get_output_port(), plant.get_desired_state_input_port(tool.model_instance())
     )
 
-    suction = builder.AddSystem(SuctionGripper(plant, tip_frame=tip, config=SuctionConfig()))
+    suction = builder.AddSystem(
+        SuctionGripper(plant, tip_frame=tip, config=config or SuctionConfig()))
     builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
     builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
     builder.Connect(
@@ -499,6 +546,32 @@ def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
     print(f"\nseparated by 1 cm {t_release:.3f} s after vacuum off")
     assert t_release < 0.3
     assert log.force[-1] < 1e-3
+
+
+@pytest.mark.parametrize("limited", [True, False])
+def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
+        limited: bool) -> None:
+    """A 17 g box sealed 3 mm below a rigid cup, at the station's 4 ms plant step. Unlimited,
+    the full pull is an explicit impulse of metres per second a step: the box ends
+    millimetres inside the cup (or through it). Limited to the box's mass times
+    max_pull_in_acceleration until it is at the face, and max_pull_acceleration after,
+    it comes to the face and rests there."""
+    config = SuctionConfig() if limited else SuctionConfig(max_pull_in_acceleration=1e6,
+                                                            max_pull_acceleration=1e6)
+    log = _simulate(shape=Box(0.068, 0.048, 0.034), mass=0.017, height=0.034, off_time=-1.0,
+                    end_time=2.0, time_step=0.004, config=config, approach_gap=0.003,
+                    rigid_cup=True)
+    drawn = log.t >= 0.45
+    deepest = -np.min(log.gap[drawn])  # how far the box's face went inside the cup (m)
+    print(f"\nlimited={limited}: deepest {deepest * 1e3:.2f} mm inside the cup face")
+    if not limited:
+        assert deepest > 0.002
+        return
+    assert deepest < 0.001
+    assert np.all(log.sealed[drawn])
+    assert np.all(log.object_z[log.t >= 1.6] > 0.017 + 0.095)  # lifted with the cup
+    # Seated at the face, the pull is the cap: 17 g x 300 m/s^2, far over the box's weight.
+    assert np.median(log.force[log.t >= 1.6]) == pytest.approx(0.017 * 300.0, rel=0.01)
 
 
 def test_does_not_lift_heavy_object() -> None:

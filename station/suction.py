@@ -55,8 +55,6 @@ _RAY_BACKOFF = 0.002
 _NORMAL_PROBE_M = 0.0005
 # Below this vacuum level the stored target is forgotten (no force).
 _VACUUM_EPSILON = 1e-4
-# A sealed target this near the cup face (m) has been drawn in: its pull-in is over.
-_SEATED_GAP_M = 2.5e-4
 
 
 @dataclass
@@ -99,18 +97,20 @@ class SuctionConfig:
             mesh, from the lip's hit points) is at least this multiple of the cup
             radius. Valid: >= 1 (a cup cannot wrap
             around something narrower than itself); 2 is a soft single-lip cup.
-        max_pull_in_acceleration: Until a sealed object first reaches the cup
-            face, the pull on it is at most its mass times this (m/s²): the
-            bellows draw it in at a finite rate. Without it, a 17 g box sealed
-            4 mm away gains metres per second in one 4 ms plant step and
-            ends several millimetres inside the cup. Valid: > 0.
-        max_pull_acceleration: Once the object is at the face, the pull on it is
-            at most its mass times this (m/s²), 30 g by default: a discrete
-            contact solver cannot hold a body against a force of many hundred
-            times its weight (at a 4 ms step, 18.8 N on 17 g passes through
-            the cup). It binds only below Δp·A / this (63 g at the defaults),
-            where 30 g of pull still holds the object against any carry.
-            Valid: >= max_pull_in_acceleration.
+        max_pull_in_acceleration: While a sealed object is short of the cup
+            face (not yet touching it), the pull on it is at most its mass
+            times this (m/s²): the bellows draw it in at a finite rate. The
+            pull is an explicit force and contact only pushes back once the
+            bodies touch, so without it a 10-17 g box sealed a fraction of a
+            millimetre away gains a metre per second in one 4 ms plant step
+            and ends 6 mm inside the cup. Valid: > 0.
+        max_pull_acceleration: At or pressed into the face, the pull is at most
+            the object's mass times this (m/s²), 30 g by default: a discrete
+            contact solver cannot hold a light body against a force of many
+            hundred times its weight (at a 4 ms step, 18.8 N on 17 g passes
+            through the cup). It binds only below Δp·A / this (63 g at the
+            defaults), where 30 g of pull still holds the object against any
+            carry. Valid: >= max_pull_in_acceleration.
     """
 
     cup_diameter: float = 0.020
@@ -161,8 +161,6 @@ class _SealMemory:
     body_index: int | None = None
     p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seal_quality: float = 0.0
-    # The target has reached the cup face since it sealed (the pull-in is over).
-    seated: bool = False
 
     def __deepcopy__(self, memo: dict) -> "_SealMemory":
         return self  # Immutable: Drake copies state often, no need to copy this.
@@ -500,12 +498,12 @@ class SuctionGripper(LeafSystem):
     the contact model already dissipates the approach; the only region with
     stiffness (pull-in over a few mm) is passed through once.
 
-    The pull is at most the target's mass times max_pull_in_acceleration until
-    the target first reaches the cup face after sealing, and times
-    max_pull_acceleration after. The force is explicit, and a discrete contact
-    solver only meets it once the bodies touch: a full 18.8 N on a 17 g box
-    sealed 1 mm away is an impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm
-    inside the cup, from where the box tipped until the seal broke.
+    The pull is at most the target's mass times max_pull_in_acceleration while
+    the target is short of the cup face (gap > 0), and times
+    max_pull_acceleration at or in it. The force is explicit, and a discrete
+    contact solver only meets it once the bodies touch: a full 18.8 N on a 17 g
+    box sealed 1 mm away is an impulse of 4.5 m/s in one 4 ms step, and it ended
+    6 mm inside the cup, from where the box tipped until the seal broke.
     """
 
     def __init__(
@@ -655,19 +653,16 @@ class SuctionGripper(LeafSystem):
         if seal.sealed:
             X_WB = poses[seal.body_index]
             p_BoBq_B = X_WB.inverse().multiply(seal.p_WC)
-            same = seal.body_index == memory.body_index
             memory = _SealMemory(
                 sealed=True,
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
-                seated=(same and memory.seated) or self._gap(poses, seal.p_WC) <= _SEATED_GAP_M,
             )
         elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
             # Seal lost: residual vacuum keeps pulling the last target while it vents.
             memory = _SealMemory(
-                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B,
-                seated=memory.seated,
+                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B
             )
         else:
             memory = _SealMemory()
@@ -720,11 +715,6 @@ class SuctionGripper(LeafSystem):
 
     # ---- Outputs (cheap) ------------------------------------------------------
 
-    def _gap(self, poses: list[RigidTransform], p_WQ: np.ndarray) -> float:
-        """Axial distance (m) of a world point in front of the cup face (< 0: pressed in)."""
-        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
-        return float((p_WQ - X_WT.translation()) @ X_WT.rotation().matrix()[:, 2])
-
     def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
         """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
         memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
@@ -737,7 +727,7 @@ class SuctionGripper(LeafSystem):
         p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
         gap = float((p_WBq - X_WT.translation()) @ z_W)
         magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
-        limit = (self._config.max_pull_acceleration if memory.seated
+        limit = (self._config.max_pull_acceleration if gap <= 0.0
                  else self._config.max_pull_in_acceleration)
         magnitude = min(magnitude, self._masses[memory.body_index] * limit)
         return magnitude, gap, p_WBq, z_W

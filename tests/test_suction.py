@@ -245,7 +245,15 @@ def test_no_force_when_off(unit_rig: _UnitRig) -> None:
     assert _forces(unit_rig, context) == []
 
 
-def test_force_is_pressure_times_area_toward_cup(unit_rig: _UnitRig) -> None:
+@pytest.fixture(scope="module")
+def unlimited_rig() -> _UnitRig:
+    """The unit rig with the pull's acceleration limits lifted: the pull is Δp·A·f(gap)."""
+    return _build_unit_rig(SuctionConfig(max_pull_in_acceleration=1e6,
+                                         max_pull_acceleration=1e6))
+
+
+def test_force_is_pressure_times_area_toward_cup(unlimited_rig: _UnitRig) -> None:
+    unit_rig = unlimited_rig  # 0.2 mm short of the face: no pull-in limit here
     context = _unit_context(unit_rig, target="box", X_WT=_down_at([0.005, -0.004, _BOX_TOP + 2e-4]))
     _update(unit_rig, context)
     state = _state(unit_rig, context)
@@ -265,13 +273,6 @@ def test_force_is_pressure_times_area_toward_cup(unit_rig: _UnitRig) -> None:
     np.testing.assert_allclose(on_box.p_BoBq_B, [0.005, -0.004, _BOX_TOP], atol=2e-5)
 
 
-@pytest.fixture(scope="module")
-def unlimited_rig() -> _UnitRig:
-    """The unit rig with the pull's acceleration limits lifted: the pull is Δp·A·f(gap)."""
-    return _build_unit_rig(SuctionConfig(max_pull_in_acceleration=1e6,
-                                         max_pull_acceleration=1e6))
-
-
 def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unlimited_rig: _UnitRig) -> None:
     rig = unlimited_rig
     full = rig.suction.max_holding_force()
@@ -287,9 +288,9 @@ def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unlimited_rig: _Uni
     assert _forces(rig, context) == []
 
 
-def test_the_pull_is_limited_by_mass_until_seated_and_after(unit_rig: _UnitRig) -> None:
+def test_the_pull_is_limited_by_mass_short_of_the_face_and_at_it(unit_rig: _UnitRig) -> None:
     """The 0.2 kg box: sealed 2 mm away, pulled at 30 m/s² (6 N, not half of 18.8 N); at
-    the face, at most 300 m/s² (60 N: the full 18.8 N); drawn away again, still seated."""
+    the face, at most 300 m/s² (60 N: the full 18.8 N binds first)."""
     config = unit_rig.suction.config()
     mass = 0.2
     context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
@@ -297,19 +298,11 @@ def test_the_pull_is_limited_by_mass_until_seated_and_after(unit_rig: _UnitRig) 
     pull_in = _state(unit_rig, context).holding_force_N
     assert pull_in == pytest.approx(mass * config.max_pull_in_acceleration)
     assert pull_in < 0.5 * unit_rig.suction.max_holding_force()
-    # The box reaches the face: seated, full pull (the 60 N cap is above 18.8 N).
     plant_context = unit_rig.plant.GetMyContextFromRoot(context)
     unit_rig.plant.SetFreeBodyPose(plant_context, unit_rig.tool,
-                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP])))
-    _update(unit_rig, context, n=1)
+                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP - 1e-4])))
     assert _state(unit_rig, context).holding_force_N == pytest.approx(
         unit_rig.suction.max_holding_force(), rel=1e-3)
-    # Knocked 2 mm off the face while sealed: no longer the pull-in limit.
-    unit_rig.plant.SetFreeBodyPose(plant_context, unit_rig.tool,
-                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP + 0.002])))
-    _update(unit_rig, context, n=1)
-    assert _state(unit_rig, context).holding_force_N == pytest.approx(
-        0.5 * unit_rig.suction.max_holding_force(), rel=0.01)
     light = SuctionConfig(max_pull_in_acceleration=10.0, max_pull_acceleration=50.0)
     rig = _build_unit_rig(light)
     context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP]))

@@ -97,20 +97,21 @@ class SuctionConfig:
             mesh, from the lip's hit points) is at least this multiple of the cup
             radius. Valid: >= 1 (a cup cannot wrap
             around something narrower than itself); 2 is a soft single-lip cup.
-        max_pull_in_acceleration: While a sealed object is short of the cup
-            face (not yet touching it), the pull on it is at most its mass
-            times this (m/s²): the bellows draw it in at a finite rate. The
-            pull is an explicit force and contact only pushes back once the
-            bodies touch, so without it a 10-17 g box sealed a fraction of a
-            millimetre away gains a metre per second in one 4 ms plant step
-            and ends 6 mm inside the cup. Valid: > 0.
-        max_pull_acceleration: At or pressed into the face, the pull is at most
-            the object's mass times this (m/s²), 30 g by default: a discrete
-            contact solver cannot hold a light body against a force of many
-            hundred times its weight (at a 4 ms step, 18.8 N on 17 g passes
-            through the cup). It binds only below Δp·A / this (63 g at the
-            defaults), where 30 g of pull still holds the object against any
-            carry. Valid: >= max_pull_in_acceleration.
+        max_pull_in_acceleration: If set, until a sealed object has first
+            touched the cup face the pull on it is at most its mass times this
+            (m/s²; e.g. 30): the bellows draw it in at a finite rate. The pull
+            is an explicit force and contact only pushes back once the bodies
+            touch, so a 10-17 g box sealed a fraction of a millimetre away
+            gains a metre per second in one 4 ms plant step and ends 6 mm
+            inside the rigid cup, where it tips until the seal breaks. None
+            (default): no limit. Experimental: not yet measured in closed loop
+            (README "The pull on light objects"). Valid: None or > 0.
+        max_pull_acceleration: If set, once the object has touched the face the
+            pull on it is at most its mass times this (m/s²; e.g. 300): a
+            discrete contact solver cannot hold a light body against a force of
+            many hundred times its weight (at a 4 ms step, 18.8 N on a 17 g box
+            passes through the cup). None (default): no limit. Valid: None or
+            > 0, and >= max_pull_in_acceleration when both are set.
     """
 
     cup_diameter: float = 0.020
@@ -123,8 +124,8 @@ class SuctionConfig:
     rim_samples: int = 8
     max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
-    max_pull_in_acceleration: float = 30.0
-    max_pull_acceleration: float = 300.0
+    max_pull_in_acceleration: float | None = None
+    max_pull_acceleration: float | None = None
 
 
 @dataclass
@@ -161,6 +162,8 @@ class _SealMemory:
     body_index: int | None = None
     p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seal_quality: float = 0.0
+    # The target has touched the cup face (gap <= 0) since it sealed: its pull-in is over.
+    touched: bool = False
 
     def __deepcopy__(self, memo: dict) -> "_SealMemory":
         return self  # Immutable: Drake copies state often, no need to copy this.
@@ -498,12 +501,13 @@ class SuctionGripper(LeafSystem):
     the contact model already dissipates the approach; the only region with
     stiffness (pull-in over a few mm) is passed through once.
 
-    The pull is at most the target's mass times max_pull_in_acceleration while
-    the target is short of the cup face (gap > 0), and times
-    max_pull_acceleration at or in it. The force is explicit, and a discrete
-    contact solver only meets it once the bodies touch: a full 18.8 N on a 17 g
-    box sealed 1 mm away is an impulse of 4.5 m/s in one 4 ms step, and it ended
-    6 mm inside the cup, from where the box tipped until the seal broke.
+    Optionally (max_pull_in_acceleration, max_pull_acceleration; off by
+    default) the pull is at most the target's mass times the first until the
+    target has touched the cup face since it sealed, and times the second
+    after. The force is explicit, and a discrete contact solver only meets it
+    once the bodies touch: a full 18.8 N on a 17 g box sealed 1 mm away is an
+    impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm inside the cup, from
+    where the box tipped until the seal broke.
     """
 
     def __init__(
@@ -653,16 +657,19 @@ class SuctionGripper(LeafSystem):
         if seal.sealed:
             X_WB = poses[seal.body_index]
             p_BoBq_B = X_WB.inverse().multiply(seal.p_WC)
+            touched = seal.body_index == memory.body_index and memory.touched
             memory = _SealMemory(
                 sealed=True,
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
+                touched=touched or self._gap(poses, seal.p_WC) <= 0.0,
             )
         elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
             # Seal lost: residual vacuum keeps pulling the last target while it vents.
             memory = _SealMemory(
-                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B
+                sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B,
+                touched=memory.touched,
             )
         else:
             memory = _SealMemory()
@@ -715,6 +722,11 @@ class SuctionGripper(LeafSystem):
 
     # ---- Outputs (cheap) ------------------------------------------------------
 
+    def _gap(self, poses: list[RigidTransform], p_WQ: np.ndarray) -> float:
+        """Axial distance (m) of a world point in front of the cup face (< 0: pressed in)."""
+        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
+        return float((p_WQ - X_WT.translation()) @ X_WT.rotation().matrix()[:, 2])
+
     def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
         """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
         memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
@@ -727,9 +739,10 @@ class SuctionGripper(LeafSystem):
         p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
         gap = float((p_WBq - X_WT.translation()) @ z_W)
         magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
-        limit = (self._config.max_pull_acceleration if gap <= 0.0
+        limit = (self._config.max_pull_acceleration if memory.touched
                  else self._config.max_pull_in_acceleration)
-        magnitude = min(magnitude, self._masses[memory.body_index] * limit)
+        if limit is not None:
+            magnitude = min(magnitude, self._masses[memory.body_index] * limit)
         return magnitude, gap, p_WBq, z_W
 
     def _calc_spatial_forces(self, context: Context, output: AbstractValue) -> None:
@@ -821,9 +834,10 @@ def check_suction_config(config: SuctionConfig) -> None:
     if config.min_radius_of_curvature_factor < 1.0:
         raise ConfigProblem("min_radius_of_curvature_factor",
                             f"expected >= 1, got {config.min_radius_of_curvature_factor}")
-    positive("max_pull_in_acceleration", config.max_pull_in_acceleration)
-    if not config.max_pull_acceleration >= config.max_pull_in_acceleration:
+    for name in ("max_pull_in_acceleration", "max_pull_acceleration"):
+        if getattr(config, name) is not None:
+            positive(name, getattr(config, name))
+    pull_in, hold = config.max_pull_in_acceleration, config.max_pull_acceleration
+    if pull_in is not None and hold is not None and not hold >= pull_in:
         raise ConfigProblem("max_pull_acceleration",
-                            f"expected >= max_pull_in_acceleration "
-                            f"({config.max_pull_in_acceleration}), got "
-                            f"{config.max_pull_acceleration}")
+                            f"expected >= max_pull_in_acceleration ({pull_in}), got {hold}")

@@ -208,7 +208,8 @@ def test_rejects_invalid_config(unit_rig: _UnitRig) -> None:
     with pytest.raises(ValueError):
         SuctionGripper(unit_rig.plant, tip_frame=unit_rig.tip, config=SuctionConfig(vacuum_kpa=0))
     for bad, key in ((SuctionConfig(max_pull_in_acceleration=0.0), "max_pull_in_acceleration"),
-                     (SuctionConfig(max_pull_acceleration=10.0), "max_pull_acceleration")):
+                     (SuctionConfig(max_pull_in_acceleration=30.0, max_pull_acceleration=10.0),
+                      "max_pull_acceleration")):
         with pytest.raises(ValueError, match=key):
             SuctionGripper(unit_rig.plant, tip_frame=unit_rig.tip, config=bad)
 
@@ -245,15 +246,7 @@ def test_no_force_when_off(unit_rig: _UnitRig) -> None:
     assert _forces(unit_rig, context) == []
 
 
-@pytest.fixture(scope="module")
-def unlimited_rig() -> _UnitRig:
-    """The unit rig with the pull's acceleration limits lifted: the pull is Δp·A·f(gap)."""
-    return _build_unit_rig(SuctionConfig(max_pull_in_acceleration=1e6,
-                                         max_pull_acceleration=1e6))
-
-
-def test_force_is_pressure_times_area_toward_cup(unlimited_rig: _UnitRig) -> None:
-    unit_rig = unlimited_rig  # 0.2 mm short of the face: no pull-in limit here
+def test_force_is_pressure_times_area_toward_cup(unit_rig: _UnitRig) -> None:
     context = _unit_context(unit_rig, target="box", X_WT=_down_at([0.005, -0.004, _BOX_TOP + 2e-4]))
     _update(unit_rig, context)
     state = _state(unit_rig, context)
@@ -273,8 +266,8 @@ def test_force_is_pressure_times_area_toward_cup(unlimited_rig: _UnitRig) -> Non
     np.testing.assert_allclose(on_box.p_BoBq_B, [0.005, -0.004, _BOX_TOP], atol=2e-5)
 
 
-def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unlimited_rig: _UnitRig) -> None:
-    rig = unlimited_rig
+def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unit_rig: _UnitRig) -> None:
+    rig = unit_rig
     full = rig.suction.max_holding_force()
     context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
     _update(rig, context)
@@ -288,26 +281,29 @@ def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unlimited_rig: _Uni
     assert _forces(rig, context) == []
 
 
-def test_the_pull_is_limited_by_mass_short_of_the_face_and_at_it(unit_rig: _UnitRig) -> None:
-    """The 0.2 kg box: sealed 2 mm away, pulled at 30 m/s² (6 N, not half of 18.8 N); at
-    the face, at most 300 m/s² (60 N: the full 18.8 N binds first)."""
-    config = unit_rig.suction.config()
-    mass = 0.2
-    context = _unit_context(unit_rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
-    _update(unit_rig, context)
-    pull_in = _state(unit_rig, context).holding_force_N
-    assert pull_in == pytest.approx(mass * config.max_pull_in_acceleration)
-    assert pull_in < 0.5 * unit_rig.suction.max_holding_force()
-    plant_context = unit_rig.plant.GetMyContextFromRoot(context)
-    unit_rig.plant.SetFreeBodyPose(plant_context, unit_rig.tool,
-                                   _X_WTool(unit_rig.tip, _down_at([0, 0, _BOX_TOP - 1e-4])))
-    assert _state(unit_rig, context).holding_force_N == pytest.approx(
-        unit_rig.suction.max_holding_force(), rel=1e-3)
-    light = SuctionConfig(max_pull_in_acceleration=10.0, max_pull_acceleration=50.0)
-    rig = _build_unit_rig(light)
-    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP]))
+_LIMITED = SuctionConfig(max_pull_in_acceleration=30.0, max_pull_acceleration=300.0)
+
+
+def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> None:
+    """The 0.2 kg box with the limits set: sealed 2 mm away, pulled at 30 m/s² (6 N, not
+    half of 18.8 N); once it has touched the face, at most 300 m/s² (60 N: the full
+    18.8 N binds first), also when drawn 2 mm away again."""
+    rig = _build_unit_rig(_LIMITED)
+    mass, full = 0.2, rig.suction.max_holding_force()
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
     _update(rig, context)
-    assert _state(rig, context).holding_force_N == pytest.approx(mass * 50.0)
+    assert _state(rig, context).holding_force_N == pytest.approx(mass * 30.0)
+    plant_context = rig.plant.GetMyContextFromRoot(context)
+    for face_z, expected in ((_BOX_TOP - 1e-4, full), (_BOX_TOP + 0.002, 0.5 * full)):
+        rig.plant.SetFreeBodyPose(plant_context, rig.tool, _X_WTool(rig.tip, _down_at(
+            [0, 0, face_z])))
+        _update(rig, context, n=1)
+        assert _state(rig, context).holding_force_N == pytest.approx(expected, rel=0.01)
+    light = _build_unit_rig(SuctionConfig(max_pull_in_acceleration=10.0,
+                                          max_pull_acceleration=50.0))
+    context = _unit_context(light, target="box", X_WT=_down_at([0, 0, _BOX_TOP - 1e-4]))
+    _update(light, context)
+    assert _state(light, context).holding_force_N == pytest.approx(mass * 50.0)
 
 
 def test_vacuum_rises_and_decays_first_order(unit_rig: _UnitRig) -> None:
@@ -544,13 +540,11 @@ def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
 @pytest.mark.parametrize("limited", [True, False])
 def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
         limited: bool) -> None:
-    """A 17 g box sealed 3 mm below a rigid cup, at the station's 4 ms plant step. Unlimited,
-    the full pull is an explicit impulse of metres per second a step: the box ends
-    millimetres inside the cup (or through it). Limited to the box's mass times
-    max_pull_in_acceleration until it is at the face, and max_pull_acceleration after,
-    it comes to the face and rests there."""
-    config = SuctionConfig() if limited else SuctionConfig(max_pull_in_acceleration=1e6,
-                                                            max_pull_acceleration=1e6)
+    """A 17 g box sealed 3 mm below a rigid cup, at the station's 4 ms plant step. Unlimited
+    (the default), the full pull is an explicit impulse of metres per second a step: the
+    box ends millimetres inside the cup. Limited to its mass times 30 m/s² until it has
+    touched the face, and 300 m/s² after, it comes to the face and rests there."""
+    config = _LIMITED if limited else SuctionConfig()
     log = _simulate(shape=Box(0.068, 0.048, 0.034), mass=0.017, height=0.034, off_time=-1.0,
                     end_time=2.0, time_step=0.004, config=config, approach_gap=0.003,
                     rigid_cup=True)

@@ -104,8 +104,9 @@ class SuctionConfig:
             touch, so a 10-17 g box sealed a fraction of a millimetre away
             gains a metre per second in one 4 ms plant step and ends 6 mm
             inside the rigid cup, where it tips until the seal breaks. None
-            (default): no limit. Experimental: not yet measured in closed loop
-            (README "The pull on light objects"). Valid: None or > 0.
+            (default): no limit. Experimental: with 30 and 300, household rose
+            and mixed fell on one 20-seed run each (README "The pull on light
+            objects"). Valid: None or > 0.
         max_pull_acceleration: If set, once the object has touched the face the
             pull on it is at most its mass times this (m/s²; e.g. 300): a
             discrete contact solver cannot hold a light body against a force of
@@ -663,7 +664,7 @@ class SuctionGripper(LeafSystem):
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
-                touched=touched or self._gap(poses, seal.p_WC) <= 0.0,
+                touched=touched or self._gap(poses, seal.p_WC)[0] <= 0.0,
             )
         elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
             # Seal lost: residual vacuum keeps pulling the last target while it vents.
@@ -722,10 +723,12 @@ class SuctionGripper(LeafSystem):
 
     # ---- Outputs (cheap) ------------------------------------------------------
 
-    def _gap(self, poses: list[RigidTransform], p_WQ: np.ndarray) -> float:
-        """Axial distance (m) of a world point in front of the cup face (< 0: pressed in)."""
+    def _gap(self, poses: list[RigidTransform], p_WQ: np.ndarray) -> tuple[float, np.ndarray]:
+        """(axial distance (m) of a world point in front of the cup face, < 0 when pressed
+        in; the cup axis z_W)."""
         X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
-        return float((p_WQ - X_WT.translation()) @ X_WT.rotation().matrix()[:, 2])
+        z_W = X_WT.rotation().matrix()[:, 2]
+        return float((p_WQ - X_WT.translation()) @ z_W), z_W
 
     def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
         """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
@@ -734,10 +737,8 @@ class SuctionGripper(LeafSystem):
             return None
         vacuum = float(context.get_discrete_state(self._vacuum_index).GetAtIndex(0))
         poses = self._poses_port.Eval(context)
-        X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
-        z_W = X_WT.rotation().matrix()[:, 2]
         p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
-        gap = float((p_WBq - X_WT.translation()) @ z_W)
+        gap, z_W = self._gap(poses, p_WBq)
         magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
         limit = (self._config.max_pull_acceleration if memory.touched
                  else self._config.max_pull_in_acceleration)

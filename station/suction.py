@@ -97,21 +97,24 @@ class SuctionConfig:
             mesh, from the lip's hit points) is at least this multiple of the cup
             radius. Valid: >= 1 (a cup cannot wrap
             around something narrower than itself); 2 is a soft single-lip cup.
-        max_pull_in_acceleration: Until a sealed object has first touched the
-            cup face, the pull on it is at most its mass times this (m/s²): the
-            bellows draw it in at a finite rate. The pull is an explicit force
-            and contact only pushes back once the bodies touch, so without it a
-            10-17 g box sealed a fraction of a millimetre away gains a metre per
-            second in one 4 ms plant step and ends millimetres inside the rigid
-            cup, where it tips until the seal breaks (README "The pull on light
-            objects"). Default 30. Valid: None (no limit) or > 0.
-        max_pull_acceleration: Once the object has touched the face, the pull on
-            it is at most its mass times this (m/s²): at a 4 ms step the plant's
-            contact solver (SAP, near-rigid threshold 1) cannot hold a light
-            body against many hundred times its weight, and 18.8 N on a 17 g box
-            passes through the cup. Default 300 (binds below 63 g for the 20 mm
-            cup at 60 kPa; 17 g is then held by 5.1 N). Valid: None (no limit)
-            or > 0, and >= max_pull_in_acceleration when both are set.
+        max_pull_in_acceleration: If set, until a sealed object has first
+            touched the cup face the pull on it is at most its mass times this
+            (m/s²; e.g. 30): the bellows draw it in at a finite rate. The pull
+            is an explicit force and contact only pushes back once the bodies
+            touch, so a 10-17 g box sealed a fraction of a millimetre away
+            gains a metre per second in one 4 ms plant step and ends
+            millimetres inside the rigid cup, where it tips until the seal
+            breaks. None (default): no limit. Experimental: with 30 and 300,
+            closed-loop attempt success was level on household seeds 0-39 and
+            lower on mixed (README "The pull on light objects"). Valid: None or
+            > 0.
+        max_pull_acceleration: If set, once the object has touched the face the
+            pull on it is at most its mass times this (m/s²; e.g. 300, which
+            binds below 63 g for the 20 mm cup at 60 kPa): at a 4 ms step the
+            plant's contact solver (SAP) cannot hold a light body against many
+            hundred times its weight, and 18.8 N on a 17 g box passes through
+            the cup. None (default): no limit. Valid: None or > 0, and >=
+            max_pull_in_acceleration when both are set.
     """
 
     cup_diameter: float = 0.020
@@ -124,8 +127,8 @@ class SuctionConfig:
     rim_samples: int = 8
     max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
-    max_pull_in_acceleration: float | None = 30.0
-    max_pull_acceleration: float | None = 300.0
+    max_pull_in_acceleration: float | None = None
+    max_pull_acceleration: float | None = None
 
 
 @dataclass
@@ -501,10 +504,10 @@ class SuctionGripper(LeafSystem):
     the contact model already dissipates the approach; the only region with
     stiffness (pull-in over a few mm) is passed through once.
 
-    Until the target has first touched the cup face since it sealed, the pull
-    is at most its mass times max_pull_in_acceleration (30 m/s² by default),
-    and after that at most its mass times max_pull_acceleration (300 m/s² by
-    default). The force is explicit, and a discrete contact solver only meets it
+    Optionally (max_pull_in_acceleration, max_pull_acceleration; off by
+    default) the pull is at most the target's mass times the first until the
+    target has touched the cup face since it sealed, and times the second
+    after. The force is explicit, and a discrete contact solver only meets it
     once the bodies touch: a full 18.8 N on a 17 g box sealed 1 mm away is an
     impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm inside the cup, from
     where the box tipped until the seal broke.

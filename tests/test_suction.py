@@ -155,14 +155,9 @@ def _build_unit_rig(config: SuctionConfig) -> _UnitRig:
     return _UnitRig(builder.Build(), plant, suction, tool, tip, bodies)
 
 
-# The pull without the default limits.
-_UNLIMITED = SuctionConfig(max_pull_in_acceleration=None, max_pull_acceleration=None)
-
-
 @pytest.fixture(scope="module")
 def unit_rig() -> _UnitRig:
-    """The pull law on its own, without the default limits (they have their own tests)."""
-    return _build_unit_rig(_UNLIMITED)
+    return _build_unit_rig(SuctionConfig())
 
 
 def _unit_context(
@@ -286,11 +281,14 @@ def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unit_rig: _UnitRig)
     assert _forces(rig, context) == []
 
 
+_LIMITED = SuctionConfig(max_pull_in_acceleration=30.0, max_pull_acceleration=300.0)
+
+
 def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> None:
-    """The 0.2 kg box with the default limits: sealed 2 mm away, pulled at 30 m/s² (6 N, not
+    """The 0.2 kg box with the limits set: sealed 2 mm away, pulled at 30 m/s² (6 N, not
     half of 18.8 N); once it has touched the face, at most 300 m/s² (60 N: the full
     18.8 N binds first), also when drawn 2 mm away again."""
-    rig = _build_unit_rig(SuctionConfig())
+    rig = _build_unit_rig(_LIMITED)
     mass, full = 0.2, rig.suction.max_holding_force()
     context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
     _update(rig, context)
@@ -544,10 +542,10 @@ def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
 def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
         limited: bool, mass: float) -> None:
     """A 17 g (5 g) box sealed 3 mm below a rigid cup, at the station's 4 ms plant step.
-    Unlimited, the full pull is an explicit impulse of metres per second a step, and the
-    box ends millimetres inside the cup. With the default limits (its mass times 30 m/s²
-    until it has touched the face, 300 m/s² after) it comes to the face and rests there."""
-    config = SuctionConfig() if limited else _UNLIMITED
+    Unlimited (the default), the full pull is an explicit impulse of metres per second a
+    step, and the box ends millimetres inside the cup. Limited to its mass times 30 m/s²
+    until it has touched the face, and 300 m/s² after, it comes to the face and rests there."""
+    config = _LIMITED if limited else SuctionConfig()
     log = _simulate(shape=Box(0.068, 0.048, 0.034), mass=mass, height=0.034, off_time=-1.0,
                     end_time=2.0, time_step=0.004, config=config, approach_gap=0.003,
                     rigid_cup=True)

@@ -39,7 +39,7 @@ from station.objects import (
 )
 from station.scenario import Scenario
 from station.settling import SettlingDrag
-from station.suction import SuctionGripper
+from station.suction import SuctionGripper, connect_suction_inputs
 
 ROBOT_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 TIP_FRAME = "suction_tip"
@@ -142,8 +142,7 @@ def build_station(scenario: Scenario) -> StationDiagram:
         plant, tip_frame=plant.GetFrameByName(TIP_FRAME, robot), config=scenario.suction,
         object_bodies=bodies))
     suction.set_name("suction")
-    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
-    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    connect_suction_inputs(builder, suction, plant, scene_graph)
     drag = builder.AddSystem(SettlingDrag(
         plant, bodies=bodies, terminal_speed=scenario.clutter.drop_speed_limit,
         until_s=scenario.clutter.settle_time))

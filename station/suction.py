@@ -30,16 +30,24 @@ from pydrake.geometry import (
     GeometryId,
     Mesh,
     QueryObject,
+    SceneGraph,
     Shape,
     Sphere,
 )
 from pydrake.math import RigidTransform
-from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.math import SpatialForce, SpatialVelocity
 from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlant
 from pydrake.multibody.tree import BodyIndex, Frame, RigidBody
-from pydrake.systems.framework import Context, InputPort, LeafSystem, OutputPort, State
+from pydrake.systems.framework import (
+    Context,
+    DiagramBuilder,
+    InputPort,
+    LeafSystem,
+    OutputPort,
+    State,
+)
 
-from station.checks import ConfigProblem, positive
+from station.checks import ConfigProblem, non_negative, positive
 
 # Sphere-tracing ray cast: a ray has hit when |φ| is below this (m).
 _HIT_TOLERANCE = 1e-5
@@ -115,6 +123,22 @@ class SuctionConfig:
             hundred times its weight, and 18.8 N on a 17 g box passes through
             the cup. None (default): no limit. Valid: None or > 0, and >=
             max_pull_in_acceleration when both are set.
+        lip_tilt_frequency_hz: If set, once a sealed object has touched the cup
+            face the lip carries a moment: a rotational spring-damper between
+            the cup and the object that turns the sealed surface's normal (as
+            it was when the seal formed) back onto the cup axis. Its stiffness
+            is the object's rotational inertia about the seal point times
+            (2π f)², so every object tilts about as far under its own weight
+            (a few degrees); its moment is capped at the pull times the lip
+            radius, beyond which the lip peels and the object tips as before
+            until the seal test breaks the seal. A real bellows lip does this;
+            a rigid cup face touching a lying cylinder along one line does
+            not, and off-centre holds tipped off in the lift. None: no moment.
+            Valid: None or > 0; with ω = 2π f and the plant's time step h,
+            (ωh)² + 4ζωh <= 2, half the stability bound of an explicit
+            spring-damper (20 Hz and ζ = 0.7 at 4 ms give 1.66).
+        lip_tilt_damping_ratio: Damping ratio ζ of that spring-damper (its
+            damping is 2 ζ ω I). Valid: >= 0, within the bound above.
     """
 
     cup_diameter: float = 0.020
@@ -129,6 +153,8 @@ class SuctionConfig:
     min_radius_of_curvature_factor: float = 2.0
     max_pull_in_acceleration: float | None = None
     max_pull_acceleration: float | None = None
+    lip_tilt_frequency_hz: float | None = 20.0
+    lip_tilt_damping_ratio: float = 0.7
 
 
 @dataclass
@@ -167,6 +193,12 @@ class _SealMemory:
     seal_quality: float = 0.0
     # The target has touched the cup face (gap <= 0) since it sealed: its pull-in is over.
     touched: bool = False
+    # The sealed surface's normal (out of the object) in the body frame, as it was when the
+    # seal formed on this body: the lip moment turns it back onto the cup axis.
+    n_B: tuple[float, float, float] | None = None
+    # Rotational inertia (kg m²) of the target about the seal point, least over the axes
+    # across the cup axis: what the lip moment's stiffness scales with.
+    tilt_inertia: float = 0.0
 
     def __deepcopy__(self, memo: dict) -> "_SealMemory":
         return self  # Immutable: Drake copies state often, no need to copy this.
@@ -191,6 +223,8 @@ class _SealResult:
     body_index: int | None = None
     p_WC: np.ndarray = field(default_factory=lambda: np.zeros(3))
     seal_quality: float = 0.0
+    # Normal of the lip points' best-fit plane, out of the surface (toward the cup).
+    n_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def _distance_factor(gap: float, seal_distance: float) -> float:
@@ -332,9 +366,9 @@ class SealTester:
             return _SealResult(sealed=False)
 
         quality = min(max(1.0 - rim_gap / cfg.max_rim_gap, 0.0), 1.0)
-        return _SealResult(
-            sealed=True, body_index=centre.body_index, p_WC=centre.p_WH, seal_quality=quality
-        )
+        n_W = -plane_normal if float(plane_normal @ z_W) > 0.0 else plane_normal
+        return _SealResult(sealed=True, body_index=centre.body_index, p_WC=centre.p_WH,
+                           seal_quality=quality, n_W=n_W)
 
     def normal_at(self, query: QueryObject, p_W: np.ndarray,
                   toward_W: np.ndarray) -> np.ndarray | None:
@@ -467,6 +501,7 @@ class SuctionGripper(LeafSystem):
         input_ports:
         - query_object
         - body_poses
+        - body_spatial_velocities
         - vacuum_command
         output_ports:
         - spatial_forces
@@ -475,6 +510,9 @@ class SuctionGripper(LeafSystem):
     - query_object: SceneGraph's QueryObject (abstract).
     - body_poses: plant.get_body_poses_output_port() (abstract list of
       RigidTransform, indexed by BodyIndex).
+    - body_spatial_velocities: plant.get_body_spatial_velocities_output_port()
+      (abstract list of SpatialVelocity, indexed by BodyIndex): the lip
+      moment's damping. Needed when lip_tilt_frequency_hz is set.
     - vacuum_command: 1-vector, pump command, clipped to 0..1 (unconnected = 0).
     - spatial_forces: abstract list of ExternallyAppliedSpatialForce, for
       plant.get_applied_spatial_force_input_port(). Empty when nothing is pulled.
@@ -511,6 +549,13 @@ class SuctionGripper(LeafSystem):
     once the bodies touch: a full 18.8 N on a 17 g box sealed 1 mm away is an
     impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm inside the cup, from
     where the box tipped until the seal broke.
+
+    Lip moment (lip_tilt_frequency_hz; on by default): once the target has
+    touched the face while sealed, a couple τ = k θ â - c ω⊥ acts on it (and -τ
+    on the tool), where θ â turns the seal-time surface normal n back onto the
+    cup axis and ω⊥ is the relative angular velocity across the axis. k = I ω²
+    and c = 2 ζ ω I with I the target's rotational inertia about the seal point,
+    least across the cup axis; |τ| is capped at the pull times the lip radius.
     """
 
     def __init__(
@@ -545,6 +590,8 @@ class SuctionGripper(LeafSystem):
         self._max_force = full_vacuum_pull(config)
         self._tan_max_angle = math.tan(math.radians(config.max_seal_angle_deg))
         self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
+        if config.lip_tilt_frequency_hz is not None and plant.time_step() > 0.0:
+            check_lip_tilt_stability(config, plant.time_step())
 
         if object_bodies is None:
             tool_instance = self._tool_body.model_instance()
@@ -553,12 +600,17 @@ class SuctionGripper(LeafSystem):
             ]
         self._body_names: dict[int, str] = {}
         self._masses: dict[int, float] = {}  # kg, what the pull's limits scale with
+        # (p_BoBcm_B, I_Bcm_B): where the lip moment's inertia comes from.
+        self._inertias: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._geometry_to_body: dict[GeometryId, int] = {}
         for body in object_bodies:
             if body.index() == self._tool_body.index():
                 raise ValueError("object_bodies must not contain the tool body")
             self._body_names[int(body.index())] = body.name()
             self._masses[int(body.index())] = float(body.default_mass())
+            self._inertias[int(body.index())] = (
+                np.array(body.default_com()),
+                np.array(body.default_rotational_inertia().CopyToFullMatrix3()))
             for geometry_id in plant.GetCollisionGeometriesForBody(body):
                 self._geometry_to_body[geometry_id] = int(body.index())
 
@@ -571,6 +623,9 @@ class SuctionGripper(LeafSystem):
         )
         self._poses_port = self.DeclareAbstractInputPort(
             "body_poses", AbstractValue.Make([RigidTransform()])
+        )
+        self._velocities_port = self.DeclareAbstractInputPort(
+            "body_spatial_velocities", AbstractValue.Make([SpatialVelocity()])
         )
         self._command_port = self.DeclareVectorInputPort("vacuum_command", 1)
 
@@ -586,6 +641,7 @@ class SuctionGripper(LeafSystem):
         output_prerequisites = {
             self.all_state_ticket(),
             self.input_port_ticket(self._poses_port.get_index()),
+            self.input_port_ticket(self._velocities_port.get_index()),
         }
         self._forces_port = self.DeclareAbstractOutputPort(
             "spatial_forces",
@@ -609,6 +665,10 @@ class SuctionGripper(LeafSystem):
     def body_poses_input_port(self) -> InputPort:
         """Returns the body poses (list of RigidTransform) input port."""
         return self._poses_port
+
+    def body_spatial_velocities_input_port(self) -> InputPort:
+        """Returns the body spatial velocities (list of SpatialVelocity) input port."""
+        return self._velocities_port
 
     def vacuum_command_input_port(self) -> InputPort:
         """Returns the 1-vector vacuum command input port (0..1)."""
@@ -660,19 +720,24 @@ class SuctionGripper(LeafSystem):
         if seal.sealed:
             X_WB = poses[seal.body_index]
             p_BoBq_B = X_WB.inverse().multiply(seal.p_WC)
-            touched = seal.body_index == memory.body_index and memory.touched
+            same_body = seal.body_index == memory.body_index
+            gap, z_W = self._gap(poses, seal.p_WC)
+            n_B = (memory.n_B if same_body and memory.n_B is not None
+                   else tuple(float(x) for x in X_WB.rotation().inverse().multiply(seal.n_W)))
             memory = _SealMemory(
                 sealed=True,
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
-                touched=touched or self._gap(poses, seal.p_WC)[0] <= 0.0,
+                touched=(same_body and memory.touched) or gap <= 0.0,
+                n_B=n_B,
+                tilt_inertia=self._tilt_inertia(seal.body_index, X_WB, seal.p_WC, z_W),
             )
         elif vacuum > _VACUUM_EPSILON and memory.body_index is not None:
             # Seal lost: residual vacuum keeps pulling the last target while it vents.
             memory = _SealMemory(
                 sealed=False, body_index=memory.body_index, p_BoBq_B=memory.p_BoBq_B,
-                touched=memory.touched,
+                touched=memory.touched, n_B=memory.n_B,
             )
         else:
             memory = _SealMemory()
@@ -680,6 +745,21 @@ class SuctionGripper(LeafSystem):
 
         state.get_mutable_discrete_state(self._vacuum_index).SetAtIndex(0, vacuum)
         state.get_mutable_abstract_state(self._memory_index).set_value(memory)
+
+    def _tilt_inertia(self, body_index: int, X_WB: RigidTransform, p_WQ: np.ndarray,
+                      z_W: np.ndarray) -> float:
+        """The body's least rotational inertia (kg m²) about an axis through Q across z_W."""
+        p_BoBcm_B, I_Bcm_B = self._inertias[body_index]
+        R_WB = X_WB.rotation().matrix()
+        d_W = p_WQ - X_WB.multiply(p_BoBcm_B)
+        I_Q_W = (R_WB @ I_Bcm_B @ R_WB.T
+                 + self._masses[body_index] * (float(d_W @ d_W) * np.eye(3) - np.outer(d_W, d_W)))
+        # Two unit axes across the cup axis.
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z_W[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(z_W, helper)
+        u /= np.linalg.norm(u)
+        across = np.stack([u, np.cross(z_W, u)], axis=1)
+        return float(np.linalg.eigvalsh(across.T @ I_Q_W @ across)[0])
 
     def _read_command(self, context: Context) -> float:
         """Returns the clipped vacuum command (0 when the port is unconnected)."""
@@ -748,8 +828,35 @@ class SuctionGripper(LeafSystem):
             magnitude = min(magnitude, self._masses[memory.body_index] * limit)
         return magnitude, gap, p_WBq, z_W
 
+    def _lip_moment(self, context: Context, memory: _SealMemory, poses: list[RigidTransform],
+                    magnitude: float, z_W: np.ndarray) -> np.ndarray:
+        """The couple τ_W (N m) the sealed lip puts on the target (zero when it carries none)."""
+        frequency = self._config.lip_tilt_frequency_hz
+        if frequency is None or not (memory.sealed and memory.touched) or memory.n_B is None:
+            return np.zeros(3)
+        if not self._velocities_port.HasValue(context):
+            raise RuntimeError(
+                "SuctionGripper: lip_tilt_frequency_hz is set, so body_spatial_velocities must be "
+                "connected (plant.get_body_spatial_velocities_output_port())")
+        omega = 2.0 * math.pi * frequency
+        stiffness = memory.tilt_inertia * omega**2
+        damping = 2.0 * self._config.lip_tilt_damping_ratio * omega * memory.tilt_inertia
+        n_W = poses[memory.body_index].rotation().multiply(np.array(memory.n_B))
+        axis_W = np.cross(n_W, -z_W)  # θ â: turns n_W onto -z_W
+        sin_tilt = float(np.linalg.norm(axis_W))
+        tau_W = np.zeros(3)
+        if sin_tilt > 1e-12:
+            tau_W = stiffness * math.atan2(sin_tilt, -float(n_W @ z_W)) / sin_tilt * axis_W
+        velocities = self._velocities_port.Eval(context)
+        w_W = (velocities[memory.body_index].rotational()
+               - velocities[int(self._tool_body.index())].rotational())
+        tau_W -= damping * (w_W - float(w_W @ z_W) * z_W)
+        cap = magnitude * self._radius
+        size = float(np.linalg.norm(tau_W))
+        return tau_W * (cap / size) if size > cap else tau_W
+
     def _calc_spatial_forces(self, context: Context, output: AbstractValue) -> None:
-        """Equal and opposite pulls on the target and the tool at the same point."""
+        """Equal and opposite pulls (and lip couples) on the target and the tool."""
         pull = self._pull(context)
         forces: list[ExternallyAppliedSpatialForce] = []
         if pull is not None and pull[0] > 0.0:
@@ -758,16 +865,17 @@ class SuctionGripper(LeafSystem):
             poses = self._poses_port.Eval(context)
             X_WTool = poses[int(self._tool_body.index())]
             f_W = magnitude * z_W  # Force on the tool; the object gets -f_W (toward cup).
+            tau_W = self._lip_moment(context, memory, poses, magnitude, z_W)
 
             on_object = ExternallyAppliedSpatialForce()
             on_object.body_index = BodyIndex(memory.body_index)
             on_object.p_BoBq_B = np.array(memory.p_BoBq_B)
-            on_object.F_Bq_W = SpatialForce(tau=np.zeros(3), f=-f_W)
+            on_object.F_Bq_W = SpatialForce(tau=tau_W, f=-f_W)
 
             on_tool = ExternallyAppliedSpatialForce()
             on_tool.body_index = self._tool_body.index()
             on_tool.p_BoBq_B = X_WTool.inverse().multiply(p_WBq)
-            on_tool.F_Bq_W = SpatialForce(tau=np.zeros(3), f=f_W)
+            on_tool.F_Bq_W = SpatialForce(tau=-tau_W, f=f_W)
             forces = [on_object, on_tool]
         output.set_value(forces)
 
@@ -788,6 +896,15 @@ class SuctionGripper(LeafSystem):
                 distance_m=math.inf if pull is None else pull[1],
             )
         )
+
+
+def connect_suction_inputs(builder: DiagramBuilder, suction: "SuctionGripper",
+                           plant: MultibodyPlant, scene_graph: SceneGraph) -> None:
+    """Connects the gripper's geometry, pose and velocity inputs to its plant and SceneGraph."""
+    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
+    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                    suction.body_spatial_velocities_input_port())
 
 
 def _shape_radius(shape: Shape) -> float:
@@ -840,7 +957,22 @@ def check_suction_config(config: SuctionConfig) -> None:
     for name in ("max_pull_in_acceleration", "max_pull_acceleration"):
         if getattr(config, name) is not None:
             positive(name, getattr(config, name))
+    if config.lip_tilt_frequency_hz is not None:
+        positive("lip_tilt_frequency_hz", config.lip_tilt_frequency_hz)
+    non_negative("lip_tilt_damping_ratio", config.lip_tilt_damping_ratio)
     pull_in, hold = config.max_pull_in_acceleration, config.max_pull_acceleration
     if pull_in is not None and hold is not None and not hold >= pull_in:
         raise ConfigProblem("max_pull_acceleration",
                             f"expected >= max_pull_in_acceleration ({pull_in}), got {hold}")
+
+
+def check_lip_tilt_stability(config: SuctionConfig, time_step: float) -> None:
+    """Raises ConfigProblem when the explicit lip moment would be near unstable at time_step."""
+    omega_h = 2.0 * math.pi * config.lip_tilt_frequency_hz * time_step
+    margin = omega_h**2 + 4.0 * config.lip_tilt_damping_ratio * omega_h
+    if margin > 2.0:
+        raise ConfigProblem(
+            "lip_tilt_frequency_hz",
+            f"expected (ωh)² + 4ζωh <= 2 at the plant time step {time_step} s, got {margin:.2f} "
+            f"(f = {config.lip_tilt_frequency_hz} Hz, ζ = {config.lip_tilt_damping_ratio}); "
+            "lower the frequency or the damping ratio")

@@ -41,6 +41,7 @@ from station.suction import (
     SuctionConfig,
     SuctionGripper,
     SuctionState,
+    connect_suction_inputs,
     heavy_objects_warning,
 )
 
@@ -149,8 +150,7 @@ def _build_unit_rig(config: SuctionConfig) -> _UnitRig:
     }
     plant.Finalize()
     suction = builder.AddSystem(SuctionGripper(plant, tip_frame=tip, config=config))
-    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
-    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    connect_suction_inputs(builder, suction, plant, scene_graph)
     builder.ExportInput(suction.vacuum_command_input_port(), "vacuum_command")
     return _UnitRig(builder.Build(), plant, suction, tool, tip, bodies)
 
@@ -410,14 +410,17 @@ class _SimLog:
     sealed: np.ndarray
     vacuum: np.ndarray
     force: np.ndarray
+    tilt_deg: np.ndarray  # Angle of the object's z axis from world z.
 
 
 def _simulate(
     *, shape: Box | Cylinder, mass: float, height: float, off_time: float, end_time: float,
     time_step: float = 0.001, config: SuctionConfig | None = None,
-    approach_gap: float = _APPROACH_GAP, rigid_cup: bool = False,
+    approach_gap: float = _APPROACH_GAP, rigid_cup: bool = False, lying: bool = False,
+    offset_x: float = 0.0,
 ) -> _SimLog:
-    """Approach (0-0.3 s), dwell, lift 10 cm (0.6-1.6 s), hold; vacuum off at off_time."""
+    """Approach (0-0.3 s), dwell, lift 10 cm (0.6-1.6 s), hold; vacuum off at off_time.
+    The object's centre starts offset_x along world x from the cup axis."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(
@@ -441,7 +444,7 @@ def _simulate(
     actuator = plant.AddJointActuator("tool_z", joint)
     actuator.set_controller_gains(PdControllerGains(p=2e4, d=300.0))
     plant.gravity_field().set_enabled(tool.model_instance(), False)
-    obj = _add_object(plant, "object", shape, mass)
+    obj = _add_object(plant, "object", shape, mass, lying=lying)
     plant.Finalize()
 
     # Desired tool body height: tip face is _CUP_LENGTH below the body origin.
@@ -458,8 +461,7 @@ def _simulate(
 
     suction = builder.AddSystem(
         SuctionGripper(plant, tip_frame=tip, config=config or SuctionConfig()))
-    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
-    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    connect_suction_inputs(builder, suction, plant, scene_graph)
     builder.Connect(
         suction.spatial_forces_output_port(), plant.get_applied_spatial_force_input_port()
     )
@@ -470,7 +472,7 @@ def _simulate(
     plant_context = plant.GetMyContextFromRoot(context)
     suction_context = suction.GetMyContextFromRoot(context)
     joint.set_translation(plant_context, z_tool(_FACE_START))
-    plant.SetFreeBodyPose(plant_context, obj, RigidTransform([0, 0, 0.5 * height]))
+    plant.SetFreeBodyPose(plant_context, obj, RigidTransform([offset_x, 0, 0.5 * height]))
     diagram.get_input_port(0).FixValue(context, [1.0])
 
     simulator = Simulator(diagram, context)
@@ -489,11 +491,12 @@ def _simulate(
             (
                 t,
                 X_WT.translation()[2] - (p_WO[2] + 0.5 * height),
-                np.linalg.norm(p_WO[:2] - X_WT.translation()[:2]),
+                np.linalg.norm(p_WO[:2] - X_WT.translation()[:2] - [offset_x, 0.0]),
                 p_WO[2],
                 state.sealed,
                 state.vacuum,
                 state.holding_force_N,
+                math.degrees(math.acos(min(1.0, X_WO.rotation().matrix()[2, 2]))),
             )
         )
     columns = list(zip(*rows, strict=True))

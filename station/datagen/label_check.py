@@ -64,7 +64,7 @@ from station.datagen.physics_labels import label_approach
 from station.objects import CylinderSpec, add_welded_bin, object_sdf, spec_from_dict
 from station.oracle import rotation_with_z
 from station.scenario import Scenario, load_scenario
-from station.suction import SuctionGripper
+from station.suction import SuctionGripper, connect_suction_inputs
 
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -134,8 +134,7 @@ class SuctionRig:
         gripper = builder.AddSystem(SuctionGripper(
             plant, tip_frame=tip, config=scenario.suction,
             object_bodies=list(self._bodies.values())))
-        builder.Connect(scene_graph.get_query_output_port(), gripper.query_object_input_port())
-        builder.Connect(plant.get_body_poses_output_port(), gripper.body_poses_input_port())
+        connect_suction_inputs(builder, gripper, plant, scene_graph)
         builder.Connect(gripper.spatial_forces_output_port(),
                         plant.get_applied_spatial_force_input_port())
         vacuum = builder.AddSystem(ConstantVectorSource([1.0]))

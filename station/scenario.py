@@ -33,7 +33,7 @@ from station.errors import ScenarioError
 from station.objects import ClutterConfig, check_clutter_config, resolve_mesh_file
 from station.replay import ReplayConfig
 from station.sources import DetectorConfig, check_detector_config, detector_weights_path
-from station.suction import SuctionConfig, check_suction_config
+from station.suction import SuctionConfig, check_lip_tilt_stability, check_suction_config
 
 # Upper bounds no user needs to pass: past them a run would take hours or gigabytes.
 MAX_SIMULATION_DURATION_S = 3600.0
@@ -292,7 +292,7 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
         ("drop_bin", check_bin_config),
         ("clutter", lambda c: check_clutter_config(c, tote=scenario.bin, scenario_path=path)),
         ("camera", lambda c: check_camera_section(c, tote=scenario.bin)),
-        ("suction", check_suction_config),
+        ("suction", lambda c: _check_suction(c, time_step=scenario.plant_config.time_step)),
         ("detector", lambda c: check_detector_config(c, scenario_path=path)),
         ("planner", lambda c: _check_planner(c, suction=scenario.suction)),
         ("task", _check_task),
@@ -330,6 +330,12 @@ def _check_top_level(scenario: Scenario) -> None:
     _at_most("simulation_duration", scenario.simulation_duration, MAX_SIMULATION_DURATION_S,
             why="an hour of simulated time; run longer tasks as several runs")
     positive("plant_config.time_step", scenario.plant_config.time_step)
+
+
+def _check_suction(suction: SuctionConfig, *, time_step: float) -> None:
+    check_suction_config(suction)
+    if suction.lip_tilt_frequency_hz is not None:
+        check_lip_tilt_stability(suction, time_step)
 
 
 def check_robot_config(robot: RobotConfig) -> None:

@@ -100,6 +100,8 @@ def test_wrong_type(write_scenario):
     ("planner:\n  lift_direction: sideways\n", "planner.lift_direction", "up or axis"),
     ("planner:\n  seated_gap_m: -0.001\n", "planner.seated_gap_m", ">= 0"),
     ("planner:\n  fallback_lean_deg: 25\n", "planner.fallback_lean_deg", "max_seal_angle"),
+    ("suction:\n  lip_tilt_frequency_hz: 60\n", "suction.lip_tilt_frequency_hz", "time step 0.004"),
+    ("suction:\n  lip_tilt_damping_ratio: -0.5\n", "suction.lip_tilt_damping_ratio", ">= 0"),
 ])
 def test_impossible_values(write_scenario, text, key, words):
     message = _error(write_scenario(text))

@@ -18,6 +18,7 @@ from pydrake.geometry import (
     SceneGraph,
 )
 from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
     CoulombFriction,
@@ -306,6 +307,89 @@ def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> Non
     assert _state(light, context).holding_force_N == pytest.approx(mass * 50.0)
 
 
+def _lip_couple(rig: _UnitRig, context: Context) -> tuple[np.ndarray, np.ndarray]:
+    """(τ on the box, τ on the tool), world frame (N m)."""
+    forces = _forces(rig, context)
+    on_box = next(f for f in forces if f.body_index == rig.bodies["box"].index())
+    on_tool = next(f for f in forces if f.body_index == rig.tool.index())
+    return on_box.F_Bq_W.rotational(), on_tool.F_Bq_W.rotational()
+
+
+def test_the_sealed_lip_turns_a_tilted_object_back_with_a_capped_moment(
+        unit_rig: _UnitRig) -> None:
+    """The 0.2 kg box sealed and touching, then tilted about x without a new seal update:
+    the couple is -k θ x̂ with k = I (2π 20 Hz)², I the box's inertia about the seal point
+    across the cup axis; past the cap it is the pull times the lip radius; a twist about
+    the cup axis gets none; spinning across the axis is damped; the tool gets -τ."""
+    rig = unit_rig
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP - 1e-4]))
+    _update(rig, context)
+    plant_context = rig.plant.GetMyContextFromRoot(context)
+    box = rig.bodies["box"]
+    omega = 2.0 * math.pi * 20.0
+    inertia = 0.2 * (0.06**2 + 0.04**2) / 12.0 + 0.2 * _BOX_TOP**2  # about the top centre
+    tau_box, tau_tool = _lip_couple(rig, context)
+    np.testing.assert_allclose(tau_box, 0.0, atol=1e-9)  # flat on the face: no moment
+
+    def tilt(rotation: RotationMatrix) -> None:
+        rig.plant.SetFreeBodyPose(plant_context, box, RigidTransform(rotation, [0, 0, 0]))
+
+    tilt(RotationMatrix.MakeXRotation(math.radians(3.0)))
+    tau_box, tau_tool = _lip_couple(rig, context)
+    np.testing.assert_allclose(tau_box, [-inertia * omega**2 * math.radians(3.0), 0, 0],
+                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(tau_tool, -tau_box, atol=1e-12)
+
+    tilt(RotationMatrix.MakeXRotation(math.radians(10.0)))
+    tau_box, _ = _lip_couple(rig, context)
+    cap = _state(rig, context).holding_force_N * _CUP_RADIUS
+    assert inertia * omega**2 * math.radians(10.0) > cap
+    np.testing.assert_allclose(tau_box, [-cap, 0, 0], rtol=1e-6, atol=1e-9)
+
+    tilt(RotationMatrix.MakeZRotation(math.radians(10.0)))
+    np.testing.assert_allclose(_lip_couple(rig, context)[0], 0.0, atol=1e-9)
+
+    tilt(RotationMatrix())
+    rig.plant.SetFreeBodySpatialVelocity(plant_context, box,
+                                         SpatialVelocity([0.5, 0, 2.0], [0, 0, 0]))
+    tau_box, _ = _lip_couple(rig, context)
+    np.testing.assert_allclose(tau_box, [-2 * 0.7 * omega * inertia * 0.5, 0, 0],
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_the_lip_moment_needs_the_velocities_and_a_stable_frequency(
+        unit_rig: _UnitRig) -> None:
+    plant = MultibodyPlant(0.004)
+    scene_graph = SceneGraph()
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    _, tip = _add_tool(plant)
+    _add_object(plant, "box", Box(0.05, 0.05, 0.05), 0.1)
+    plant.Finalize()
+    with pytest.raises(ValueError, match="lip_tilt_frequency_hz.*0.004"):
+        SuctionGripper(plant, tip_frame=tip, config=SuctionConfig(lip_tilt_frequency_hz=40.0))
+    SuctionGripper(plant, tip_frame=tip, config=SuctionConfig(lip_tilt_frequency_hz=40.0,
+                                                              lip_tilt_damping_ratio=0.1))
+    for bad in (SuctionConfig(lip_tilt_frequency_hz=0.0),
+                SuctionConfig(lip_tilt_damping_ratio=-1.0)):
+        with pytest.raises(ValueError, match="lip_tilt"):
+            SuctionGripper(plant, tip_frame=tip, config=bad)
+
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.001), builder)
+    tool, tip = _add_tool(plant)
+    box = _add_object(plant, "box", Box(0.06, 0.06, 0.04), 0.2)
+    plant.Finalize()
+    suction = builder.AddSystem(SuctionGripper(plant, tip_frame=tip, config=SuctionConfig()))
+    builder.Connect(scene_graph.get_query_output_port(), suction.query_object_input_port())
+    builder.Connect(plant.get_body_poses_output_port(), suction.body_poses_input_port())
+    builder.ExportInput(suction.vacuum_command_input_port(), "vacuum_command")
+    rig = _UnitRig(builder.Build(), plant, suction, tool, tip, {"box": box})
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP - 1e-4]))
+    _update(rig, context)
+    with pytest.raises(RuntimeError, match="body_spatial_velocities"):
+        _forces(rig, context)
+
+
 def test_vacuum_rises_and_decays_first_order(unit_rig: _UnitRig) -> None:
     config = unit_rig.suction.config()
     step = 1.0 - math.exp(-config.update_period_s / config.rise_time_s)
@@ -564,6 +648,30 @@ def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
     assert np.all(log.object_z[log.t >= 1.6] > 0.017 + 0.095)  # lifted with the cup
     # Seated at the face, the pull is the cap: its mass x 300 m/s^2, far over its weight.
     assert np.median(log.force[log.t >= 1.6]) == pytest.approx(mass * 300.0, rel=0.01)
+
+
+@pytest.mark.parametrize("lip_moment, mass, offset, held", [
+    (True, 0.3, 0.045, True), (False, 0.3, 0.045, False), (True, 0.6, 0.055, False)])
+def test_an_off_centre_lying_cylinder_is_held_by_the_lip_moment_up_to_its_cap(
+        lip_moment: bool, mass: float, offset: float, held: bool) -> None:
+    """A lying cylinder (r 25 mm, 14 cm) sealed on its side 45 mm from its centre, under the
+    rigid cup at 4 ms. Its weight's moment (0.13 N m) is within the lip's cap (18.8 N x
+    10 mm = 0.19 N m): with the lip moment it is lifted level, without it the line
+    contact lets it tip past the seal limit and it drops. At 0.6 kg and 55 mm (0.32 N m)
+    the lip peels and it drops either way."""
+    config = SuctionConfig(lip_tilt_frequency_hz=20.0 if lip_moment else None)
+    log = _simulate(shape=Cylinder(0.025, 0.14), mass=mass, height=0.05, off_time=-1.0,
+                    end_time=2.0, time_step=0.004, config=config, rigid_cup=True, lying=True,
+                    offset_x=offset)
+    lifted = log.t >= 1.6
+    if held:
+        assert np.all(log.sealed[lifted])
+        assert np.all(log.object_z[lifted] > 0.025 + 0.095)
+        assert np.max(log.tilt_deg) < 5.0
+    else:
+        assert np.max(log.tilt_deg) > 10.0
+        assert not log.sealed[-1]
+        assert log.object_z[-1] < 0.03  # back on the ground
 
 
 def test_does_not_lift_heavy_object() -> None:

@@ -31,6 +31,10 @@ class BinConfig:
     wall_thickness: float = 0.008
     floor_thickness: float = 0.01
     color: list[float] = field(default_factory=lambda: [0.15, 0.35, 0.75, 1.0])  # RGBA
+    # Hydroelastic modulus (Pa) of a compliant bin (a padded drop bin), or None: rigid. A
+    # compliant object that hits a rigid floor at 1-2.5 m/s gains energy in about a third of
+    # drops with SAP at 4 ms (python -m station.rebound); against a compliant one it does not.
+    compliant_modulus: float | None = None
 
 
 def check_bin_config(config: BinConfig) -> None:
@@ -42,6 +46,8 @@ def check_bin_config(config: BinConfig) -> None:
     for key in ("wall_height", "wall_thickness", "floor_thickness"):
         positive(key, getattr(config, key))
     rgba("color", config.color)
+    if config.compliant_modulus is not None:
+        positive("compliant_modulus", config.compliant_modulus)
     if config.pose.base_frame not in (None, "", "world"):
         raise ConfigProblem("pose.base_frame",
                             f"expected the world frame, got {config.pose.base_frame!r}")

@@ -398,11 +398,16 @@ def _rgba(color: list[float]) -> tuple[float, float, float, float]:
 
 def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float],
              rgba: str, friction: float, *,
-             collision: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-             ) -> str:
-    """A box visual, and a collision box (by default the same, else (size, xyz))."""
+             collision: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None,
+             compliant_modulus: float | None = None) -> str:
+    """A box visual, and a collision box (by default the same, else (size, xyz)): rigid
+    hydroelastic, or compliant with the given modulus (Pa)."""
     (sx, sy, sz), (x, y, z) = size, xyz
     (cx, cy, cz), (px, py, pz) = collision or (size, xyz)
+    hydroelastic = "<drake:rigid_hydroelastic/>" if compliant_modulus is None else (
+        f"<drake:compliant_hydroelastic/>"
+        f"<drake:hydroelastic_modulus>{compliant_modulus}</drake:hydroelastic_modulus>"
+        f"<drake:mesh_resolution_hint>{min(cx, cy, cz)}</drake:mesh_resolution_hint>")
     return f"""
       <visual name="{name}_visual"><pose>{x} {y} {z} 0 0 0</pose>
         <geometry><box><size>{sx} {sy} {sz}</size></box></geometry>
@@ -410,7 +415,7 @@ def _box_xml(name: str, size: tuple[float, float, float], xyz: tuple[float, floa
       <collision name="{name}"><pose>{px} {py} {pz} 0 0 0</pose>
         <geometry><box><size>{cx} {cy} {cz}</size></box></geometry>
         <drake:proximity_properties>
-          <drake:rigid_hydroelastic/>
+          {hydroelastic}
           <drake:mu_dynamic>{friction}</drake:mu_dynamic>
           <drake:mu_static>{friction}</drake:mu_static>
         </drake:proximity_properties></collision>"""
@@ -449,11 +454,13 @@ def bin_sdf(name: str, config: BinConfig, *, friction: float = 0.5) -> str:
         centre[axis] = sign * (inner + t / 2)
         padded_centre[axis] = sign * (inner + (t + pad) / 2)
         return _box_xml(label, tuple(size), tuple(centre), rgba, friction,
-                        collision=(tuple(padded), tuple(padded_centre)))
+                        collision=(tuple(padded), tuple(padded_centre)),
+                        compliant_modulus=config.compliant_modulus)
 
     parts = [
         _box_xml("floor", (ox, oy, f), (0, 0, f / 2), rgba, friction,
-                 collision=((ox, oy, f + _FLOOR_PADDING), (0, 0, (f - _FLOOR_PADDING) / 2))),
+                 collision=((ox, oy, f + _FLOOR_PADDING), (0, 0, (f - _FLOOR_PADDING) / 2)),
+                 compliant_modulus=config.compliant_modulus),
         wall("wall_px", 0, 1), wall("wall_nx", 0, -1),
         wall("wall_py", 1, 1), wall("wall_ny", 1, -1),
     ]

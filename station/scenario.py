@@ -92,7 +92,7 @@ class Scenario:
     bin: BinConfig = field(default_factory=BinConfig)
     drop_bin: BinConfig = field(default_factory=lambda: BinConfig(
         pose=schema_transform([0.0, 0.34, 0.0]), inner_size=[0.24, 0.22], wall_height=0.10,
-        color=[0.55, 0.55, 0.55, 1.0]))
+        color=[0.55, 0.55, 0.55, 1.0], compliant_modulus=5e6))
     clutter: ClutterConfig = field(default_factory=ClutterConfig)
     camera: CameraSection = field(default_factory=CameraSection)
     suction: SuctionConfig = field(default_factory=SuctionConfig)

@@ -102,6 +102,7 @@ def test_wrong_type(write_scenario):
     ("planner:\n  fallback_lean_deg: 25\n", "planner.fallback_lean_deg", "max_seal_angle"),
     ("suction:\n  lip_tilt_frequency_hz: 60\n", "suction.lip_tilt_frequency_hz", "time step 0.004"),
     ("suction:\n  lip_tilt_damping_ratio: -0.5\n", "suction.lip_tilt_damping_ratio", ">= 0"),
+    ("drop_bin:\n  compliant_modulus: 0\n", "drop_bin.compliant_modulus", "positive"),
 ])
 def test_impossible_values(write_scenario, text, key, words):
     message = _error(write_scenario(text))

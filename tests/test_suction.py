@@ -664,6 +664,9 @@ def test_an_off_centre_lying_cylinder_is_held_by_the_lip_moment_up_to_its_cap(
                     end_time=2.0, time_step=0.004, config=config, rigid_cup=True, lying=True,
                     offset_x=offset)
     lifted = log.t >= 1.6
+    print(f"\nlip moment {lip_moment}, {mass * 1e3:.0f} g at {offset * 1e3:.0f} mm: tilted at most "
+          f"{np.max(log.tilt_deg):.1f} deg, sealed at the end {log.sealed[-1]}, height at the end "
+          f"{log.object_z[-1] * 1e3:.0f} mm")
     if held:
         assert np.all(log.sealed[lifted])
         assert np.all(log.object_z[lifted] > 0.025 + 0.095)

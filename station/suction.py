@@ -7,7 +7,9 @@ cup vacuum builds with first-order dynamics and pulls the sealed object toward
 the cup with force ``vacuum * Δp * A``. The equal and opposite force acts on the
 tool, so the pair is internal to the plant and momentum is conserved. Contact
 between the cup and the object pushes back, so a held object simply rests
-against the cup face; gravity, inertia and contact decide whether it stays.
+against the cup face; gravity, inertia and contact decide whether it stays. Once
+it touches the face, the sealed lip also resists tipping, with a moment of up to
+the pull times the lip radius (the lip peels beyond it).
 
 Everything expensive (signed-distance ray casts against the scene) happens in a
 periodic update; the force output only re-evaluates the stored contact point

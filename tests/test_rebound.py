@@ -41,8 +41,7 @@ def test_a_cylinder_dropped_in_the_drop_bin_loses_its_energy(height_m: float) ->
     """Dropped from 10-30 cm (1.4-2.5 m/s) at tilts of 0-20°, it keeps at most a tenth of
     its energy (on a rigid floor a third of such drops gained energy, up to 70 times)."""
     for tilt_deg in (0.0, 5.0, 10.0, 15.0, 20.0):
-        result = drop(_CYLINDER, height_m=height_m, tilt_deg=tilt_deg,
-                      bin_config=Scenario().drop_bin)
+        result = drop(_CYLINDER, height_m=height_m, tilt_deg=tilt_deg, scenario=Scenario())
         assert result.impact_speed > 1.3
         assert result.energy_ratio < 0.1, (height_m, tilt_deg, result)
 
@@ -52,3 +51,16 @@ def test_the_command_prints_a_table(capsys) -> None:
     out = capsys.readouterr().out
     assert "compliant, 5e+06 Pa" in out
     assert "| 0.10 | 0 |" in out
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--heights", "0"], "positive"), (["--tilts", "95"], "[0, 90)"),
+    (["--time-step", "-0.004"], "positive"), (["missing.yaml"], "missing.yaml")])
+def test_bad_arguments_are_one_line_errors(args, words, capsys) -> None:
+    try:
+        status = main(args)
+    except SystemExit as exit_:  # argparse's own usage error
+        status = exit_.code
+    assert status == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert words in err[-1] and "Traceback" not in "".join(err)

@@ -21,10 +21,10 @@ bin:                              # the tote the objects are picked from
   inner_size: [0.22, 0.30]
   wall_height: 0.10
 
-drop_bin:
+drop_bin:                         # sized for the 14 objects' loose pile (8.4 L)
   pose:
-    translation: [0.0, 0.34, 0.0]
-  inner_size: [0.24, 0.22]
+    translation: [0.0, 0.32, 0.0]
+  inner_size: [0.30, 0.28]
   wall_height: 0.10
 
 clutter:                          # a household mix: 14 objects of six families

@@ -20,10 +20,10 @@ bin:                              # a larger, deeper tote: 20 cylinders pack to 
   inner_size: [0.26, 0.34]
   wall_height: 0.13
 
-drop_bin:
+drop_bin:                         # sized for the 20 cylinders' loose pile (8.4 L)
   pose:
-    translation: [0.0, 0.34, 0.0]
-  inner_size: [0.24, 0.22]
+    translation: [-0.02, 0.33, 0.0]
+  inner_size: [0.30, 0.28]
   wall_height: 0.10
 
 clutter:

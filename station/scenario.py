@@ -30,7 +30,13 @@ from station.bins import BinConfig, check_bin_config, schema_transform
 from station.camera import CameraSection, check_camera_section, tote_floor_in_view
 from station.checks import ConfigProblem, at_least_one, non_negative, one_of, positive
 from station.errors import ScenarioError
-from station.objects import ClutterConfig, check_clutter_config, resolve_mesh_file
+from station.objects import (
+    ClutterConfig,
+    check_clutter_config,
+    packed_volume,
+    resolve_mesh_file,
+    tote_volume,
+)
 from station.replay import ReplayConfig
 from station.sources import DetectorConfig, check_detector_config, detector_weights_path
 from station.suction import SuctionConfig, check_lip_tilt_stability, check_suction_config
@@ -314,13 +320,21 @@ MIN_FLOOR_IN_VIEW = 0.9
 
 def scenario_warnings(scenario: Scenario, *, path: str = "<scenario>") -> list[str]:
     """Valid but likely unintended settings, one line each (``path: key: what``): a
-    camera that sees only part of the tote's floor never picks what lies outside it."""
+    camera that sees only part of the tote's floor never picks what lies outside it, and
+    a drop bin smaller than the clutter's loose bulk overflows (deliveries pile over its
+    rim and slide off: ``missed_drop_bin``)."""
     warnings = []
     seen = tote_floor_in_view(scenario.camera, tote=scenario.bin)
     if seen < MIN_FLOOR_IN_VIEW:
         warnings.append(f"{path}: camera.config.X_PB: the camera sees {seen:.0%} of the "
                         f"tote's floor (expected all of it); objects outside its image are "
                         f"never picked")
+    bulk, holds = packed_volume(scenario.clutter), tote_volume(scenario.drop_bin)
+    if bulk > holds:
+        warnings.append(f"{path}: drop_bin.inner_size: the clutter packs to about "
+                        f"{bulk * 1e3:.1f} L and the drop bin holds {holds * 1e3:.1f} L up to "
+                        f"its rim; late deliveries will pile over it and miss (enlarge "
+                        f"drop_bin.inner_size or wall_height)")
     return warnings
 
 

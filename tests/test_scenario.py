@@ -134,6 +134,18 @@ def test_a_camera_that_sees_part_of_the_tote_is_warned(write_scenario):
     assert 40 <= share < 90
 
 
+def test_a_drop_bin_smaller_than_the_clutter_is_warned(write_scenario):
+    # Twelve of mixed's cylinders (about 6.5 L loose) into the 5.3 L default drop bin.
+    clutter = ("clutter:\n  count: 12\n  radius_range: [0.012, 0.045]\n"
+               "  length_range: [0.030, 0.160]\n")
+    path = write_scenario(clutter)
+    (warning,) = scenario_warnings(load_scenario(path), path=str(path))
+    assert warning.startswith(f"{path}: drop_bin.inner_size: ")
+    assert "6.5 L" in warning and "5.3 L" in warning
+    roomy = write_scenario(clutter + "drop_bin:\n  inner_size: [0.30, 0.28]\n", "roomy.yaml")
+    assert scenario_warnings(load_scenario(roomy), path=str(roomy)) == []
+
+
 def test_validate_defaults_pass():
     validate_scenario(Scenario())
 

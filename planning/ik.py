@@ -391,6 +391,11 @@ class SuctionIk:
         return self._upper.copy()
 
     @property
+    def base_position_W(self) -> np.ndarray:
+        """The arm's first moving joint's origin in the world (m): where it reaches from."""
+        return self._p_WR.copy()
+
+    @property
     def distances(self) -> RobotDistances:
         """The robot's distance query (shared with trajectory checks)."""
         return self._distances

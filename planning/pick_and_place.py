@@ -98,6 +98,8 @@ _VENT_LEAD_S = 0.05
 # A drop spot's pile: the objects in the drop bin whose origin is within this (m) of it,
 # horizontally; piles within _PILE_TIE_M of the lowest count as equal.
 _PILE_RADIUS_M = 0.07
+# How far the tip is raised out of a contact a move starts in (m).
+_RAISE_DISTANCES_M = (0.04, 0.08, 0.12)
 _PILE_TIE_M = 0.01
 # Shifts (m) of the over-the-top carry's first corner toward the arm's base and the drop
 # pose, tried when the arm cannot rise high enough over the lift's end.
@@ -894,13 +896,47 @@ class PickAndPlaceSupervisor(LeafSystem):
         direct = self._move(q_start, q_goal, via=None, ignore=ignore)
         if direct is not None:
             return direct
+        # From a start in contact (the cup on the drop bin's pile after a release, or on
+        # the clutter), straight up out of it first.
+        up = self._raised_out_of_contact(q_start)
+        if up is not None:
+            lifted = self._move(q_start, q_goal, via=[up], ignore=ignore)
+            if lifted is not None:
+                return lifted
         high = self._ik.solve(self._planning_context,
                               p_WS=np.array([over_W[0], over_W[1], self._tote.X_WB.
                                              translation()[2] + self._tote.rim_z + 0.15]),
                               z_W=_DOWN, q_seed=q_goal, check_collisions=True)
         if not high.success:
             return None
-        return self._move(q_start, q_goal, via=[high.q], ignore=ignore)
+        return self._move(q_start, q_goal, via=[q for q in (up, high.q) if q is not None],
+                          ignore=ignore)
+
+    def _raised_out_of_contact(self, q: np.ndarray) -> np.ndarray | None:
+        """When the robot at q touches something (not itself), a collision-free posture
+        with the tip raised out of it, the cup's axis kept: straight up, or (at the edge
+        of the reach) up and back toward the arm's base, the first of _RAISE_DISTANCES_M
+        that has one; else None."""
+        q = np.asarray(q, dtype=float).reshape(-1, 1)
+        still = PiecewisePolynomial.ZeroOrderHold([0.0, 1.0], np.hstack([q, q]))
+        if first_collision(self._plant, self._planning_context, still, robot=self._robot,
+                           samples=2, distances=self._ik.distances) is None:
+            return None
+        X_WT = self._tip_pose(q.ravel())
+        p_WT = X_WT.translation()
+        inward = self._ik.base_position_W - p_WT
+        inward[2] = 0.0
+        inward /= max(float(np.linalg.norm(inward)), 1e-9)
+        up = -_DOWN
+        for direction in (up, (up + inward) / math.sqrt(2.0)):
+            for distance in _RAISE_DISTANCES_M:
+                raised = self._ik.solve(self._planning_context,
+                                        p_WS=p_WT + distance * direction,
+                                        z_W=X_WT.rotation().matrix()[:, 2], q_seed=q.ravel(),
+                                        check_collisions=True)
+                if raised.success:
+                    return raised.q
+        return None
 
     def _move(self, q_start: np.ndarray, q_goal: np.ndarray, *, via: list | None,
               ignore: tuple | None, attached: Sequence[Attached] = ()) -> SmoothMove | None:
@@ -943,7 +979,8 @@ class PickAndPlaceSupervisor(LeafSystem):
         return first_collision(self._plant, self._planning_context, trajectory,
                                robot=self._robot, samples=samples, ignore_bodies=ignore,
                                attached=attached, distances=self._ik.distances,
-                               allow_start_contacts=bool(attached)) is not None
+                               allow_start_contacts=bool(attached),
+                               leave_start_contacts=True) is not None
 
     def _plan_lift(self, context: Context, plan: _Plan, t: float
                    ) -> PiecewisePolynomial | None:

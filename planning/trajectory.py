@@ -692,6 +692,11 @@ def max_rates(trajectory: PiecewisePolynomial) -> tuple[np.ndarray, np.ndarray]:
     return peak_v, peak_a
 
 
+# How much deeper a start contact may get while a move leaves it (m): the planning
+# model's signed distances move by a fraction of a millimetre between samples.
+LEAVE_TOLERANCE_M = 0.001
+
+
 @dataclass(frozen=True)
 class Attached:
     """A body that moves with the robot (a held object): at X_FB in the robot's frame F."""
@@ -707,7 +712,8 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
                     attached: Sequence[Attached] = (),
                     distances: RobotDistances | None = None,
                     window: tuple[float, float] | None = None,
-                    allow_start_contacts: bool = False) -> float | None:
+                    allow_start_contacts: bool = False,
+                    leave_start_contacts: bool = False) -> float | None:
     """The first of ``samples`` evenly spaced times at which the robot is in collision
     (over the whole trajectory, or over the ``window`` (start, end) of its times).
 
@@ -721,6 +727,11 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
     reuse (its list of pairs is made once). ``allow_start_contacts``: an attached
     body's contacts at the first sample (a neighbour leaning on the held object as it
     leaves the clutter) are not counted, there or later; every other pair still is.
+    ``leave_start_contacts``: the robot's own contacts with the world at the first
+    sample (the cup resting on the drop bin's pile after a release, or on the clutter
+    after a failed seal) are not counted while they get no deeper than they started
+    (within LEAVE_TOLERANCE_M) and until they first clear: a move may leave a contact
+    it starts in, not push into it. Self-contacts always count.
     """
     distances = distances or RobotDistances(plant, robot)
     ignore = collision_geometries(plant, ignore_bodies)
@@ -729,9 +740,11 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
     X_saved = [plant.GetFreeBodyPose(plant_context, a.body) for a in attached]
     max_distance = max(min_distance, SELF_MIN_DISTANCE_M)
     allowed: set[frozenset] = set()
+    leaving: dict[frozenset, float] = {}  # start contacts being left: their start distance
     try:
         span = window or (trajectory.start_time(), trajectory.end_time())
         for k, t in enumerate(np.linspace(span[0], span[1], max(samples, 2))):
+            touching: set[frozenset] = set()
             plant.SetPositions(plant_context, robot, trajectory.value(t).ravel())
             for item in attached:
                 plant.SetFreeBodyPose(plant_context, item.body,
@@ -746,7 +759,14 @@ def first_collision(plant: MultibodyPlant, plant_context: Context, trajectory: T
                 if allow_start_contacts and ends & held and (k == 0 or ends in allowed):
                     allowed.add(ends)
                     continue
+                if leave_start_contacts and not is_self and not ends & held:
+                    if k == 0:
+                        leaving[ends] = pair.distance
+                    if ends in leaving and pair.distance >= leaving[ends] - LEAVE_TOLERANCE_M:
+                        touching.add(ends)
+                        continue
                 return float(t)
+            leaving = {ends: d for ends, d in leaving.items() if ends in touching}
     finally:
         plant.SetPositions(plant_context, robot, q_saved)
         for item, X_WB in zip(attached, X_saved, strict=True):

@@ -915,6 +915,44 @@ def test_the_next_carry_goes_to_the_spot_over_the_lowest_pile(rig):
     assert supervisor._next_drop_spot(context, plan, held=held) == 0
 
 
+def test_the_arm_leaves_a_pile_that_grew_into_the_cup_upward(rig):
+    # After a release the last delivery stands under drop spot 0 with its top 15 mm
+    # inside the cup: every move from there starts in contact. The next pick rises
+    # out of it first, where it used to be refused as unreachable.
+    _, station = rig
+    supervisor, context = _make(rig)
+    plant, robot = station.plant(), station.handles.robot
+    q_drop = supervisor.drop_q(0)
+    tip = _tip(rig, q_drop)
+    spec0 = station.handles.cylinders[0]
+    poses, top = _standing_scene(rig)
+    tote_centre = poses[int(station.handles.cylinder_bodies[0].index())].translation()
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [
+        [tip[0], tip[1], tip[2] + 0.015 - spec0.length / 2], list(tote_centre)]))
+    supervisor._sync_planning_context(context, supervisor.body_poses_input_port().Eval(context))
+    up = supervisor._raised_out_of_contact(q_drop)
+    assert up is not None
+    raised = _tip(rig, up)  # Up, and (at the edge of the reach) back toward the base.
+    assert raised[2] >= tip[2] + 0.025
+    base = supervisor._ik.base_position_W
+    assert np.linalg.norm(raised[:2] - base[:2]) <= np.linalg.norm(tip[:2] - base[:2]) + 1e-3
+    top = SuctionCandidate(p_W=tote_centre + [0, 0, spec0.length / 2], n_W=[0, 0, 1],
+                           score=1.0)
+    picked = supervisor._plan_pick(top, q_drop)
+    assert picked is not None
+    approach = picked[0].trajectory
+    heights = [_tip(rig, approach.value(t).ravel())[2]
+               for t in np.linspace(0, approach.end_time() * 0.1, 5)]
+    assert heights[-1] > heights[0]  # It rises first.
+    assert first_collision(plant, supervisor._planning_context, approach, robot=robot,
+                           samples=100, leave_start_contacts=True) is None
+    # Clear of the pile, no raise is asked for.
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [
+        [2.0, 2.0, 0.5], list(tote_centre)]))
+    supervisor._sync_planning_context(context, supervisor.body_poses_input_port().Eval(context))
+    assert supervisor._raised_out_of_contact(q_drop) is None
+
+
 def _no_seal_at(supervisor, context, candidate) -> str:
     """Offers one candidate until the supervisor has logged another attempt; its outcome."""
     before = len(supervisor.attempts(context))

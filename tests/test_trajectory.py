@@ -301,6 +301,34 @@ def test_first_collision_ignores_the_target_and_restores_the_context(scene):
         scene.plant.SetFreeBodyPose(scene.plant_context, target, RigidTransform([2.0, 2.0, 0.5]))
 
 
+def test_a_move_may_leave_a_contact_it_starts_in_but_not_push_into_it(scene):
+    # A cylinder standing under the cup, its top 15 mm above the tip: the arm
+    # parked over a pile that grew into the cup after a release.
+    target, top = scene.cylinders[0], 0.09
+    scene.plant.SetFreeBodyPose(scene.plant_context, target,
+                                RigidTransform([0.30, 0.0, top - scene.specs[0].length / 2]))
+    try:
+        pressed = scene.solve([0.30, 0.0, top - 0.015], ignore_bodies=[target])
+        up = plan_joint_move(pressed, scene.solve([0.30, 0.0, top + 0.08]), limits=LIMITS)
+        deeper = plan_joint_move(pressed, scene.solve([0.30, 0.0, top - 0.03],
+                                                      ignore_bodies=[target]), limits=LIMITS)
+        away_and_back = plan_joint_move(pressed, scene.solve([0.30, 0.0, top - 0.012],
+                                                             ignore_bodies=[target]),
+                                        limits=LIMITS, via=[scene.solve([0.30, 0.0, top + 0.06])])
+
+        def hit(move, leave):
+            return first_collision(scene.plant, scene.plant_context, move, robot=scene.robot,
+                                   samples=40, leave_start_contacts=leave)
+
+        assert hit(up, leave=False) == 0.0  # In contact at the first sample.
+        assert hit(up, leave=True) is None
+        assert hit(deeper, leave=True) is not None  # Pushing further in is a collision.
+        t = hit(away_and_back, leave=True)  # Once clear, touching again is a collision.
+        assert t is not None and t > away_and_back.end_time() / 2
+    finally:
+        scene.plant.SetFreeBodyPose(scene.plant_context, target, RigidTransform([2.0, 2.0, 0.5]))
+
+
 def test_first_collision_carries_an_attached_object_along(scene):
     inside = scene.solve([0.30, 0.0, 0.17])
     outside = scene.solve([0.30, 0.26, 0.17])  # over the tote's +y wall, as high

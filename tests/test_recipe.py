@@ -1,0 +1,90 @@
+"""The recipe is the model card's commands, runs them in order and stops at a failure."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from station.datagen import recipe
+from tests.conftest import REPO
+
+CARD = REPO / "perception" / "weights" / "README.md"
+
+
+def _card_commands(module: str) -> list[list[str]]:
+    """The model card's ``python -m MODULE ...`` lines (continuations joined), as argv."""
+    text = CARD.read_text().replace("\\\n", " ")
+    lines = re.findall(rf"^\s*python -m {re.escape(module)} (.*)$", text, flags=re.M)
+    return [shlex.split(line) for line in lines]
+
+
+def test_the_recipe_makes_the_sets_the_model_card_lists():
+    runs = recipe.commands(Path("data"), part="all", workers=2, train=None, seed=0)
+    made = {tuple(argv) for _, argv in runs}
+    listed = [argv for argv in _card_commands("station.datagen.dataset") if "$f" not in argv]
+    assert len(listed) >= 10
+    for argv in listed:
+        assert tuple(argv) in made, shlex.join(argv)
+    # The card's loop over the six household families, one set each.
+    text = CARD.read_text()
+    loop = re.search(r"for f in ([a-z ]+); do", text).group(1).split()
+    names = [step.name for step in recipe.HELD_OUT_SETS]
+    assert [f"family_{f}" for f in loop] == [n for n in names if n != "family_mesh"
+                                             and n.startswith("family_")]
+    assert len(made) == len(runs) == len(recipe.TRAINING_SETS) + len(recipe.HELD_OUT_SETS)
+
+
+def test_the_recipe_trains_as_the_model_card_does():
+    (card,) = [argv for argv in _card_commands("perception.train")
+               if "perception/weights/rgbpoints.pt" in argv]
+    ours = recipe.train_argv(Path("data"), "perception/weights/rgbpoints.pt", seed=0, workers=2)
+
+    def options(argv):
+        data_end = next(i for i, a in enumerate(argv[1:], 1) if a.startswith("--"))
+        pairs = dict(zip(argv[data_end::2], argv[data_end + 1::2], strict=True))
+        return argv[1:data_end], pairs
+
+    assert options(ours) == options(card)
+
+
+def test_runs_each_step_in_order_and_stops_at_a_failure(monkeypatch, tmp_path, capsys):
+    calls = []
+
+    def fake_dataset(argv):
+        calls.append(("dataset", argv[argv.index("--out") + 1]))
+        return 1 if argv[argv.index("--out") + 1].endswith("v2_mixed") else 0
+
+    def fake_train(argv):
+        calls.append(("train", argv[argv.index("--out") + 1]))
+        return 0
+
+    monkeypatch.setattr(recipe, "_entry", lambda module: fake_train
+                        if module == "perception.train" else fake_dataset)
+    assert recipe.main(["--data", str(tmp_path), "--part", "train", "--train", "w.pt"]) == 1
+    assert [name for _, name in calls] == [str(tmp_path / s.name)
+                                           for s in recipe.TRAINING_SETS[:5]]
+    assert "step 5 of 9 failed" in capsys.readouterr().err
+    calls.clear()
+    monkeypatch.setattr(recipe, "_entry", lambda module: fake_train
+                        if module == "perception.train" else (lambda argv: 0))
+    assert recipe.main(["--data", str(tmp_path), "--part", "train", "--train", "w.pt"]) == 0
+    assert calls == [("train", "w.pt")]
+
+
+def test_dry_run_prints_and_runs_nothing(monkeypatch, capsys):
+    monkeypatch.setattr(recipe, "_entry", lambda module: pytest.fail("ran a step"))
+    assert recipe.main(["--dry-run", "--part", "held-out"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == len(recipe.HELD_OUT_SETS)
+    assert out[0].startswith("[1/8] python -m station.datagen.dataset --scenario")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--workers", "0"], "--workers"),
+    (["--part", "held-out", "--train", "w.pt"], "--train"),
+])
+def test_bad_arguments_are_one_line(args, says, capsys):
+    assert recipe.main([*args, "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and says in err and err.count("\n") == 1

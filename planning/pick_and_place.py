@@ -98,9 +98,10 @@ _VENT_LEAD_S = 0.05
 # A drop spot's pile: the objects in the drop bin whose origin is within this (m) of it,
 # horizontally; piles within _PILE_TIE_M of the lowest count as equal.
 _PILE_RADIUS_M = 0.07
-# How far the tip is raised out of a contact a move starts in (m).
-_RAISE_DISTANCES_M = (0.04, 0.08, 0.12)
 _PILE_TIE_M = 0.01
+# How far the tip is raised out of a contact a move starts in (m), first straight up,
+# then up and back toward the base.
+_RAISE_DISTANCES_M = (0.04, 0.08, 0.12)
 # Shifts (m) of the over-the-top carry's first corner toward the arm's base and the drop
 # pose, tried when the arm cannot rise high enough over the lift's end.
 _OVER_SHIFTS_M = (0.04, 0.08)
@@ -897,7 +898,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         if direct is not None:
             return direct
         # From a start in contact (the cup on the drop bin's pile after a release, or on
-        # the clutter), straight up out of it first.
+        # the clutter), rise out of it first.
         up = self._raised_out_of_contact(q_start)
         if up is not None:
             lifted = self._move(q_start, q_goal, via=[up], ignore=ignore)

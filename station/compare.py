@@ -51,10 +51,12 @@ class EpisodeCounts:
 class Side:
     """The episodes of one side, by seed, and where they came from."""
 
-    label: str
+    role: str  # "baseline" or "candidate"
     episodes: dict[int, EpisodeCounts]
     scenarios: list[str]
     sources: list[str]
+    folders: list[str]  # each run's folder name
+    label: str = ""  # a short name for reports (see label_sides)
 
 
 def episode_counts(row: dict, *, path: str) -> EpisodeCounts:
@@ -64,7 +66,7 @@ def episode_counts(row: dict, *, path: str) -> EpisodeCounts:
         attempts = sum(n for outcome, n in outcomes.items() if outcome != "no_candidate")
         return EpisodeCounts(attempts=int(attempts), successes=int(outcomes.get("success", 0)),
                              objects=int(row["objects"]), delivered=int(row["picked"]))
-    except (KeyError, TypeError, AttributeError) as error:
+    except (KeyError, TypeError, AttributeError, ValueError) as error:
         raise CompareError(f"expected per_episode rows with outcomes, objects and picked "
                            f"(a station.benchmark output), got a row without {error}",
                            path=path, key="per_episode") from None
@@ -85,9 +87,9 @@ def _benchmark_file(spec: str) -> tuple[Path, str | None]:
     return file, source
 
 
-def load_side(specs: list[str], *, label: str) -> Side:
+def load_side(specs: list[str], *, role: str) -> Side:
     """Pools the episodes of every ``PATH[:SOURCE]``; a seed may appear only once."""
-    side = Side(label=label, episodes={}, scenarios=[], sources=[])
+    side = Side(role=role, episodes={}, scenarios=[], sources=[], folders=[], label=role)
     for spec in specs:
         file, source = _benchmark_file(spec)
         try:
@@ -120,12 +122,23 @@ def load_side(specs: list[str], *, label: str) -> Side:
                 raise CompareError("expected every per_episode row to have an integer seed",
                                    path=str(file), key="per_episode")
             if seed in side.episodes:
-                raise CompareError(f"expected each seed once on the {label} side, but seed "
+                raise CompareError(f"expected each seed once on the {role} side, but seed "
                                    f"{seed} is in two of its runs", path=str(file))
             side.episodes[seed] = episode_counts(row, path=str(file))
         side.scenarios.append(str(report.get("scenario")))
         side.sources.append(str(report.get("source")))
+        side.folders.append(file.parent.name)
     return side
+
+
+def label_sides(baseline: Side, candidate: Side) -> None:
+    """Names each side by its sources where those differ, else by its runs' folders."""
+    def names(values: list[str]) -> str:
+        return " + ".join(dict.fromkeys(values))
+
+    by_source = names(baseline.sources) != names(candidate.sources)
+    for side in (baseline, candidate):
+        side.label = names(side.sources if by_source else side.folders)
 
 
 def _rates(attempts: np.ndarray, successes: np.ndarray) -> np.ndarray:
@@ -303,29 +316,6 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def side_labels(baseline: list[str], candidate: list[str]) -> tuple[str, str]:
-    """Short names of the two sides: their sources where those differ, else the runs'
-    folder names."""
-    def names(specs: list[str], *, folders: bool) -> str:
-        found = []
-        for spec in specs:
-            file, source = _benchmark_file(spec)
-            found.append(file.parent.name if folders else source or _file_source(file))
-        return " + ".join(dict.fromkeys(found))
-
-    by_source = names(baseline, folders=False), names(candidate, folders=False)
-    if by_source[0] != by_source[1]:
-        return by_source
-    return names(baseline, folders=True), names(candidate, folders=True)
-
-
-def _file_source(file: Path) -> str:
-    try:
-        return str(json.loads(file.read_text()).get("source") or file.parent.name)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        return file.parent.name  # load_side reports the file's problem.
-
-
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
@@ -335,9 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.margin is not None and not -1 < args.margin < 1:
         raise CompareError(f"expected --margin as a fraction in (-1, 1), e.g. 0.05 for 5 "
                            f"points, got {args.margin}", key="--margin")
-    labels = side_labels(args.baseline, args.candidate)
-    baseline = load_side(args.baseline, label=labels[0])
-    candidate = load_side(args.candidate, label=labels[1])
+    baseline = load_side(args.baseline, role="baseline")
+    candidate = load_side(args.candidate, role="candidate")
+    label_sides(baseline, candidate)
     result = compare(baseline, candidate, resamples=args.resamples, seed=args.seed,
                      margin=args.margin)
     text = markdown(result)

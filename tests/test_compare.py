@@ -26,8 +26,8 @@ def test_pooled_figures_and_the_lead_of_the_paired_seeds(tmp_path):
     base = _run(tmp_path / "a", [(0, 8, 2, 10, 8), (1, 9, 1, 10, 9), (2, 5, 5, 10, 5)],
                 source="heuristic")
     cand = _run(tmp_path / "b", [(1, 10, 0, 10, 10), (2, 6, 2, 10, 6), (7, 1, 0, 1, 1)])
-    result = compare.compare(compare.load_side([base], label="h"),
-                             compare.load_side([cand], label="u"), resamples=2000)
+    result = compare.compare(compare.load_side([base], role="baseline"),
+                             compare.load_side([cand], role="candidate"), resamples=2000)
     assert result["seeds"] == [1, 2]  # Seed 0 and seed 7 were run by one side only.
     assert result["unpaired_seeds"] == {"baseline": [0], "candidate": [7]}
     # Empty captures are not attempts: 14 of 20 against 16 of 18.
@@ -46,14 +46,14 @@ def test_pooled_figures_and_the_lead_of_the_paired_seeds(tmp_path):
 def test_identical_sides_lead_by_nothing_and_the_bootstrap_is_seeded(tmp_path):
     rows = [(s, 5 + s % 3, 2, 8, 5 + s % 3) for s in range(10)]
     a, b = _run(tmp_path / "a", rows), _run(tmp_path / "b", rows)
-    result = compare.compare(compare.load_side([a], label="a"),
-                             compare.load_side([b], label="b"), margin=0.0)
+    result = compare.compare(compare.load_side([a], role="baseline"),
+                             compare.load_side([b], role="candidate"), margin=0.0)
     assert result["lead"] == 0 and result["lead_ci95"] == [0.0, 0.0]
     assert result["seeds_level"] == 10 and result["margin_verdict"] == "met at 95%"
     uneven = [(s, 9 if s % 2 else 2, 1 if s % 2 else 8, 10, 5) for s in range(10)]
     c = _run(tmp_path / "c", uneven)
-    first, again = (compare.compare(compare.load_side([a], label="a"),
-                                    compare.load_side([c], label="c"), seed=3)
+    first, again = (compare.compare(compare.load_side([a], role="baseline"),
+                                    compare.load_side([c], role="candidate"), seed=3)
                     for _ in range(2))
     assert first["lead_ci95"] == again["lead_ci95"]
     assert first["lead_ci95"][1] - first["lead_ci95"][0] > 0.1  # Seeds that differ: wide.
@@ -66,8 +66,8 @@ def test_margin_verdicts(tmp_path):
                                   for s in range(20)])
 
     def verdict(candidate, margin):
-        return compare.compare(compare.load_side([base], label="a"),
-                               compare.load_side([candidate], label="b"),
+        return compare.compare(compare.load_side([base], role="baseline"),
+                               compare.load_side([candidate], role="candidate"),
                                margin=margin)["margin_verdict"]
 
     assert verdict(clear, 0.05) == "met at 95%"  # 20 points on every seed.
@@ -78,10 +78,10 @@ def test_margin_verdicts(tmp_path):
 def test_pooled_runs_and_a_seed_twice(tmp_path):
     first = _run(tmp_path / "a0", [(0, 8, 2, 10, 8), (1, 7, 3, 10, 7)])
     second = _run(tmp_path / "a1", [(2, 6, 4, 10, 6)])
-    side = compare.load_side([first, second], label="a")
+    side = compare.load_side([first, second], role="baseline")
     assert sorted(side.episodes) == [0, 1, 2]
     with pytest.raises(compare.CompareError, match="seed 0 is in two"):
-        compare.load_side([first, first], label="a")
+        compare.load_side([first, first], role="baseline")
 
 
 def test_the_cli_on_real_benchmark_outputs_of_several_sources(monkeypatch, tmp_path, capsys):
@@ -112,6 +112,7 @@ def test_the_cli_on_real_benchmark_outputs_of_several_sources(monkeypatch, tmp_p
     (["--baseline", "{b}:heuristic", "--candidate", "{b}"], "but this run is of 'unet'"),
     (["--baseline", "{other}", "--candidate", "{b}"], "seeds that both sides ran"),
     (["--baseline", "{bad}", "--candidate", "{b}"], "expected a benchmark JSON"),
+    (["--baseline", "{nonint}", "--candidate", "{b}"], "per_episode"),
     (["--baseline", "{b}", "--candidate", "{b}", "--margin", "5"], "--margin"),
     (["--baseline", "{b}", "--candidate", "{b}", "--resamples", "3"], "--resamples"),
     (["--baseline", "{b}", "--candidate", "{b}", "--out", "{afile}"], "--out"),
@@ -125,10 +126,14 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, says):
         {"by_source": {"unet": {}, "heuristic": {}}}))
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
+    nonint = tmp_path / "nonint"
+    nonint.mkdir()
+    (nonint / "benchmark.json").write_text(json.dumps({"source": "unet", "per_episode": [
+        {"seed": 0, "picked": "many", "objects": 2, "outcomes": {"success": 1}}]}))
     afile = tmp_path / "afile"
     afile.write_text("keep")
     paths = {"missing": str(tmp_path / "none"), "b": b, "both": str(both), "other": other,
-             "bad": str(bad), "afile": str(afile)}
+             "bad": str(bad), "afile": str(afile), "nonint": str(nonint)}
     assert compare.main([a.format(**paths) for a in args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and says in err

@@ -49,6 +49,7 @@ def test_the_recipe_trains_as_the_model_card_does():
 
 
 def test_runs_each_step_in_order_and_stops_at_a_failure(monkeypatch, tmp_path, capsys):
+    monkeypatch.chdir(REPO)
     calls = []
 
     def fake_dataset(argv):
@@ -78,6 +79,14 @@ def test_dry_run_prints_and_runs_nothing(monkeypatch, capsys):
     out = capsys.readouterr().out.splitlines()
     assert len(out) == len(recipe.HELD_OUT_SETS)
     assert out[0].startswith("[1/8] python -m station.datagen.dataset --scenario")
+
+
+def test_run_outside_the_repository_is_one_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(recipe, "_entry", lambda module: pytest.fail("ran a step"))
+    assert recipe.main(["--part", "train"]) == 2
+    err = capsys.readouterr().err
+    assert "repository root" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("args, says", [

@@ -120,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
                         "training sets)", key="--train")
     runs = commands(Path(args.data), part=args.part, workers=args.workers, train=args.train,
                     seed=args.seed)
+    missing = sorted({s.scenario for s in steps_of(args.part) if not Path(s.scenario).is_file()})
+    if missing and not args.dry_run:
+        raise UserError(f"expected to run from the repository root (the recipe's scenarios are "
+                        f"relative to it), but {missing[0]} is not here", path=missing[0])
     for k, (module, run_argv) in enumerate(runs, start=1):
         line = f"python -m {module} {shlex.join(run_argv)}"
         print(f"[{k}/{len(runs)}] {line}", file=sys.stderr if not args.dry_run else sys.stdout,

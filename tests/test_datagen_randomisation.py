@@ -148,3 +148,19 @@ def test_degradation_is_deterministic_and_sometimes_clean():
     c = degrade_depth(depth, truth=depth, rgb=rgb, K=K, rng=np.random.default_rng(5),
                       artifacts=clean)
     np.testing.assert_array_equal(c, depth)
+
+
+def test_holes_away_from_an_edit_do_not_depend_on_it():
+    # A second block in one corner (an edit far from the rest, as a drop bin seen in a
+    # tilted view) adds edges and shadows there; the blobs, patches and quantum drawn
+    # after the shadows must stay where they were everywhere else.
+    depth, rgb = _plane_with_a_block(False)
+    edited = depth.copy()
+    edited[5:25, 5:25] = 0.6
+    artifacts = _only(shadow_px_per_cm=(1.0, 2.0), blobs=(3, 6), quantum_m=(0.0, 0.001))
+    for seed in range(5):
+        a = degrade_depth(depth, truth=depth, rgb=rgb, K=K, rng=np.random.default_rng(seed),
+                          artifacts=artifacts)
+        b = degrade_depth(edited, truth=edited, rgb=rgb, K=K, rng=np.random.default_rng(seed),
+                          artifacts=artifacts)
+        np.testing.assert_array_equal(a[40:, 40:], b[40:, 40:])

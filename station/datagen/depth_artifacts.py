@@ -15,7 +15,9 @@ all of these):
 - **quantisation** of the depth to the camera's depth unit.
 
 Each scene draws its own strengths (and some scenes stay clean), from one
-``numpy.random.Generator``: a scene is a function of its seed.
+``numpy.random.Generator``: a scene is a function of its seed. The number of draws
+does not depend on the image's content, so a scene edit that changes some pixels (an
+object or bin outside the tote) leaves the holes drawn elsewhere as they were.
 """
 
 from dataclasses import dataclass
@@ -71,6 +73,7 @@ def _shadows(depth: np.ndarray, px_per_cm: float, rng: np.random.Generator) -> n
     whose width grows with the jump, as a stereo or structured-light camera's shadow."""
     holes = np.zeros(depth.shape, dtype=bool)
     if px_per_cm <= 0:
+        rng.uniform(0.6, 1.2, depth.shape)  # the same draws as with shadows (see below)
         return holes
     jump = np.zeros_like(depth)
     jump[:, :-1] = depth[:, :-1] - depth[:, 1:]  # > 0: the right neighbour is nearer
@@ -78,7 +81,11 @@ def _shadows(depth: np.ndarray, px_per_cm: float, rng: np.random.Generator) -> n
     both[:, :-1] = (depth[:, :-1] > 0) & (depth[:, 1:] > 0)
     rows, cols = np.nonzero(both & (jump > 0.01))
     widths = np.minimum((jump[rows, cols] * 100 * px_per_cm).astype(int), 25)
-    widths = (widths * rng.uniform(0.6, 1.2, len(widths))).astype(int)
+    # One factor per pixel of the image, not per edge pixel: the draws that follow (blobs,
+    # quantum) must not depend on how many edges the scene has, or a change far from the
+    # tote (a larger drop bin in a tilted view) would reshuffle every hole after it.
+    factors = rng.uniform(0.6, 1.2, depth.shape)
+    widths = (widths * factors[rows, cols]).astype(int)
     for r, c, width in zip(rows, cols, widths, strict=True):
         if width > 0:
             holes[r, max(c - width + 1, 0):c + 1] = True

@@ -34,9 +34,11 @@ at t = 0, at rest at both ends; their ``derivative()`` is exact, and the
 limits are checked on the polynomial coefficients, not on samples.
 """
 
+import contextlib
+import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -377,7 +379,8 @@ def retime_toppra_marking(path: PiecewisePolynomial, limits: JointLimits, *,
     toppra = Toppra(path, _toppra_plant(path.rows()), gridpoints)
     toppra.AddJointVelocityLimit(-limits.velocity, limits.velocity)
     toppra.AddJointAccelerationLimit(-limits.acceleration, limits.acceleration)
-    s_of_t = toppra.SolvePathParameterization()
+    with _quiet_toppra_failure():
+        s_of_t = toppra.SolvePathParameterization()
     if s_of_t is None:
         return None
     times = np.asarray(s_of_t.get_segment_times())
@@ -436,6 +439,28 @@ def blend_into_line(path: PiecewisePolynomial, s_blend: float, q_goal: np.ndarra
 
 
 _TOPPRA_PLANTS: dict[int, MultibodyPlant] = {}
+
+
+class _ToppraFailureFilter(logging.Filter):
+    """Drops Drake's log line for a Toppra solve that finds no parameterisation."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Toppra failed")
+
+
+@contextlib.contextmanager
+def _quiet_toppra_failure() -> Iterator[None]:
+    """Within it, Drake does not log a Toppra solve that fails: every caller here expects
+    that (it returns None, and the planner times the move another way), so an
+    ``ERROR:drake:`` line on the user's terminal would report a handled case as a fault.
+    Drake's other messages pass."""
+    logger = logging.getLogger("drake")
+    quiet = _ToppraFailureFilter()
+    logger.addFilter(quiet)
+    try:
+        yield
+    finally:
+        logger.removeFilter(quiet)
 
 
 def _toppra_plant(joints: int) -> MultibodyPlant:

@@ -1,6 +1,9 @@
 """Joint moves, straight tip lines and collision checks of trajectories."""
 
+import json
+import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -406,3 +409,25 @@ def test_blend_into_line_needs_a_knot_and_a_fraction(scene):
         blend_into_line(path, 0.3, np.ones(6), join=0.5)
     with pytest.raises(ValueError, match="join"):
         blend_into_line(path, 0.5, np.ones(6), join=1.0)
+
+
+def _station_path_toppra_cannot_time() -> tuple[PiecewisePolynomial, dict]:
+    """A blended lift-into-carry path the station planned (tilted_camera, seed 0) on
+    which Toppra finds no parameterisation with grid points on both sides of each knot."""
+    case = json.loads((Path(__file__).parent / "fixtures" / "toppra_failure.json").read_text())
+    path = PiecewisePolynomial.CubicHermite(np.array(case["knots"]), np.array(case["values"]),
+                                            np.array(case["derivatives"]))
+    return path, {"grid": case["grid"], "marks": case["marks"]}
+
+
+def test_a_toppra_solve_that_fails_returns_none_without_logging_an_error(caplog):
+    path, settings = _station_path_toppra_cannot_time()
+    with caplog.at_level(logging.DEBUG, logger="drake"):
+        assert retime_toppra_marking(path, LIMITS, both_sides=True, **settings) is None
+        assert retime_toppra_marking(path, LIMITS, **settings) is None  # without them too
+    assert not [r for r in caplog.records if r.name == "drake"]
+    # Only for the solve: Drake's logger passes its messages again after it.
+    with caplog.at_level(logging.DEBUG, logger="drake"):
+        logging.getLogger("drake").error("Toppra failed (a message from elsewhere)")
+    assert [r.getMessage() for r in caplog.records if r.name == "drake"] == [
+        "Toppra failed (a message from elsewhere)"]

@@ -118,13 +118,23 @@ class SuctionConfig:
             closed-loop attempt success was level on household seeds 0-39 and
             lower on mixed (README "The pull on light objects"). Valid: None or
             > 0.
+        max_pull_in_speed: If set, until a sealed object has first touched the
+            cup face the pull on it never closes it on the cup faster than this
+            (m/s; e.g. 0.3): each plant step the pull is at most the object's
+            mass times (this speed - its closing speed) / the step. It binds on
+            light objects, which the full pull would give a metre per second or
+            more in one 4 ms step, and barely on heavy ones (a 200 g object
+            reaches 0.7 m/s over a 3 mm pull-in). Needs a discrete plant and
+            body_spatial_velocities. None (default): no limit. Valid: None or > 0.
         max_pull_acceleration: If set, once the object has touched the face the
             pull on it is at most its mass times this (m/s²; e.g. 300, which
             binds below 63 g for the 20 mm cup at 60 kPa): at a 4 ms step the
             plant's contact solver (SAP) cannot hold a light body against many
             hundred times its weight, and 18.8 N on a 17 g box passes through
             the cup. None (default): no limit. Valid: None or > 0, and >=
-            max_pull_in_acceleration when both are set.
+            max_pull_in_acceleration when both are set. The lip moment's cap
+            (below) is the unlimited pull's: the limit stands in for what the
+            contact solver cannot hold, not for less vacuum.
         lip_tilt_frequency_hz: If set, once a sealed object has touched the cup
             face the lip carries a moment: a rotational spring-damper between
             the cup and the object that turns the sealed surface's normal (as
@@ -154,6 +164,7 @@ class SuctionConfig:
     max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
     max_pull_in_acceleration: float | None = None
+    max_pull_in_speed: float | None = None
     max_pull_acceleration: float | None = None
     lip_tilt_frequency_hz: float | None = 20.0
     lip_tilt_damping_ratio: float = 0.7
@@ -215,6 +226,19 @@ class _Hit:
     n_W: np.ndarray
     body_index: int
     on_mesh: bool = False
+
+
+@dataclass(frozen=True)
+class _Pull:
+    """The pull on the target now: the force applied (N, after any limit), the
+    unlimited pull (N, what the vacuum gives; the lip moment's cap scales with it), the
+    gap (m), the pull's point on the target and the cup axis (world)."""
+
+    force: float
+    physical: float
+    gap: float
+    p_WBq: np.ndarray
+    z_W: np.ndarray
 
 
 @dataclass
@@ -594,6 +618,10 @@ class SuctionGripper(LeafSystem):
         self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
         if config.lip_tilt_frequency_hz is not None and plant.time_step() > 0.0:
             check_lip_tilt_stability(config, plant.time_step())
+        self._time_step = plant.time_step()
+        if config.max_pull_in_speed is not None and not self._time_step > 0.0:
+            raise ValueError("SuctionGripper: max_pull_in_speed needs a discrete plant "
+                             "(time_step > 0)")
 
         if object_bodies is None:
             tool_instance = self._tool_body.model_instance()
@@ -814,21 +842,46 @@ class SuctionGripper(LeafSystem):
         z_W = X_WT.rotation().matrix()[:, 2]
         return float((p_WQ - X_WT.translation()) @ z_W), z_W
 
-    def _pull(self, context: Context) -> tuple[float, float, np.ndarray, np.ndarray] | None:
-        """Returns (force magnitude, gap, p_WBq, z_W) for the stored target, or None."""
+    def _pull(self, context: Context) -> _Pull | None:
+        """The pull on the stored target (None without one)."""
         memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
         if memory.body_index is None:
             return None
+        cfg = self._config
         vacuum = float(context.get_discrete_state(self._vacuum_index).GetAtIndex(0))
         poses = self._poses_port.Eval(context)
         p_WBq = poses[memory.body_index].multiply(np.array(memory.p_BoBq_B))
         gap, z_W = self._gap(poses, p_WBq)
-        magnitude = vacuum * self._max_force * _distance_factor(gap, self._config.seal_distance)
-        limit = (self._config.max_pull_acceleration if memory.touched
-                 else self._config.max_pull_in_acceleration)
+        physical = vacuum * self._max_force * _distance_factor(gap, cfg.seal_distance)
+        magnitude = physical
+        mass = self._masses[memory.body_index]
+        limit = cfg.max_pull_acceleration if memory.touched else cfg.max_pull_in_acceleration
         if limit is not None:
-            magnitude = min(magnitude, self._masses[memory.body_index] * limit)
-        return magnitude, gap, p_WBq, z_W
+            magnitude = min(magnitude, mass * limit)
+        if cfg.max_pull_in_speed is not None and not memory.touched and magnitude > 0.0:
+            closing = self._closing_speed(context, memory.body_index, p_WBq, z_W)
+            magnitude = min(magnitude, max(mass * (cfg.max_pull_in_speed - closing)
+                                           / self._time_step, 0.0))
+        return _Pull(magnitude, physical, gap, p_WBq, z_W)
+
+    def _closing_speed(self, context: Context, body_index: int, p_WQ: np.ndarray,
+                       z_W: np.ndarray) -> float:
+        """How fast (m/s) the body's point at p_WQ approaches the cup along its axis,
+        relative to the cup (> 0 while it is drawn in)."""
+        if not self._velocities_port.HasValue(context):
+            raise RuntimeError(
+                "SuctionGripper: max_pull_in_speed is set, so body_spatial_velocities must be "
+                "connected (plant.get_body_spatial_velocities_output_port())")
+        velocities = self._velocities_port.Eval(context)
+        poses = self._poses_port.Eval(context)
+
+        def point_velocity(index: int) -> np.ndarray:
+            V = velocities[index]
+            r = p_WQ - poses[index].translation()
+            return V.translational() + np.cross(V.rotational(), r)
+
+        tool = int(self._tool_body.index())
+        return -float((point_velocity(body_index) - point_velocity(tool)) @ z_W)
 
     def _lip_moment(self, context: Context, memory: _SealMemory, poses: list[RigidTransform],
                     magnitude: float, z_W: np.ndarray) -> np.ndarray:
@@ -861,13 +914,13 @@ class SuctionGripper(LeafSystem):
         """Equal and opposite pulls (and lip couples) on the target and the tool."""
         pull = self._pull(context)
         forces: list[ExternallyAppliedSpatialForce] = []
-        if pull is not None and pull[0] > 0.0:
-            magnitude, _, p_WBq, z_W = pull
+        if pull is not None and (pull.force > 0.0 or pull.physical > 0.0):
+            p_WBq, z_W = pull.p_WBq, pull.z_W
             memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
             poses = self._poses_port.Eval(context)
             X_WTool = poses[int(self._tool_body.index())]
-            f_W = magnitude * z_W  # Force on the tool; the object gets -f_W (toward cup).
-            tau_W = self._lip_moment(context, memory, poses, magnitude, z_W)
+            f_W = pull.force * z_W  # Force on the tool; the object gets -f_W (toward cup).
+            tau_W = self._lip_moment(context, memory, poses, pull.physical, z_W)
 
             on_object = ExternallyAppliedSpatialForce()
             on_object.body_index = BodyIndex(memory.body_index)
@@ -894,8 +947,8 @@ class SuctionGripper(LeafSystem):
                 body_name=None if sealed_index is None else self._body_names[sealed_index],
                 seal_quality=memory.seal_quality if memory.sealed else 0.0,
                 vacuum=vacuum,
-                holding_force_N=0.0 if pull is None else pull[0],
-                distance_m=math.inf if pull is None else pull[1],
+                holding_force_N=0.0 if pull is None else pull.force,
+                distance_m=math.inf if pull is None else pull.gap,
             )
         )
 
@@ -956,7 +1009,7 @@ def check_suction_config(config: SuctionConfig) -> None:
     if config.min_radius_of_curvature_factor < 1.0:
         raise ConfigProblem("min_radius_of_curvature_factor",
                             f"expected >= 1, got {config.min_radius_of_curvature_factor}")
-    for name in ("max_pull_in_acceleration", "max_pull_acceleration"):
+    for name in ("max_pull_in_acceleration", "max_pull_in_speed", "max_pull_acceleration"):
         if getattr(config, name) is not None:
             positive(name, getattr(config, name))
     if config.lip_tilt_frequency_hz is not None:

@@ -307,6 +307,50 @@ def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> Non
     assert _state(light, context).holding_force_N == pytest.approx(mass * 50.0)
 
 
+def test_the_pull_in_is_limited_to_a_closing_speed_until_the_target_touches() -> None:
+    """The 0.2 kg box sealed 2 mm away with max_pull_in_speed 0.3 m/s at a 4 ms step: at
+    rest, the pull is what closes it at 0.3 m/s in one step (15 N, under the full 18.8 N);
+    closing at 0.2 m/s already, a third of that; at 0.3 m/s or faster, none; touching
+    the face, the full pull."""
+    rig = _build_unit_rig(SuctionConfig(max_pull_in_speed=0.3))
+    mass, step = 0.2, rig.plant.time_step()
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP + 0.002]))
+    _update(rig, context)
+    full = rig.suction.max_holding_force() * _state(rig, context).vacuum
+    plant_context = rig.plant.GetMyContextFromRoot(context)
+    box = rig.bodies["box"]
+    for closing, expected in ((0.0, mass * 0.3 / step), (0.2, mass * 0.1 / step),
+                              (0.3, 0.0), (0.5, 0.0)):
+        rig.plant.SetFreeBodySpatialVelocity(plant_context, box,
+                                             SpatialVelocity([0, 0, 0], [0, 0, closing]))
+        force = _state(rig, context).holding_force_N
+        assert force == pytest.approx(min(expected, 0.5 * full), abs=1e-9)
+    rig.plant.SetFreeBodySpatialVelocity(plant_context, box, SpatialVelocity())
+    rig.plant.SetFreeBodyPose(plant_context, rig.tool,
+                              _X_WTool(rig.tip, _down_at([0, 0, _BOX_TOP - 1e-4])))
+    _update(rig, context, n=1)
+    assert _state(rig, context).holding_force_N == pytest.approx(
+        rig.suction.max_holding_force(), rel=0.01)
+
+
+def test_the_lip_moment_cap_is_the_unlimited_pulls() -> None:
+    """With the holding limit binding (0.2 kg x 20 m/s² = 4 N of 18.8), a tilted box gets
+    the lip moment the full pull caps (18.8 N x 10 mm), not the 4 N pull's."""
+    rig = _build_unit_rig(SuctionConfig(max_pull_acceleration=20.0))
+    context = _unit_context(rig, target="box", X_WT=_down_at([0, 0, _BOX_TOP - 1e-4]))
+    _update(rig, context)
+    assert _state(rig, context).holding_force_N == pytest.approx(0.2 * 20.0)
+    plant_context = rig.plant.GetMyContextFromRoot(context)
+    rig.plant.SetFreeBodyPose(plant_context, rig.bodies["box"], RigidTransform(
+        RotationMatrix.MakeXRotation(math.radians(10.0)), [0, 0, 0]))
+    tau_box, _ = _lip_couple(rig, context)
+    vacuum = _state(rig, context).vacuum
+    # The tilted box's seal point stands a little off the face (f(gap) just under 1).
+    np.testing.assert_allclose(
+        tau_box, [-rig.suction.max_holding_force() * vacuum * _CUP_RADIUS, 0, 0], rtol=0.02)
+    assert np.linalg.norm(tau_box) > 4 * _state(rig, context).holding_force_N * _CUP_RADIUS
+
+
 def _lip_couple(rig: _UnitRig, context: Context) -> tuple[np.ndarray, np.ndarray]:
     """(τ on the box, τ on the tool), world frame (N m)."""
     forces = _forces(rig, context)
@@ -625,20 +669,23 @@ def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
 
 
 @pytest.mark.parametrize("mass", [0.017, 0.005])
-@pytest.mark.parametrize("limited", [True, False])
+@pytest.mark.parametrize("limit", ["acceleration", "speed", None])
 def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
-        limited: bool, mass: float) -> None:
+        limit: str | None, mass: float) -> None:
     """A 17 g (5 g) box sealed 3 mm below a rigid cup, at the station's 4 ms plant step.
     Unlimited (the default), the full pull is an explicit impulse of metres per second a
     step, and the box ends millimetres inside the cup. Limited to its mass times 30 m/s²
-    until it has touched the face, and 300 m/s² after, it comes to the face and rests there."""
-    config = _LIMITED if limited else SuctionConfig()
+    until it has touched the face, or to a closing speed of 0.3 m/s, and to 300 m/s²
+    after, it comes to the face and rests there."""
+    limited = limit is not None
+    config = {"acceleration": _LIMITED, None: SuctionConfig(),
+              "speed": SuctionConfig(max_pull_in_speed=0.3, max_pull_acceleration=300.0)}[limit]
     log = _simulate(shape=Box(0.068, 0.048, 0.034), mass=mass, height=0.034, off_time=-1.0,
                     end_time=2.0, time_step=0.004, config=config, approach_gap=0.003,
                     rigid_cup=True)
     drawn = log.t >= 0.45
     deepest = -np.min(log.gap[drawn])  # how far the box's face went inside the cup (m)
-    print(f"\nlimited={limited}, {mass * 1e3:.0f} g: deepest {deepest * 1e3:.2f} mm inside "
+    print(f"\nlimit {limit}, {mass * 1e3:.0f} g: deepest {deepest * 1e3:.2f} mm inside "
           f"the cup face")
     if not limited:
         assert deepest > 0.002

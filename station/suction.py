@@ -574,7 +574,11 @@ class SuctionGripper(LeafSystem):
     after. The force is explicit, and a discrete contact solver only meets it
     once the bodies touch: a full 18.8 N on a 17 g box sealed 1 mm away is an
     impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm inside the cup, from
-    where the box tipped until the seal broke.
+    where the box tipped until the seal broke. max_pull_in_speed (also off by
+    default) instead caps the pull-in at a closing speed: each step the pull is at
+    most the target's mass times (that speed - its closing speed) / the step, which
+    binds on light objects and barely on heavy ones. Whatever limit binds, the lip
+    moment's cap is the unlimited pull's.
 
     Lip moment (lip_tilt_frequency_hz; on by default): once the target has
     touched the face while sealed, a couple τ = k θ â - c ω⊥ acts on it (and -τ

@@ -124,14 +124,18 @@ class SuctionConfig:
             mass times (this speed - its closing speed) / the step. It binds on
             light objects, which the full pull would give a metre per second or
             more in one 4 ms step, and barely on heavy ones (a 200 g object
-            reaches 0.7 m/s over a 3 mm pull-in). Needs a discrete plant and
-            body_spatial_velocities. None (default): no limit. Valid: None or > 0.
+            reaches 0.7 m/s over a 3 mm pull-in). Default 0.3: with it and
+            max_pull_acceleration 300, closed-loop attempt success rose on
+            household and was level on mixed and cylinders (README "The pull on
+            light objects"). Applies on a discrete plant only (a continuous one
+            has no step to overshoot in) and needs body_spatial_velocities.
+            None: no limit. Valid: None or > 0.
         max_pull_acceleration: If set, once the object has touched the face the
             pull on it is at most its mass times this (m/s²; e.g. 300, which
             binds below 63 g for the 20 mm cup at 60 kPa): at a 4 ms step the
             plant's contact solver (SAP) cannot hold a light body against many
             hundred times its weight, and 18.8 N on a 17 g box passes through
-            the cup. None (default): no limit. Valid: None or > 0, and >=
+            the cup. Default 300. None: no limit. Valid: None or > 0, and >=
             max_pull_in_acceleration when both are set. The lip moment's cap
             (below) is the unlimited pull's: the limit stands in for what the
             contact solver cannot hold, not for less vacuum.
@@ -164,8 +168,8 @@ class SuctionConfig:
     max_rim_gap: float = 0.002
     min_radius_of_curvature_factor: float = 2.0
     max_pull_in_acceleration: float | None = None
-    max_pull_in_speed: float | None = None
-    max_pull_acceleration: float | None = None
+    max_pull_in_speed: float | None = 0.3
+    max_pull_acceleration: float | None = 300.0
     lip_tilt_frequency_hz: float | None = 20.0
     lip_tilt_damping_ratio: float = 0.7
 
@@ -568,17 +572,18 @@ class SuctionGripper(LeafSystem):
     the contact model already dissipates the approach; the only region with
     stiffness (pull-in over a few mm) is passed through once.
 
-    Optionally (max_pull_in_acceleration, max_pull_acceleration; off by
-    default) the pull is at most the target's mass times the first until the
-    target has touched the cup face since it sealed, and times the second
-    after. The force is explicit, and a discrete contact solver only meets it
-    once the bodies touch: a full 18.8 N on a 17 g box sealed 1 mm away is an
-    impulse of 4.5 m/s in one 4 ms step, and it ended 6 mm inside the cup, from
-    where the box tipped until the seal broke. max_pull_in_speed (also off by
-    default) instead caps the pull-in at a closing speed: each step the pull is at
-    most the target's mass times (that speed - its closing speed) / the step, which
-    binds on light objects and barely on heavy ones. Whatever limit binds, the lip
-    moment's cap is the unlimited pull's.
+    Limits (max_pull_in_speed 0.3 m/s and max_pull_acceleration 300 m/s² by
+    default; max_pull_in_acceleration off): until the target has touched the cup
+    face since it sealed, the pull is at most its mass times
+    max_pull_in_acceleration, and at most what closes it on the cup at
+    max_pull_in_speed in one plant step (its mass times (that speed - its closing
+    speed) / the step), which binds on light objects and barely on heavy ones;
+    after, at most its mass times max_pull_acceleration. The force is explicit,
+    and a discrete contact solver only meets it once the bodies touch: a full
+    18.8 N on a 17 g box sealed 1 mm away is an impulse of 4.5 m/s in one 4 ms
+    step, and it ended 6 mm inside the cup, from where the box tipped until the
+    seal broke. Whatever limit binds, the lip moment's cap is the unlimited
+    pull's.
 
     Lip moment (lip_tilt_frequency_hz; on by default): once the target has
     touched the face while sealed, a couple τ = k θ â - c ω⊥ acts on it (and -τ
@@ -622,10 +627,7 @@ class SuctionGripper(LeafSystem):
         self._cos_max_angle = math.cos(math.radians(config.max_seal_angle_deg))
         if config.lip_tilt_frequency_hz is not None and plant.time_step() > 0.0:
             check_lip_tilt_stability(config, plant.time_step())
-        self._time_step = plant.time_step()
-        if config.max_pull_in_speed is not None and not self._time_step > 0.0:
-            raise ValueError("SuctionGripper: max_pull_in_speed needs a discrete plant "
-                             "(time_step > 0)")
+        self._time_step = plant.time_step()  # 0 for a continuous plant: no speed limit
 
         if object_bodies is None:
             tool_instance = self._tool_body.model_instance()
@@ -862,7 +864,8 @@ class SuctionGripper(LeafSystem):
         limit = cfg.max_pull_acceleration if memory.touched else cfg.max_pull_in_acceleration
         if limit is not None:
             magnitude = min(magnitude, mass * limit)
-        if cfg.max_pull_in_speed is not None and not memory.touched and magnitude > 0.0:
+        if (cfg.max_pull_in_speed is not None and self._time_step > 0.0
+                and not memory.touched and magnitude > 0.0):
             closing = self._closing_speed(context, memory.body_index, p_WBq, z_W)
             magnitude = min(magnitude, max(mass * (cfg.max_pull_in_speed - closing)
                                            / self._time_step, 0.0))

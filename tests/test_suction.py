@@ -282,7 +282,9 @@ def test_force_falls_with_distance_and_is_zero_beyond_cutoff(unit_rig: _UnitRig)
     assert _forces(rig, context) == []
 
 
-_LIMITED = SuctionConfig(max_pull_in_acceleration=30.0, max_pull_acceleration=300.0)
+_LIMITED = SuctionConfig(max_pull_in_acceleration=30.0, max_pull_in_speed=None,
+                         max_pull_acceleration=300.0)
+_UNLIMITED = SuctionConfig(max_pull_in_speed=None, max_pull_acceleration=None)
 
 
 def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> None:
@@ -673,13 +675,12 @@ def test_releases_after_vacuum_off(lift_log: _SimLog) -> None:
 def test_a_light_box_sealed_short_of_the_face_is_drawn_in_and_held_at_the_face(
         limit: str | None, mass: float) -> None:
     """A 17 g (5 g) box sealed 3 mm below a rigid cup, at the station's 4 ms plant step.
-    Unlimited (the default), the full pull is an explicit impulse of metres per second a
-    step, and the box ends millimetres inside the cup. Limited to its mass times 30 m/s²
-    until it has touched the face, or to a closing speed of 0.3 m/s, and to 300 m/s²
+    Unlimited, the full pull is an explicit impulse of metres per second a step, and
+    the box ends millimetres inside the cup. Limited to a closing speed of 0.3 m/s (the
+    default) or its mass times 30 m/s² until it has touched the face, and to 300 m/s²
     after, it comes to the face and rests there."""
     limited = limit is not None
-    config = {"acceleration": _LIMITED, None: SuctionConfig(),
-              "speed": SuctionConfig(max_pull_in_speed=0.3, max_pull_acceleration=300.0)}[limit]
+    config = {"acceleration": _LIMITED, None: _UNLIMITED, "speed": SuctionConfig()}[limit]
     log = _simulate(shape=Box(0.068, 0.048, 0.034), mass=mass, height=0.034, off_time=-1.0,
                     end_time=2.0, time_step=0.004, config=config, approach_gap=0.003,
                     rigid_cup=True)

@@ -325,22 +325,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.margin is not None and not -1 < args.margin < 1:
         raise CompareError(f"expected --margin as a fraction in (-1, 1), e.g. 0.05 for 5 "
                            f"points, got {args.margin}", key="--margin")
+    out = None if args.out is None else Path(args.out)
+    if out is not None and out.exists() and not out.is_dir():
+        raise CompareError("expected a folder for the comparison's files, but it is a file",
+                           path=str(out), key="--out")
     baseline = load_side(args.baseline, role="baseline")
     candidate = load_side(args.candidate, role="candidate")
     label_sides(baseline, candidate)
     result = compare(baseline, candidate, resamples=args.resamples, seed=args.seed,
                      margin=args.margin)
     text = markdown(result)
-    print(text)
-    if args.out is not None:
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise CompareError("expected a folder for the comparison's files, but it is a "
-                               "file", path=str(out), key="--out")
+    if out is not None:  # The files first: a reader that closes stdout early loses none.
         plot_comparison(result, out / "compare.png")
         record = {k: v for k, v in result.items() if k != "lead_samples"}
         write_atomically(out / "compare.json", (json.dumps(record, indent=2) + "\n").encode())
         write_atomically(out / "compare.md", text.encode())
+    print(text, flush=True)
+    if out is not None:
         print(f"wrote {out}/compare.md, compare.json and compare.png", file=sys.stderr)
     return 0
 

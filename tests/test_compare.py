@@ -1,6 +1,8 @@
 """The paired comparison of two benchmarks: pairing, pooled figures, bootstrap, errors."""
 
 import json
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -103,6 +105,22 @@ def test_the_cli_on_real_benchmark_outputs_of_several_sources(monkeypatch, tmp_p
     assert (out / "compare.md").read_text() == text.rstrip("\n") + "\n"
     image = cv2.imread(str(out / "compare.png"))
     assert image is not None and (image < 200).any(axis=2).mean() > 0.02
+
+
+def test_a_reader_that_closes_stdout_early_loses_no_file_and_sees_no_traceback(tmp_path):
+    # `python -m station.compare ... --out DIR | head -1`: the files come before the print.
+    a = _run(tmp_path / "a", [(0, 8, 2, 10, 8), (1, 9, 1, 10, 9)])
+    b = _run(tmp_path / "b", [(0, 9, 1, 10, 9), (1, 9, 1, 10, 9)])
+    out = tmp_path / "cmp"
+    child = subprocess.Popen([sys.executable, "-m", "station.compare", "--baseline", a,
+                              "--candidate", b, "--resamples", "100", "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    child.stdout.close()  # No reader: the child's first print fails with EPIPE.
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=120) == 141, err
+    assert "Traceback" not in err
+    assert json.loads((out / "compare.json").read_text())["seeds"] == [0, 1]
+    assert (out / "compare.md").read_text().startswith("## ")
 
 
 @pytest.mark.parametrize("args, says", [

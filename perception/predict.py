@@ -66,6 +66,10 @@ from perception.unet import load_weights
 ABOVE_PLANE_M = (0.005, 0.30)
 FLOOR_MARGIN_M = 0.002
 PLANE_INLIER_M = 0.006  # a point this close to the support plane lies on it
+# The floor in the image: inlier pixels closer than this (m, at the floor's depth) are one
+# piece, and a piece of at least this share of the largest one's pixels is floor too.
+FLOOR_GAP_M = 0.02
+FLOOR_PIECE_SHARE = 0.2
 # Candidates lower than this above the support plane are on the plane itself (the tote
 # floor or the table), not on an object, and are not offered.
 MIN_OBJECT_HEIGHT_M = 0.005
@@ -233,11 +237,36 @@ class EncodingFrame:
         return np.linalg.inv(self.X_WL) @ self.X_WC
 
 
+def floor_mask(depth: np.ndarray, K: np.ndarray, plane_C: tuple[np.ndarray, float]
+               ) -> np.ndarray:
+    """The support plane's floor in the image (bool, H x W): its inlier pixels, in the
+    connected pieces (gaps under ``FLOOR_GAP_M`` closed) of at least ``FLOOR_PIECE_SHARE``
+    of the largest piece. A patch elsewhere in the view that happens to lie in the plane
+    (a shelf, the next tote's floor) is not joined to the floor and is left out; without
+    this, how many such pixels pass the inlier test, and so the workspace, changed with the
+    image's resolution."""
+    n_C, d = plane_C
+    valid = valid_depth(depth)
+    on = valid & (np.abs(backproject(depth, K=K) @ n_C + d) < PLANE_INLIER_M)
+    if not on.any():
+        return on
+    gap_px = max(1, round(FLOOR_GAP_M * float(K[0, 0]) / float(np.median(depth[on]))))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (gap_px | 1, gap_px | 1))
+    joined = cv2.morphologyEx(on.astype(np.uint8), cv2.MORPH_CLOSE, disc)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    pieces = 1 + np.flatnonzero(areas >= FLOOR_PIECE_SHARE * areas.max())
+    return on & np.isin(labels, pieces)
+
+
 def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
-                   workspace_W: tuple[np.ndarray, np.ndarray] | None = None
+                   workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
+                   depth: np.ndarray | None = None, K: np.ndarray | None = None
                    ) -> EncodingFrame:
     """Fits the support plane to camera-frame points and picks the encoding frame L and,
-    without ``workspace_W``, the box in it (see the module doc)."""
+    without ``workspace_W``, the box in it (see the module doc). With the depth image and
+    K the box's extent is the floor's connected pieces (:func:`floor_mask`); without them,
+    every point near the plane."""
     n_C, d = fit_support_plane(points_C)
     X_WL, notes = np.eye(4), []
     if X_WC is None:
@@ -257,10 +286,14 @@ def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
     if workspace_W is None:
         X_LC = np.linalg.inv(X_WL) @ X_WC
         points_L = points_C @ X_LC[:3, :3].T + X_LC[:3, 3]
-        on_plane = np.abs(points_C @ n_C + d) < PLANE_INLIER_M
-        floor_z = float(np.median(points_L[on_plane, 2]))
-        workspace_L = workspace_from_points(points_L, floor_z=floor_z,
-                                            floor_points_W=points_L[on_plane])
+        floor_C = points_C[np.abs(points_C @ n_C + d) < PLANE_INLIER_M]
+        if depth is not None and K is not None:
+            connected = backproject(depth, K=K)[floor_mask(depth, K, (n_C, d))]
+            if len(connected):
+                floor_C = connected[::max(1, len(connected) // 20000)]
+        floor_L = floor_C @ X_LC[:3, :3].T + X_LC[:3, 3]
+        floor_z = float(np.median(floor_L[:, 2]))
+        workspace_L = workspace_from_points(points_L, floor_z=floor_z, floor_points_W=floor_L)
         notes.append("workspace: over the support plane's extent, up to the points on it")
     return EncodingFrame(X_WC=X_WC, X_WL=X_WL, plane_C=(n_C, d), workspace_L=workspace_L,
                          notes=notes)
@@ -302,7 +335,7 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     v, u = np.nonzero(valid)
     step = max(1, len(v) // 20000)
     points_C = backproject(depth, K=K)[v[::step], u[::step]]
-    frame = encoding_frame(points_C, X_WC=X_WC, workspace_W=workspace_W)
+    frame = encoding_frame(points_C, X_WC=X_WC, workspace_W=workspace_W, depth=depth, K=K)
     X_WC, X_WL, X_LC = frame.X_WC, frame.X_WL, frame.X_LC
     n_C, d = frame.plane_C
     notes = list(frame.notes)

@@ -118,6 +118,43 @@ def test_the_auto_workspace_spans_the_support_plane_not_everything_above_it():
     assert wide_hi[0] > 0.5
 
 
+def _tote_beside_a_coplanar_patch(scale: float):
+    """A tote floor (z = 0, |x| < 0.25, |y| < 0.18) with two discs on it, clutter 10-50 cm
+    lower around it, and a patch at z = 0 (0.06 x 0.16 m at x = 0.33-0.39) apart from the
+    tote: (depth, K, X_WC) at ``scale`` x 640 x 480."""
+    K, X_WC = synthetic_camera(tilt_rad=0.3, width=round(640 * scale),
+                               height=round(480 * scale), focal=500.0 * scale)
+    width, height = round(640 * scale), round(480 * scale)
+    depth, label = render_discs([(0.04, -0.03, 0.06, 0.035), (-0.05, 0.04, 0.04, 0.03)],
+                                K=K, X_WC=X_WC, width=width, height=height)
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    d_W = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T @ X_WC[:3, :3].T
+    o_W = X_WC[:3, 3]
+    hit = o_W + (-o_W[2] / d_W[..., 2])[..., None] * d_W  # where each ray meets z = 0
+    x, y = hit[..., 0], hit[..., 1]
+    on_tote = (np.abs(x) < 0.25) & (np.abs(y) < 0.18)
+    on_patch = (x > 0.33) & (x < 0.39) & (np.abs(y) < 0.08)
+    ground = (label < 0) & ~on_tote & ~on_patch
+    z_ground = np.random.default_rng(0).uniform(-0.5, -0.1, depth.shape)  # clutter, no plane
+    depth[ground] = ((z_ground - o_W[2]) / d_W[..., 2])[ground]  # z_C = t for these rays
+    return depth.astype(np.float32), K, X_WC
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0, 2.0])
+def test_the_auto_workspace_is_the_connected_floor_at_any_resolution(scale):
+    """A patch elsewhere in the view that lies in the tote floor's plane is not floor: the
+    box stays on the tote, and is the same box at half and at double the resolution."""
+    depth, K, X_WC = _tote_beside_a_coplanar_patch(scale)
+    valid = depth > 0
+    points_C = backproject(depth, K=K)[valid][::max(1, int(valid.sum()) // 20000)]
+    lo, hi = encoding_frame(points_C, X_WC=X_WC, depth=depth, K=K).workspace_L
+    assert -0.26 < lo[0] < -0.23 and 0.23 < hi[0] < 0.26  # the tote's x, not the patch's
+    assert -0.19 < lo[1] < -0.16 and 0.16 < hi[1] < 0.19
+    assert 0.06 < hi[2] < 0.1
+    # From the points alone, the patch's inliers (a twentieth of them) widen the box.
+    assert encoding_frame(points_C, X_WC=X_WC).workspace_L[1][0] > 0.33
+
+
 def _rotation_x(angle_rad: float) -> np.ndarray:
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     X = np.eye(4)

@@ -70,3 +70,28 @@ def workspace_box(tote: BinConfig) -> tuple[np.ndarray, np.ndarray]:
     """(min, max) world corners of what the camera-based detectors look at: the tote's
     inner volume from its floor to the pile height above its rim (the bin region's)."""
     return bin_region(tote).bounding_box_W()
+
+
+def _outer_box_corners_W(config: BinConfig) -> np.ndarray:
+    """The 8 corners (8, 3) of the bin's outer box (walls and floor) in the world."""
+    hx = config.inner_size[0] / 2 + config.wall_thickness
+    hy = config.inner_size[1] / 2 + config.wall_thickness
+    top = config.floor_thickness + config.wall_height
+    X_WB = config.pose.GetDeterministicValue()
+    corners_B = np.array([(sx * hx, sy * hy, z) for sx in (-1, 1) for sy in (-1, 1)
+                          for z in (0.0, top)])
+    return (X_WB.rotation().matrix() @ corners_B.T).T + X_WB.translation()
+
+
+def bins_overlap_m(a: BinConfig, b: BinConfig) -> float:
+    """How far (m) two bins' outer boxes pass into each other: the least overlap of
+    their corners' projections over the boxes' face normals (a separating-axis test;
+    0 where some axis separates them). Exact for bins turned about z only; for tilted
+    ones it can report a small overlap where an edge-to-edge axis would separate them."""
+    corners = [_outer_box_corners_W(c) for c in (a, b)]
+    axes = [c.pose.GetDeterministicValue().rotation().matrix().T for c in (a, b)]
+    overlap = np.inf
+    for axis in np.vstack(axes):  # Each box's three face normals in the world.
+        (lo_a, hi_a), (lo_b, hi_b) = ((p.min(), p.max()) for p in (c @ axis for c in corners))
+        overlap = min(overlap, min(hi_a, hi_b) - max(lo_a, lo_b))
+    return max(0.0, float(overlap))

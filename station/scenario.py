@@ -26,7 +26,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from pydrake.visualization import VisualizationConfig
 
 from planning.pick_and_place import PlannerConfig, TaskConfig
-from station.bins import BinConfig, check_bin_config, schema_transform
+from station.bins import BinConfig, bins_overlap_m, check_bin_config, schema_transform
 from station.camera import CameraSection, check_camera_section, tote_floor_in_view
 from station.checks import ConfigProblem, at_least_one, non_negative, one_of, positive
 from station.errors import ScenarioError
@@ -309,6 +309,8 @@ def validate_scenario(scenario: Scenario, *, path: str = "<scenario>") -> None:
             check(getattr(scenario, name) if name else None)
             if name in ("bin", "drop_bin"):
                 _check_within_reach(getattr(scenario, name), scenario.robot.base_pose)
+            if name == "drop_bin":
+                _check_bins_apart(scenario.bin, scenario.drop_bin)
         except ConfigProblem as problem:
             key = f"{name}.{problem.key}" if name else problem.key
             raise ScenarioError(problem.message, path=path, key=key) from None
@@ -477,6 +479,13 @@ def _deterministic_pose(transform: Transform, key: str) -> RigidTransform:
     except Exception as e:
         raise ConfigProblem(key, f"expected a deterministic pose: "
                             f"{str(e).splitlines()[0]}") from None
+
+
+def _check_bins_apart(tote: BinConfig, drop_bin: BinConfig) -> None:
+    overlap = bins_overlap_m(tote, drop_bin)
+    if overlap > 0:
+        raise ConfigProblem("pose", f"expected the drop bin clear of the tote (bin), but "
+                            f"their walls pass {overlap * 1000:.1f} mm into each other")
 
 
 def _farthest_floor_corner(config: BinConfig, X_WB: RigidTransform,

@@ -2,6 +2,7 @@
 
 import pytest
 
+from station.bins import bins_overlap_m
 from station.errors import ScenarioError
 from station.scenario import Scenario, load_scenario, scenario_warnings, validate_scenario
 from tests.conftest import CYLINDERS, REPO
@@ -103,10 +104,26 @@ def test_wrong_type(write_scenario):
     ("suction:\n  lip_tilt_frequency_hz: 60\n", "suction.lip_tilt_frequency_hz", "time step 0.004"),
     ("suction:\n  lip_tilt_damping_ratio: -0.5\n", "suction.lip_tilt_damping_ratio", ">= 0"),
     ("drop_bin:\n  compliant_modulus: 0\n", "drop_bin.compliant_modulus", "positive"),
+    ("drop_bin:\n  pose:\n    translation: [0.25, 0.10, 0.0]\n", "drop_bin.pose",
+     "clear of the tote"),
 ])
 def test_impossible_values(write_scenario, text, key, words):
     message = _error(write_scenario(text))
     assert key in message and words in message
+
+
+def test_bins_apart_by_their_turned_walls_or_by_height_load(write_scenario):
+    """The overlap test follows each bin's own axes: a small drop bin turned 45 degrees by
+    the tote's near corner, whose axis-aligned box would overlap the tote's, is clear of it;
+    so is a drop bin over the tote's footprint but above its rim."""
+    turned = ("drop_bin:\n  inner_size: [0.10, 0.10]\n  pose:\n"
+              "    translation: [0.112, 0.228, 0.0]\n    rotation: !Rpy { deg: [0, 0, 45] }\n")
+    scenario = load_scenario(write_scenario(turned))
+    assert bins_overlap_m(scenario.bin, scenario.drop_bin) == 0.0
+    closer = turned.replace("[0.112, 0.228, 0.0]", "[0.142, 0.198, 0.0]")  # 42 mm closer
+    assert "drop_bin.pose" in _error(write_scenario(closer))
+    above = "drop_bin:\n  pose:\n    translation: [0.25, 0.10, 0.25]\n"
+    assert load_scenario(write_scenario(above)).drop_bin.pose.translation[2] == 0.25
 
 
 def test_camera_looking_away(write_scenario):

@@ -627,7 +627,8 @@ class PickAndPlaceSupervisor(LeafSystem):
             return self._fail_at_capture(plan, t, attempt, "no_candidate", points=[])
         start = time.perf_counter()
         self._sync_planning_context(context, poses)
-        picked = self._select(usable, self._hold_q(plan, t))
+        refusals: list[list[str]] = []
+        picked = self._select(usable, self._hold_q(plan, t), refusals=refusals)
         plan = self._timed(plan, start, move=picked[1] if picked else None, own=False)
         attempt = _add_wall(attempt, "plan", plan.planning_times[-1])
         if picked is not None:
@@ -637,6 +638,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                                vacuum=0.0, target=candidate, target_body=body, lost=False,
                                attempt=attempt, prepared=None)
         tried = [c.p_W for c in usable[:self._config.max_candidates_tried]]
+        attempt["refused"] = [{"p_W": [round(float(x), 4) for x in c.p_W],
+                               "score": round(float(c.score), 4), "why": why}
+                              for c, why in zip(usable[:len(refusals)], refusals, strict=True)]
         return self._fail_at_capture(plan, t, attempt, "unreachable", points=tried)
 
     def _detect(self, context: Context, plan: _Plan, *, also_suppress: tuple = ()):
@@ -671,13 +675,18 @@ class PickAndPlaceSupervisor(LeafSystem):
             self._sync_planning_context(context, poses)
         return passed
 
-    def _select(self, usable: list[SuctionCandidate], q_now: np.ndarray):
+    def _select(self, usable: list[SuctionCandidate], q_now: np.ndarray, *,
+                refusals: list[list[str]] | None = None):
         """(candidate, approach, descend, body) of the first usable candidate with a
-        plan from q_now, or None."""
+        plan from q_now, or None. ``refusals`` gets, per candidate tried and refused, why
+        each of its approach axes failed."""
         for candidate in usable[:self._config.max_candidates_tried]:
-            picked = self._plan_pick(candidate, q_now)
+            why: list[str] = []
+            picked = self._plan_pick(candidate, q_now, refusals=why)
             if picked is not None:
                 return (candidate, *picked)
+            if refusals is not None:
+                refusals.append(why)
         return None
 
     def _target_record(self, candidate: SuctionCandidate, descend: Trajectory,
@@ -856,26 +865,32 @@ class PickAndPlaceSupervisor(LeafSystem):
             axes.append(slerp_axis(-candidate.n_W, _DOWN, lean))
         return axes
 
-    def _plan_pick(self, candidate: SuctionCandidate, q_now: np.ndarray):
+    def _plan_pick(self, candidate: SuctionCandidate, q_now: np.ndarray, *,
+                   refusals: list[str] | None = None):
         """(approach move, descend line, body): pre-grasp and grasp IK, the joint move
-        and the descend line for the first approach axis that has them, or None."""
+        and the descend line for the first approach axis that has them, or None (and
+        ``refusals`` gets why each axis failed)."""
         body = self._body_at(candidate.p_W)
         ignore = () if body is None else (self._objects[body],)
         for z_W in self._approach_axes(candidate):
             picked = self._plan_pick_along(candidate, z_W, q_now, ignore)
-            if picked is not None:
+            if not isinstance(picked, str):
                 return (*picked, body)
+            if refusals is not None:
+                refusals.append(picked)
         return None
 
     def _plan_pick_along(self, candidate: SuctionCandidate, z_W: np.ndarray,
                          q_now: np.ndarray, ignore: tuple):
-        """(approach, descend) with the cup along z_W, or None."""
+        """(approach, descend) with the cup along z_W, or why not: ``pregrasp_<IK
+        reason>``, ``descend`` (no straight line down to the face) or ``approach`` (no
+        collision-free joint move to the pre-grasp)."""
         config = self._config
         pre = self._ik.solve(self._planning_context, p_WS=candidate.p_W, z_W=z_W,
                              standoff_m=config.pregrasp_standoff_m, q_seed=q_now,
                              ignore_bodies=ignore)
         if not pre.success:
-            return None
+            return f"pregrasp_{pre.reason}"
         end = candidate.p_W + config.descend_overshoot_m * z_W
         descend = plan_straight_line(
             self._ik, self._planning_context,
@@ -883,11 +898,11 @@ class PickAndPlaceSupervisor(LeafSystem):
             q_start=pre.q, limits=self._limits, ignore_bodies=ignore,
             retime=config.descend_retime)
         if descend is None:
-            return None
+            return "descend"
         approach = self._free_joint_move(q_now, pre.q, ignore=ignore,
                                          over_W=candidate.p_W)
         if approach is None:
-            return None
+            return "approach"
         return approach, descend
 
     def _free_joint_move(self, q_start: np.ndarray, q_goal: np.ndarray, *,

@@ -540,6 +540,11 @@ def test_unreachable_candidate_is_reported(rig):
     supervisor.ExecuteForcedEvents(context)
     (attempt,) = supervisor.attempts(context)
     assert attempt["outcome"] == "unreachable"
+    # Why each candidate was refused, per approach axis, is in the attempt's record: the
+    # pre-grasp is reachable, but the line down to a point inside the floor is not.
+    (refused,) = attempt["refused"]
+    assert refused["p_W"] == [0.25, 0.1, round(FLOOR_Z - 0.008, 4)] and refused["score"] == 1
+    assert refused["why"] == ["descend"]
 
 
 def test_stops_when_nothing_is_pickable(rig):

@@ -872,7 +872,10 @@ class PickAndPlaceSupervisor(LeafSystem):
         ``refusals`` gets why each axis failed)."""
         body = self._body_at(candidate.p_W)
         ignore = () if body is None else (self._objects[body],)
-        for z_W in self._approach_axes(candidate):
+        axes = self._approach_axes(candidate)
+        if not axes and refusals is not None:
+            refusals.append("too_steep")  # The face leans more than max_tilt_deg.
+        for z_W in axes:
             picked = self._plan_pick_along(candidate, z_W, q_now, ignore)
             if not isinstance(picked, str):
                 return (*picked, body)

@@ -547,6 +547,22 @@ def test_unreachable_candidate_is_reported(rig):
     assert refused["why"] == ["descend"]
 
 
+def test_a_face_steeper_than_the_planner_takes_is_refused_as_too_steep(rig):
+    supervisor = _make_supervisor(rig, config=PlannerConfig(approach="auto"))
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
+    poses, _ = _standing_scene(rig)
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    wall = SuctionCandidate(p_W=[0.25, 0.1, FLOOR_Z + 0.03], n_W=[0.94, 0.0, 0.342], score=1)
+    supervisor.candidates_input_port().FixValue(context, [wall])  # 70 degrees off up
+    context.SetTime(START)
+    supervisor.ExecuteForcedEvents(context)
+    supervisor.ExecuteForcedEvents(context)
+    (attempt,) = supervisor.attempts(context)
+    assert attempt["outcome"] == "unreachable"
+    assert [r["why"] for r in attempt["refused"]] == [["too_steep"]]
+
+
 def test_stops_when_nothing_is_pickable(rig):
     supervisor, context = _make(rig, task=TaskConfig(max_consecutive_failures=3))
     poses, _ = _standing_scene(rig)

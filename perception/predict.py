@@ -237,20 +237,22 @@ class EncodingFrame:
         return np.linalg.inv(self.X_WL) @ self.X_WC
 
 
-def floor_mask(depth: np.ndarray, K: np.ndarray, plane_C: tuple[np.ndarray, float]
-               ) -> np.ndarray:
-    """The support plane's floor in the image (bool, H x W): its inlier pixels, in the
-    connected pieces (gaps under ``FLOOR_GAP_M`` closed) of at least ``FLOOR_PIECE_SHARE``
-    of the largest piece. A patch elsewhere in the view that happens to lie in the plane
-    (a shelf, the next tote's floor) is not joined to the floor and is left out; without
-    this, how many such pixels pass the inlier test, and so the workspace, changed with the
-    image's resolution."""
+def floor_mask(image_points_C: np.ndarray, K: np.ndarray,
+               plane_C: tuple[np.ndarray, float]) -> np.ndarray:
+    """The support plane's floor in the image (bool, H x W), from the back-projected
+    depth (:func:`~perception.encoding.backproject`, NaN where none): its inlier pixels,
+    in the connected pieces (gaps under ``FLOOR_GAP_M`` closed) of at least
+    ``FLOOR_PIECE_SHARE`` of the largest piece. A patch elsewhere in the view that happens
+    to lie in the plane (a shelf, the next tote's floor) is not joined to the floor and is
+    left out; without this, how many such pixels pass the inlier test, and so the
+    workspace, changed with the image's resolution."""
     n_C, d = plane_C
-    valid = valid_depth(depth)
-    on = valid & (np.abs(backproject(depth, K=K) @ n_C + d) < PLANE_INLIER_M)
+    with np.errstate(invalid="ignore"):
+        on = np.abs(image_points_C @ n_C + d) < PLANE_INLIER_M  # NaN (no depth): False
     if not on.any():
         return on
-    gap_px = max(1, round(FLOOR_GAP_M * float(K[0, 0]) / float(np.median(depth[on]))))
+    depth_m = float(np.median(image_points_C[on][:, 2]))
+    gap_px = max(1, round(FLOOR_GAP_M * float(K[0, 0]) / depth_m))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (gap_px | 1, gap_px | 1))
     joined = cv2.morphologyEx(on.astype(np.uint8), cv2.MORPH_CLOSE, disc)
     _, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
@@ -261,12 +263,12 @@ def floor_mask(depth: np.ndarray, K: np.ndarray, plane_C: tuple[np.ndarray, floa
 
 def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
                    workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
-                   depth: np.ndarray | None = None, K: np.ndarray | None = None
+                   image_points_C: np.ndarray | None = None, K: np.ndarray | None = None
                    ) -> EncodingFrame:
     """Fits the support plane to camera-frame points and picks the encoding frame L and,
-    without ``workspace_W``, the box in it (see the module doc). With the depth image and
-    K the box's extent is the floor's connected pieces (:func:`floor_mask`); without them,
-    every point near the plane."""
+    without ``workspace_W``, the box in it (see the module doc). With the back-projected
+    depth image (H x W x 3) and K, the box's extent is the floor's connected pieces
+    (:func:`floor_mask`); without them, every point near the plane."""
     n_C, d = fit_support_plane(points_C)
     X_WL, notes = np.eye(4), []
     if X_WC is None:
@@ -286,11 +288,12 @@ def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
     if workspace_W is None:
         X_LC = np.linalg.inv(X_WL) @ X_WC
         points_L = points_C @ X_LC[:3, :3].T + X_LC[:3, 3]
-        floor_C = points_C[np.abs(points_C @ n_C + d) < PLANE_INLIER_M]
-        if depth is not None and K is not None:
-            connected = backproject(depth, K=K)[floor_mask(depth, K, (n_C, d))]
-            if len(connected):
-                floor_C = connected[::max(1, len(connected) // 20000)]
+        floor_C = np.zeros((0, 3))
+        if image_points_C is not None and K is not None:
+            floor_C = image_points_C[floor_mask(image_points_C, K, (n_C, d))]
+            floor_C = floor_C[::max(1, len(floor_C) // 20000)]
+        if not len(floor_C):
+            floor_C = points_C[np.abs(points_C @ n_C + d) < PLANE_INLIER_M]
         floor_L = floor_C @ X_LC[:3, :3].T + X_LC[:3, 3]
         floor_z = float(np.median(floor_L[:, 2]))
         workspace_L = workspace_from_points(points_L, floor_z=floor_z, floor_points_W=floor_L)
@@ -334,8 +337,10 @@ def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
     valid = valid_depth(depth)
     v, u = np.nonzero(valid)
     step = max(1, len(v) // 20000)
-    points_C = backproject(depth, K=K)[v[::step], u[::step]]
-    frame = encoding_frame(points_C, X_WC=X_WC, workspace_W=workspace_W, depth=depth, K=K)
+    image_points_C = backproject(depth, K=K)
+    points_C = image_points_C[v[::step], u[::step]]
+    frame = encoding_frame(points_C, X_WC=X_WC, workspace_W=workspace_W,
+                           image_points_C=image_points_C, K=K)
     X_WC, X_WL, X_LC = frame.X_WC, frame.X_WL, frame.X_LC
     n_C, d = frame.plane_C
     notes = list(frame.notes)

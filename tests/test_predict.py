@@ -146,8 +146,10 @@ def test_the_auto_workspace_is_the_connected_floor_at_any_resolution(scale):
     box stays on the tote, and is the same box at half and at double the resolution."""
     depth, K, X_WC = _tote_beside_a_coplanar_patch(scale)
     valid = depth > 0
-    points_C = backproject(depth, K=K)[valid][::max(1, int(valid.sum()) // 20000)]
-    lo, hi = encoding_frame(points_C, X_WC=X_WC, depth=depth, K=K).workspace_L
+    image_points_C = backproject(depth, K=K)
+    points_C = image_points_C[valid][::max(1, int(valid.sum()) // 20000)]
+    lo, hi = encoding_frame(points_C, X_WC=X_WC, image_points_C=image_points_C,
+                            K=K).workspace_L
     assert -0.26 < lo[0] < -0.23 and 0.23 < hi[0] < 0.26  # the tote's x, not the patch's
     assert -0.19 < lo[1] < -0.16 and 0.16 < hi[1] < 0.19
     assert 0.06 < hi[2] < 0.1

@@ -122,8 +122,9 @@ def test_bins_apart_by_their_turned_walls_or_by_height_load(write_scenario):
     assert bins_overlap_m(scenario.bin, scenario.drop_bin) == 0.0
     closer = turned.replace("[0.112, 0.228, 0.0]", "[0.142, 0.198, 0.0]")  # 42 mm closer
     assert "drop_bin.pose" in _error(write_scenario(closer))
-    above = "drop_bin:\n  pose:\n    translation: [0.25, 0.10, 0.25]\n"
-    assert load_scenario(write_scenario(above)).drop_bin.pose.translation[2] == 0.25
+    lifted = "drop_bin:\n  pose:\n    translation: [0.25, 0.10, 0.25]\n"
+    above = load_scenario(write_scenario(lifted))
+    assert bins_overlap_m(above.bin, above.drop_bin) == 0.0  # The overlap case, 25 cm up.
 
 
 def test_camera_looking_away(write_scenario):

@@ -72,7 +72,9 @@ class SuctionPointDetector(LeafSystem):
     tiles (``max_mm_per_pixel``, :mod:`perception.tiling`); the tote of every shipped
     scenario is one crop. With ``empty_depth_m``, the depth of the empty tote from this
     camera (a real cell's one-off capture), candidates are offered only where most of the
-    cup's footprint stands off it (:mod:`perception.background`).
+    cup's footprint stands off it (:mod:`perception.background`). With ``max_tilt_deg``,
+    a face whose normal leans further than that from the world's z is not offered (the
+    station passes its planner's steepest approach).
 
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
@@ -92,7 +94,8 @@ class SuctionPointDetector(LeafSystem):
                  precision: str = "auto", seal_check: SealCheck | None = None,
                  max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL,
                  empty_depth_m: np.ndarray | None = None,
-                 empty_tolerance_m: float = DEFAULT_TOLERANCE_M):
+                 empty_tolerance_m: float = DEFAULT_TOLERANCE_M,
+                 max_tilt_deg: float | None = None):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -117,6 +120,9 @@ class SuctionPointDetector(LeafSystem):
         self._nms_radius_m = float(nms_radius_m)
         self._min_score = float(min_score)
         self._seal_check = seal_check
+        if max_tilt_deg is not None and not 0 < max_tilt_deg <= 90:
+            raise ValueError(f"expected max_tilt_deg in (0, 90] or None, got {max_tilt_deg}")
+        self._max_tilt_deg = max_tilt_deg
         self._device = torch.device(device)
         self._model, self._mode, self._meta = load_weights(weights_path, mode=mode,
                                                            device=device)
@@ -235,7 +241,8 @@ class SuctionPointDetector(LeafSystem):
         candidates = tile_candidates(
             maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
             nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,
-            min_score=self._min_score, seal_check=self._seal_check, keep_C=keep_C)
+            min_score=self._min_score, seal_check=self._seal_check, keep_C=keep_C,
+            max_tilt_deg=self._max_tilt_deg)
         value.set_value(DetectorResult(prob=maps[0], crop=tiles[0].crop, candidates=candidates,
                                        time_s=context.get_time(),
                                        rgb=np.array(rgb[:, :, :3]),

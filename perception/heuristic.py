@@ -94,7 +94,7 @@ class HeuristicDetector(LeafSystem):
     def __init__(self, *, K: np.ndarray, workspace_min_W: np.ndarray,
                  workspace_max_W: np.ndarray, cup_radius_m: float, max_angle_deg: float = 20.0,
                  top_k: int = 5, nms_radius_m: float = 0.03, min_score: float = 0.05,
-                 seal_check: SealCheck | None = None):
+                 seal_check: SealCheck | None = None, max_tilt_deg: float | None = None):
         super().__init__()
         self._K = np.asarray(K, dtype=float)
         self._workspace = (np.asarray(workspace_min_W, float), np.asarray(workspace_max_W, float))
@@ -102,6 +102,7 @@ class HeuristicDetector(LeafSystem):
         self._max_angle = float(max_angle_deg)
         self._top_k, self._nms, self._min_score = int(top_k), float(nms_radius_m), min_score
         self._seal_check = seal_check
+        self._max_tilt_deg = max_tilt_deg
         self._depth = self.DeclareAbstractInputPort(
             "depth_image", AbstractValue.Make(ImageDepth32F()))
         self._X_WC = self.DeclareAbstractInputPort("X_WC", AbstractValue.Make(RigidTransform()))
@@ -131,4 +132,4 @@ class HeuristicDetector(LeafSystem):
             score, crop=crop, depth=depth, K=self._K, X_WC=X_WC,
             cup_radius_m=self._cup_radius, k=self._top_k, nms_radius_m=self._nms,
             workspace=self._workspace, min_score=self._min_score,
-            seal_check=self._seal_check))
+            seal_check=self._seal_check, max_tilt_deg=self._max_tilt_deg))

@@ -138,9 +138,14 @@ def add_candidate_source(builder: DiagramBuilder, station, scenario) -> OutputPo
 def _oracle(station, scenario) -> OracleCandidates:
     return OracleCandidates(
         station.plant(), bodies=station.handles.object_bodies, suction=scenario.suction,
-        region=bin_region(scenario.bin),
-        max_tilt_deg=(None if scenario.planner.approach == "vertical"
-                      else scenario.planner.max_tilt_deg))
+        region=bin_region(scenario.bin), max_tilt_deg=approach_max_tilt_deg(scenario.planner))
+
+
+def approach_max_tilt_deg(planner) -> float | None:
+    """The steepest face (deg off up) the planner approaches along its normal, or None
+    where it approaches every face vertically. Every source offers no steeper face: the
+    planner would refuse it ('too_steep'), and the capture would be a failed attempt."""
+    return None if planner.approach == "vertical" else float(planner.max_tilt_deg)
 
 
 def sealable_objects(station, station_context, scenario) -> set[int]:
@@ -169,7 +174,7 @@ def min_score_of(detector: DetectorConfig) -> float:
 
 def _camera_settings(scenario) -> dict:
     """What every camera-based source shares: intrinsics, the workspace box, the cup,
-    and the detector section's selection settings."""
+    the detector section's selection settings and the planner's steepest face."""
     color_camera, _ = scenario.camera.config.MakeCameras()
     workspace_min, workspace_max = workspace_box(scenario.bin)
     config = scenario.detector
@@ -177,7 +182,8 @@ def _camera_settings(scenario) -> dict:
             "workspace_min_W": workspace_min, "workspace_max_W": workspace_max,
             "cup_radius_m": scenario.suction.cup_diameter / 2, "top_k": config.top_k,
             "nms_radius_m": config.nms_radius_m, "min_score": min_score_of(config),
-            "seal_check": seal_check_of(config, scenario.suction)}
+            "seal_check": seal_check_of(config, scenario.suction),
+            "max_tilt_deg": approach_max_tilt_deg(scenario.planner)}
 
 
 def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:

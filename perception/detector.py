@@ -195,6 +195,11 @@ class SuctionPointDetector(LeafSystem):
         return self._fast.precision if self._fast is not None else "float32"
 
     @property
+    def max_tilt_deg(self) -> float | None:
+        """The steepest face offered, in degrees off the world's z (None: any)."""
+        return self._max_tilt_deg
+
+    @property
     def num_inferences(self) -> int:
         """How many times the network has run (for tests and benchmarks)."""
         return self._num_inferences

@@ -120,6 +120,11 @@ class HeuristicDetector(LeafSystem):
     def candidates_output_port(self):
         return self._candidates
 
+    @property
+    def max_tilt_deg(self) -> float | None:
+        """The steepest face offered, in degrees off the world's z (None: any)."""
+        return self._max_tilt_deg
+
     def _calc_candidates(self, context: Context, output: AbstractValue) -> None:
         depth = np.array(self._depth.Eval(context).data[:, :, 0], dtype=np.float32)
         X_WC = self._X_WC.Eval(context)

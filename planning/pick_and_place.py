@@ -128,7 +128,9 @@ class PlannerConfig:
     # (vertical unless the surface tilts more than vertical_cone_deg).
     approach: str = "vertical"
     vertical_cone_deg: float = 10.0
-    max_tilt_deg: float = 50.0  # steepest approach off vertical ("normal" and "auto")
+    # Steepest approach off vertical ("normal" and "auto"); the camera sources offer no
+    # face that leans further.
+    max_tilt_deg: float = 50.0
     # When a tilted approach along the normal is out of reach, the cup may lean this
     # much off the normal toward vertical (below the cup's max_seal_angle_deg); 0: never.
     fallback_lean_deg: float = 15.0

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from perception.bench_detector import (
@@ -111,6 +111,34 @@ def test_candidates_are_on_the_disc_in_the_world_frame(weights):
     assert image.data.shape == (480, 640, 4)
     assert np.all(image.data[:5, :5, :3] == 90)  # outside the crop: the colour image
     assert np.any(image.data[200:280, 280:360, :3] != rgb[200:280, 280:360])
+
+
+def test_faces_steeper_than_max_tilt_are_not_offered(weights):
+    rgb, depth, K, X_WC = _frame()
+    # The same frame in a world V turned 60 degrees about x through the disc's centre: the
+    # disc's top (and the floor) lean 60 degrees off V's z.
+    centre = np.array(DISC[:3])
+    X_VW = (RigidTransform(RotationMatrix.MakeXRotation(np.radians(60)), centre)
+            @ RigidTransform(-centre))
+    X_VC = (X_VW @ RigidTransform(X_WC)).GetAsMatrix4()
+
+    def offered(max_tilt_deg):
+        detector = SuctionPointDetector(
+            weights_path=weights, K=K, workspace_min_W=centre - 0.2,
+            workspace_max_W=centre + 0.2, cup_radius_m=CUP_RADIUS, min_score=0.8,
+            max_mm_per_pixel=None, max_tilt_deg=max_tilt_deg)
+        assert detector.max_tilt_deg == max_tilt_deg
+        context = detector.CreateDefaultContext()
+        _fix(detector, context, rgb, depth, X_VC)
+        return detector.candidates_output_port().Eval(context)
+
+    leaning = offered(None)
+    assert leaning and all(np.degrees(np.arccos(c.n_W[2])) == pytest.approx(60, abs=1)
+                           for c in leaning)
+    assert len(offered(65)) == len(leaning)
+    assert offered(50) == []
+    with pytest.raises(ValueError, match="max_tilt_deg"):
+        offered(0)
 
 
 def test_inference_runs_once_per_frame(weights):

@@ -461,6 +461,12 @@ def _read_image(path: str, key: str, *, flags: int) -> np.ndarray:
     return image
 
 
+def _is_grey(bgr: np.ndarray) -> bool:
+    """Whether the three channels of a colour image are equal everywhere."""
+    return bool(np.array_equal(bgr[..., 0], bgr[..., 1])
+                and np.array_equal(bgr[..., 1], bgr[..., 2]))
+
+
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m perception.predict",
@@ -546,6 +552,10 @@ def main(argv: list[str] | None = None) -> int:
     # Warned once every file has been read, so a bad file is one line alone.
     if (warning := depth_scale_warning(raw, args.depth_scale)) is not None:
         print(f"warning: {args.depth}: --depth-scale: {warning}", file=sys.stderr, flush=True)
+    if _is_grey(bgr):
+        print(f"warning: {args.color}: --color: the image is grey (its three channels are "
+              "equal): was the camera's colour stream saved as mono? The network saw grey "
+              "in a tenth of its training images only", file=sys.stderr, flush=True)
     workspace = None
     if args.workspace:
         workspace = (np.array(args.workspace[:3]), np.array(args.workspace[3:]))

@@ -221,6 +221,19 @@ def test_a_depth_scale_that_puts_the_scene_metres_away_is_warned(tmp_path, capsy
     assert len(lines) == 1 and "K.txt" in lines[0] and "empty" in lines[0]
 
 
+def test_a_grey_colour_image_is_warned_once(tmp_path, capsys):
+    rgb, depth, K, _ = _capture()
+    files = _write_capture(tmp_path, rgb, depth, K)
+    assert main([*files, "--depth-scale", "0.001", "--out", str(tmp_path / "colour")]) == 0
+    assert "warning" not in capsys.readouterr().err
+    grey = cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    cv2.imwrite(str(tmp_path / "c.png"), grey[:, :, 0])  # a one-channel PNG
+    assert main([*files, "--depth-scale", "0.001", "--out", str(tmp_path / "grey")]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and "c.png" in warnings[0] and "grey" in warnings[0]
+    assert (tmp_path / "grey" / "candidates.json").is_file()
+
+
 def test_what_the_empty_capture_shows_is_never_offered(tmp_path, capsys):
     rgb, depth, K, X_WC = _capture()
     # "Empty": the floor with the first disc, as if it were part of the container (a rim,

@@ -17,7 +17,11 @@ lies on the plane, and when the surface under it is not curved more tightly
 than the cup can follow: a quadric fitted to the points within the cup's
 radius gives the principal curvatures, and the smaller principal radius must
 be at least ``min_radius_m`` (a lying cylinder narrower than that, a small
-sphere, a handle). The fit averages over hundreds of points, so it holds under
+sphere, a handle). With ``max_lip_gap_m``, the two principal curvatures also
+give the gap the gripper's own rim test would find under its lip (the lip
+points' and the centre's deviation from their plane): a ball sags under the
+lip in every direction, so it leaks at a radius where a cylinder of the same
+radius still seals. The fit averages over hundreds of points, so it holds under
 depth noise where the lip samples alone would not. It works in the camera
 frame only, so any camera and any object can use it.
 """
@@ -66,6 +70,11 @@ class SealCheck:
         curvature_patch: the radius of the disc the curvature is fitted over, in cup
             radii. Past the lip the surface bends further from the plane, so a wider
             disc measures the curvature with less scatter. Valid: >= 1.
+        max_lip_gap_m: the largest gap (m) the lip can close, as the gripper's rim
+            test measures it (its suction.max_rim_gap over its rim_samples lip
+            points and the centre), predicted from the fitted curvatures; 0 turns
+            the test off. Valid: >= 0.
+        lip_samples: the gripper's lip points (its suction.rim_samples). Valid: >= 3.
     """
 
     tolerance_m: float = 0.003
@@ -73,14 +82,17 @@ class SealCheck:
     min_known: float = 0.5
     min_radius_m: float = 0.02
     curvature_patch: float = CURVATURE_PATCH
+    max_lip_gap_m: float = 0.0
+    lip_samples: int = 8
 
     def __post_init__(self) -> None:
         if not self.tolerance_m > 0 or not 0 < self.min_on_plane <= 1 \
                 or not 0 <= self.min_known <= 1 or not self.min_radius_m >= 0 \
-                or not self.curvature_patch >= 1:
+                or not self.curvature_patch >= 1 or not self.max_lip_gap_m >= 0 \
+                or not self.lip_samples >= 3:
             raise ValueError("SealCheck expects tolerance_m > 0, 0 < min_on_plane <= 1, "
-                             "0 <= min_known <= 1, min_radius_m >= 0 and curvature_patch "
-                             f">= 1, got {self}")
+                             "0 <= min_known <= 1, min_radius_m >= 0, curvature_patch "
+                             f">= 1, max_lip_gap_m >= 0 and lip_samples >= 3, got {self}")
 
 
 def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:
@@ -131,9 +143,22 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
                                n_C: np.ndarray, radius_m: float,
                                near_C: np.ndarray | None = None) -> float:
     """The smaller principal radius of curvature (m) of the measured surface within
-    ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x + f y + g fitted in
-    the tangent frame, refitted to its inliers and corrected for a circle's sag (exact
-    on a cylinder or a sphere); inf for a plane, NaN with too few points. ``near_C``:
+    ``radius_m`` of p_C (see :func:`footprint_curvatures`); inf for a plane, NaN with too
+    few points."""
+    largest = abs(footprint_curvatures(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m,
+                                       near_C=near_C)[0])
+    if np.isnan(largest):
+        return float("nan")
+    return float("inf") if largest < 1e-9 else 1.0 / largest
+
+
+def footprint_curvatures(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
+                         n_C: np.ndarray, radius_m: float,
+                         near_C: np.ndarray | None = None) -> tuple[float, float]:
+    """The two principal curvatures (1/m, signed, the larger in magnitude first) of the
+    measured surface within ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x
+    + f y + g fitted in the tangent frame, refitted to its inliers and corrected for a
+    circle's sag (exact on a cylinder or a sphere); NaN with too few points. ``near_C``:
     the points about p_C (:func:`perception.encoding.points_near`), if already gathered."""
     p_C = np.asarray(p_C, dtype=float)
     if near_C is None:
@@ -146,7 +171,7 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
     keep = (np.hypot(local[:, 0], local[:, 1]) <= radius_m) & (np.abs(local[:, 2]) < radius_m)
     x, y, d = local[keep].T
     if len(d) < _MIN_FIT_POINTS:
-        return float("nan")
+        return float("nan"), float("nan")
     design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
     inliers = np.ones(len(d), dtype=bool)
     target = d
@@ -156,23 +181,45 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
         # d - k d^2 / 2 = k x^2 / 2 exactly: fitting the quadric to that target instead
         # of d takes out the bias of a parabola fitted to a circle (13% low at 1.5
         # cup radii on a 20 mm cylinder).
-        target = d - _largest_curvature(coefficients) * d * d / 2
+        target = d - _principal_curvatures(coefficients)[0] * d * d / 2
         residual = np.abs(target - design @ coefficients)
         spread = 1.4826 * np.median(residual[inliers])  # the residuals' robust sigma
         refit = residual <= max(_INLIER_SIGMAS * spread, _INLIER_FLOOR_M)
         if refit.sum() >= _MIN_FIT_POINTS:
             inliers = refit
     coefficients = np.linalg.lstsq(design[inliers], target[inliers], rcond=None)[0]
-    largest = abs(_largest_curvature(coefficients))
-    return float("inf") if largest < 1e-9 else 1.0 / largest
+    return _principal_curvatures(coefficients)
 
 
-def _largest_curvature(coefficients: np.ndarray) -> float:
-    """The principal curvature of largest magnitude (signed, 1/m) of the quadric
-    d = a x^2 + b xy + c y^2 + ... at the origin."""
+def _principal_curvatures(coefficients: np.ndarray) -> tuple[float, float]:
+    """The principal curvatures (signed, 1/m, the larger in magnitude first) of the
+    quadric d = a x^2 + b xy + c y^2 + ... at the origin."""
     qa, qb, qc = coefficients[:3]
     curvatures = np.linalg.eigvalsh(np.array([[2 * qa, qb], [qb, 2 * qc]]))
-    return float(curvatures[np.argmax(np.abs(curvatures))])
+    if abs(curvatures[0]) >= abs(curvatures[1]):
+        return float(curvatures[0]), float(curvatures[1])
+    return float(curvatures[1]), float(curvatures[0])
+
+
+def lip_gap(k_first: float, k_second: float, *, radius_m: float, lip_samples: int) -> float:
+    """The gap (m) the gripper's rim test finds on a surface of principal curvatures
+    k_first, k_second (1/m) under a lip of ``radius_m``: the largest distance of its
+    ``lip_samples`` lip points and the centre from their best-fit plane. Each lip point
+    lies on the circle of its direction's normal curvature (Euler's formula), the first
+    lip point along the first principal direction; inf where a curve is tighter than the
+    lip."""
+    angle = 2 * np.pi * np.arange(lip_samples) / lip_samples
+    k = k_first * np.cos(angle) ** 2 + k_second * np.sin(angle) ** 2
+    bend = np.abs(k) * radius_m
+    if np.any(bend >= 1):
+        return float("inf")
+    sag = np.sign(k) * np.where(bend > 1e-9, (1 - np.sqrt(1 - bend ** 2))
+                                / np.maximum(np.abs(k), 1e-12), 0.0)
+    points = np.vstack([np.zeros(3), np.stack([radius_m * np.cos(angle),
+                                               radius_m * np.sin(angle), sag], axis=1)])
+    offsets = points - points.mean(axis=0)
+    normal = np.linalg.svd(offsets)[2][2]
+    return float(np.max(np.abs(offsets @ normal)))
 
 
 def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: np.ndarray,
@@ -186,9 +233,17 @@ def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: n
         return False
     if float(np.mean(np.abs(d[known]) <= check.tolerance_m)) < check.min_on_plane:
         return False
-    if check.min_radius_m > 0:
+    if check.min_radius_m > 0 or check.max_lip_gap_m > 0:
         patch_m = check.curvature_patch * radius_m
-        radius = footprint_curvature_radius(depth, K=K, p_C=p_C, n_C=n_C, radius_m=patch_m,
-                                            near_C=near_C if patch_m == radius_m else None)
-        return not radius < check.min_radius_m  # NaN (too few points) passes: on-plane did
+        k_first, k_second = footprint_curvatures(
+            depth, K=K, p_C=p_C, n_C=n_C, radius_m=patch_m,
+            near_C=near_C if patch_m == radius_m else None)
+        if np.isnan(k_first):
+            return True  # Too few points to fit: the on-plane test has judged it.
+        if check.min_radius_m > 0 and abs(k_first) * check.min_radius_m > 1:
+            return False
+        if check.max_lip_gap_m > 0 and lip_gap(k_first, k_second, radius_m=radius_m,
+                                               lip_samples=check.lip_samples) \
+                > check.max_lip_gap_m:
+            return False
     return True

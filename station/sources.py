@@ -57,9 +57,12 @@ class DetectorConfig:
     # Share of the footprint (where it has depth) that must lie on the plane.
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
-    # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii).
-    # The fit scatters by about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed
-    # a 20 mm limit, at 1.1 8%. 0 turns the curvature test off.
+    # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii),
+    # and the gap its rim test would find under the lip, predicted from the two fitted
+    # curvatures, at most suction.max_rim_gap over this (a ball sags under the lip in
+    # every direction: a 2 mm gap is a 23.4 mm ball but a 16 mm cylinder). The fit
+    # scatters by about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed a 20 mm
+    # limit, at 1.1 8%. 0 turns both curvature tests off.
     seal_curvature_margin: float = CURVATURE_MARGIN
     # The disc the curvature is fitted over, in cup radii (>= 1). Wider than the lip, the
     # surface falls further from the plane, so the fit scatters less.
@@ -188,15 +191,18 @@ def _camera_settings(scenario) -> dict:
 
 def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
     """The footprint check the detector section asks for (None when it is off), with the
-    gripper's own curvature limit times the detector's margin."""
+    gripper's own curvature limit times the detector's margin, and its rim test's gap
+    (suction.max_rim_gap over suction.rim_samples lip points) over the margin."""
     if not config.seal_check:
         return None
+    margin = config.seal_curvature_margin
     return SealCheck(tolerance_m=config.seal_tolerance_m,
                      min_on_plane=config.seal_min_on_plane,
-                     min_radius_m=(config.seal_curvature_margin
-                                   * suction.min_radius_of_curvature_factor
+                     min_radius_m=(margin * suction.min_radius_of_curvature_factor
                                    * suction.cup_diameter / 2),
-                     curvature_patch=config.seal_curvature_patch)
+                     curvature_patch=config.seal_curvature_patch,
+                     max_lip_gap_m=suction.max_rim_gap / margin if margin > 0 else 0.0,
+                     lip_samples=int(suction.rim_samples))
 
 
 def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:

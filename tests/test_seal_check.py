@@ -8,6 +8,7 @@ from perception.seal_check import (
     footprint_curvature_radius,
     footprint_distances,
     footprint_seals,
+    lip_gap,
 )
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -295,3 +296,44 @@ def test_lying_cylinder_radii_are_fitted_from_a_scene_file(tmp_path, radius, cap
     assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0
     out = capsys.readouterr().out
     assert "(1 cylinders)" in out and ("1.00 pass 20 mm" in out) is (radius > 0.02)
+
+
+def _ball(radius: float) -> np.ndarray:
+    """Depth of a ball whose top is 0.5 m straight ahead, on a floor behind it."""
+    return _render(lambda p: (np.sum((p - [0.0, 0.0, 0.5 + radius]) ** 2, axis=-1)
+                              < radius ** 2) | (p[..., 2] > 0.5 + radius))
+
+
+@pytest.mark.parametrize(("radius", "seals"), [(0.022, False), (0.024, False), (0.03, True)])
+def test_a_ball_the_lip_gap_rejects_passes_the_curvature_limit(radius, seals):
+    # The station's check for a 20 mm cup: curvature radius at least 22 mm, the predicted
+    # gap at most 2 mm / 1.1. A ball sags under the lip in every direction, so the gripper
+    # leaks on a ball under about 23.4 mm that the curvature limit alone lets through.
+    curvature_only = SealCheck(min_radius_m=0.022)
+    with_gap = SealCheck(min_radius_m=0.022, max_lip_gap_m=0.002 / 1.1)
+    p_C = np.array([0.0, 0.0, 0.5])
+    n_C = np.array([0.0, 0.0, -1.0])
+    depth = _ball(radius)
+    assert footprint_seals(depth, K=K, p_C=p_C, n_C=n_C, radius_m=RADIUS,
+                           check=curvature_only)
+    assert footprint_seals(depth, K=K, p_C=p_C, n_C=n_C, radius_m=RADIUS,
+                           check=with_gap) is seals
+    # A lying cylinder of the ball's radius gaps less: the gap test leaves it to the
+    # curvature limit.
+    cylinder = _lying_cylinder(radius)
+    assert footprint_seals(cylinder, K=K, p_C=p_C, n_C=n_C, radius_m=RADIUS,
+                           check=with_gap)
+
+
+def test_the_lip_gap_of_a_plane_is_zero_and_of_a_tight_curve_infinite():
+    assert lip_gap(0.0, 0.0, radius_m=RADIUS, lip_samples=8) == pytest.approx(0.0, abs=1e-12)
+    assert lip_gap(-1 / 0.009, 0.0, radius_m=RADIUS, lip_samples=8) == float("inf")
+    # Saddle and dome of equal curvature magnitudes: the dome's centre sits off the lip's
+    # plane, the saddle's lip points alternate about it.
+    dome = lip_gap(-40.0, -40.0, radius_m=RADIUS, lip_samples=8)
+    saddle = lip_gap(-40.0, 40.0, radius_m=RADIUS, lip_samples=8)
+    sag = 0.025 - np.sqrt(0.025 ** 2 - RADIUS ** 2)  # of a 25 mm circle under the lip
+    assert dome == pytest.approx(sag * 8 / 9, rel=1e-6)  # 8 lip points at sag, 1 at 0
+    assert saddle == pytest.approx(sag, rel=1e-6)
+    with pytest.raises(ValueError, match="max_lip_gap_m"):
+        SealCheck(max_lip_gap_m=-0.001)

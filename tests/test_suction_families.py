@@ -259,3 +259,16 @@ def test_the_labels_keep_a_curvature_margin_on_lying_cylinders():
         labels, query = _tester_on(spec, lying, make_tester=lambda g: label_tester(
             CONFIG, LabelParams.from_suction(CONFIG), g))
         assert labels.seal_at(query, cup).sealed is labelled
+
+
+@pytest.mark.parametrize("radius", [0.021, 0.0228, 0.0240, 0.026, 0.032])
+def test_the_detectors_predicted_lip_gap_agrees_with_the_rim_test_on_balls(radius):
+    # perception's seal check predicts the rim test's gap from the two curvatures it fits
+    # to the depth; on a ball (both curvatures 1/radius) the rim test seals exactly
+    # where that gap is within max_rim_gap (about 23.4 mm for the 20 mm cup).
+    from perception.seal_check import lip_gap
+
+    gap = lip_gap(-1 / radius, -1 / radius, radius_m=CONFIG.cup_diameter / 2,
+                  lip_samples=CONFIG.rim_samples)
+    ball = EllipsoidSpec("ball", (radius,) * 3, 0.1, RGBA, family="sphere")
+    assert _seals(ball, [0.0, 0.0, radius]) is (gap <= CONFIG.max_rim_gap)

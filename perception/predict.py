@@ -509,6 +509,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-curvature-radius", type=float, default=None,
                         help="smallest radius (m) of a curved surface the cup can seal on "
                         "(default: the cup's radius, a soft bellows lip)")
+    parser.add_argument("--max-lip-gap", type=float, default=0.0,
+                        help="largest gap (m) the lip closes over a curved surface, as a "
+                        "plane through 8 lip points and the centre meets it (a ball sags "
+                        "under the lip both ways: 2 mm is a 23.4 mm ball for a 20 mm cup); "
+                        "0: no such test")
     parser.add_argument("--no-seal-check", action="store_true",
                         help="offer the map's best pixels without checking their footprint")
     parser.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
@@ -527,6 +532,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.min_curvature_radius is not None and not args.min_curvature_radius > 0:
         raise PerceptionError(f"expected a positive radius (m), got "
                               f"{args.min_curvature_radius}", key="--min-curvature-radius")
+    if not (np.isfinite(args.max_lip_gap) and args.max_lip_gap >= 0):
+        raise PerceptionError(f"expected a distance >= 0 (m), got {args.max_lip_gap}",
+                              key="--max-lip-gap")
     if not (np.isfinite(args.empty_tolerance) and args.empty_tolerance > 0):
         raise PerceptionError(f"expected a positive distance (m), got "
                               f"{args.empty_tolerance}", key="--empty-tolerance")
@@ -566,7 +574,8 @@ def main(argv: list[str] | None = None) -> int:
                          seal_check=(None if args.no_seal_check
                                      else SealCheck(tolerance_m=args.seal_tolerance,
                                                     min_radius_m=args.min_curvature_radius
-                                                    or args.cup_diameter / 2)),
+                                                    or args.cup_diameter / 2,
+                                                    max_lip_gap_m=args.max_lip_gap)),
                          empty_depth_m=None if empty_raw is None
                          else empty_raw * args.depth_scale,
                          empty_tolerance_m=args.empty_tolerance,

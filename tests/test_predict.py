@@ -74,7 +74,7 @@ def test_predict_gives_world_candidates_and_writes_its_files(tmp_path):
 
 
 @pytest.mark.parametrize("problem", ["missing", "sizes", "zeros", "singular", "tolerance",
-                                     "cup"])
+                                     "cup", "lip_gap"])
 def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     rgb, depth, K, _ = _capture()
     cv2.imwrite(str(tmp_path / "c.png"), rgb)
@@ -87,7 +87,8 @@ def test_bad_files_give_one_line_and_status_2(tmp_path, capsys, problem):
     np.savetxt(tmp_path / "K.txt", np.zeros((3, 3)) if problem == "singular" else K)
     color = "nothing.png" if problem == "missing" else "c.png"
     extra = {"tolerance": ["--seal-tolerance", "-0.001"],
-             "cup": ["--cup-diameter", "0"]}.get(problem, [])
+             "cup": ["--cup-diameter", "0"],
+             "lip_gap": ["--max-lip-gap", "-0.001"]}.get(problem, [])
     code = main(["--color", str(tmp_path / color), "--depth", str(tmp_path / "d.png"),
                  "--depth-scale", "0.001", "--intrinsics", str(tmp_path / "K.txt"),
                  "--out", str(tmp_path / "out"), *extra])

@@ -136,9 +136,9 @@ class PlannerConfig:
     fallback_lean_deg: float = 15.0
     pregrasp_standoff_m: float = 0.06  # pre-grasp distance back along the approach axis
     descend_overshoot_m: float = 0.008  # depth limit: how far past the surface to push
-    # After the seal, the descent goes on until the object rests this close to the cup's
-    # lip (the pull fades to nothing at the seal distance, so a seal at the edge of range
-    # would not hold the object; a face sealed askew touches the lip first).
+    # After the seal, the descent goes on until the object rests this close to the cup
+    # face (the pull fades to nothing at the seal distance, so a seal at the edge of
+    # range would not hold the object).
     seated_gap_m: float = 0.001
     lift_height_m: float = 0.10  # straight lift before carrying
     # "up" (straight up, then along the cup axis if that is blocked) or "axis"
@@ -1247,11 +1247,9 @@ class PickAndPlaceSupervisor(LeafSystem):
         return [Attached(body=body, frame=self._tip_frame, X_FB=X_TB)]
 
     def _seated(self, context: Context) -> bool:
-        """Whether the sealed object rests against the cup (its lip's nearest point within
-        seated_gap_m): a face sealed askew touches the lip while its centre stays off."""
+        """Whether the sealed object rests against the cup face (within seated_gap_m)."""
         suction = self._suction.Eval(context)
-        gap = getattr(suction, "lip_distance_m", getattr(suction, "distance_m", 0.0))
-        return gap <= self._config.seated_gap_m
+        return getattr(suction, "distance_m", 0.0) <= self._config.seated_gap_m
 
     def _tip_pose(self, q: np.ndarray) -> RigidTransform:
         self._plant.SetPositions(self._planning_context, self._robot, q)

@@ -188,10 +188,6 @@ class SuctionState:
         holding_force_N: Magnitude of the force currently pulling the object.
         distance_m: Current axial gap between cup face and the contact point on
             the target (negative when pressed in); inf when there is no target.
-        lip_distance_m: The same gap at the lip's nearest point: distance_m less
-            the cup radius x tan(the tilt of the sealed surface off the cup axis).
-            A cup sealed askew touches the surface with its lip while its centre
-            stays that far off.
     """
 
     sealed: bool = False
@@ -201,7 +197,6 @@ class SuctionState:
     vacuum: float = 0.0
     holding_force_N: float = 0.0
     distance_m: float = math.inf
-    lip_distance_m: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -213,9 +208,7 @@ class _SealMemory:
     body_index: int | None = None
     p_BoBq_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seal_quality: float = 0.0
-    # The target has touched the cup (its lip's nearest point: gap less the cup radius x
-    # the tangent of the surface's tilt off the axis, <= 0) since it sealed: its pull-in is
-    # over.
+    # The target has touched the cup face (gap <= 0) since it sealed: its pull-in is over.
     touched: bool = False
     # The sealed surface's normal (out of the object) in the body frame, as it was when the
     # seal formed on this body: the lip moment turns it back onto the cup axis.
@@ -767,13 +760,12 @@ class SuctionGripper(LeafSystem):
             gap, z_W = self._gap(poses, seal.p_WC)
             n_B = (memory.n_B if same_body and memory.n_B is not None
                    else tuple(float(x) for x in X_WB.rotation().inverse().multiply(seal.n_W)))
-            lip_gap = self._lip_gap(gap, seal.n_W, z_W)
             memory = _SealMemory(
                 sealed=True,
                 body_index=seal.body_index,
                 p_BoBq_B=tuple(float(x) for x in p_BoBq_B),
                 seal_quality=seal.seal_quality,
-                touched=(same_body and memory.touched) or lip_gap <= 0.0,
+                touched=(same_body and memory.touched) or gap <= 0.0,
                 n_B=n_B,
                 tilt_inertia=self._tilt_inertia(seal.body_index, X_WB, seal.p_WC, z_W),
             )
@@ -855,12 +847,6 @@ class SuctionGripper(LeafSystem):
         X_WT = poses[int(self._tool_body.index())].multiply(self._X_BT)
         z_W = X_WT.rotation().matrix()[:, 2]
         return float((p_WQ - X_WT.translation()) @ z_W), z_W
-
-    def _lip_gap(self, gap: float, n_W: np.ndarray, z_W: np.ndarray) -> float:
-        """The axial gap (m) at the lip's nearest point, for the gap at the centre and the
-        surface's outward normal n_W: the centre gap less radius x tan(tilt off -z_W)."""
-        cos_tilt = min(max(-float(np.asarray(n_W) @ z_W), 1e-3), 1.0)
-        return gap - self._radius * math.sqrt(1.0 - cos_tilt * cos_tilt) / cos_tilt
 
     def _pull(self, context: Context) -> _Pull | None:
         """The pull on the stored target (None without one)."""
@@ -955,17 +941,6 @@ class SuctionGripper(LeafSystem):
             forces = [on_object, on_tool]
         output.set_value(forces)
 
-    def _lip_distance(self, context: Context, memory: _SealMemory, pull: _Pull | None
-                      ) -> float:
-        """The target's gap at the lip's nearest point now (inf without a target)."""
-        if pull is None:
-            return math.inf
-        if memory.n_B is None:
-            return pull.gap
-        n_W = self._poses_port.Eval(context)[memory.body_index].rotation().multiply(
-            np.array(memory.n_B))
-        return self._lip_gap(pull.gap, n_W, pull.z_W)
-
     def _calc_suction_state(self, context: Context, output: AbstractValue) -> None:
         """Reports seal, vacuum, force and gap."""
         memory: _SealMemory = context.get_abstract_state(self._memory_index).get_value()
@@ -981,7 +956,6 @@ class SuctionGripper(LeafSystem):
                 vacuum=vacuum,
                 holding_force_N=0.0 if pull is None else pull.force,
                 distance_m=math.inf if pull is None else pull.gap,
-                lip_distance_m=self._lip_distance(context, memory, pull),
             )
         )
 

@@ -34,11 +34,6 @@ class FakeSuction:
     sealed: bool = False
     body_index: int | None = None
     distance_m: float = 0.0  # gap between the cup face and the sealed surface
-    lip_distance_m: float | None = None  # the same at the lip's nearest point
-
-    def __post_init__(self):
-        if self.lip_distance_m is None:
-            self.lip_distance_m = self.distance_m  # Sealed square to the face.
 
 
 @pytest.fixture(scope="module")
@@ -280,19 +275,6 @@ def test_a_seal_at_the_edge_of_range_descends_until_the_object_is_seated(rig):
     supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0005))
     _step_until(supervisor, context, {"seal_wait"}, limit_s=0.02)
     _step_until(supervisor, context, {"lift"})
-
-
-def test_a_face_sealed_askew_and_resting_on_the_lip_is_seated_and_lifted(rig):
-    # Sealed with the centre 1.8 mm off the face but the lip touching it (a face the cup
-    # meets 10 degrees askew): the object rests against the cup, so it is lifted.
-    scenario, station = rig
-    supervisor, context = _sealed_on_the_standing_cylinder(rig, gap_m=0.0018)
-    body = int(station.handles.cylinder_bodies[0].index())
-    supervisor.suction_state_input_port().FixValue(
-        context, FakeSuction(True, body, 0.0018, lip_distance_m=0.0))
-    _step_until(supervisor, context, {"seal_wait"})
-    _step_until(supervisor, context, {"lift"})  # Not retreat: the pick goes on.
-    assert supervisor.attempts(context) == []  # None finished, none a no-seal.
 
 
 def test_a_seal_that_never_seats_the_object_is_no_seal(rig):

@@ -309,29 +309,6 @@ def test_the_pull_is_limited_by_mass_until_the_target_touches_and_after() -> Non
     assert _state(light, context).holding_force_N == pytest.approx(mass * 50.0)
 
 
-def test_a_face_sealed_askew_touches_at_the_lip_while_its_centre_stays_off() -> None:
-    """The 0.2 kg box with the cup tilted 12 degrees, its centre 1.5 mm off the top along
-    the axis: the lip's nearest point is 10 mm x tan 12 = 2.1 mm nearer, so in contact.
-    The box counts as touched (the pull-in limit, 30 m/s² here, is over); level at the
-    same 1.5 mm it does not."""
-    rig = _build_unit_rig(_LIMITED)
-    mass, tilt = 0.2, math.radians(12.0)
-    full = rig.suction.max_holding_force()
-    for tilt_deg, touches in ((12.0, True), (0.0, False)):
-        height = 0.0015 * math.cos(math.radians(tilt_deg))
-        context = _unit_context(rig, target="box", X_WT=_down_at(
-            [0, 0, _BOX_TOP + height], tilt_deg=tilt_deg))
-        _update(rig, context)
-        state = _state(rig, context)
-        assert state.sealed and state.distance_m == pytest.approx(0.0015, abs=1e-5)
-        lean = 0.01 * math.tan(tilt) if touches else 0.0
-        assert state.lip_distance_m == pytest.approx(state.distance_m - lean, abs=5e-6)
-        x = state.distance_m / 0.004  # The pull's profile over the 4 mm seal distance.
-        pulled = full * state.vacuum * (1 - x * x * (3 - 2 * x))
-        assert state.holding_force_N == pytest.approx(pulled if touches else mass * 30.0,
-                                                      rel=1e-3)
-
-
 def test_the_pull_in_is_limited_to_a_closing_speed_until_the_target_touches() -> None:
     """The 0.2 kg box sealed 2 mm away with max_pull_in_speed 0.3 m/s at a 4 ms step: at
     rest, the pull is what closes it at 0.3 m/s in one step (15 N, under the full 18.8 N);

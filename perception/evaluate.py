@@ -82,6 +82,10 @@ MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
 # station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
+# The station's curvature limit for its 20 mm cup. The station also asks for a lip gap
+# under suction.max_rim_gap / CURVATURE_MARGIN (a ball under 25.5 mm fails it); that test
+# came after the model card's "first candidate" figures and is left out here, so they
+# stand as measured.
 STATION_SEAL_CHECK = SealCheck(min_radius_m=CURVATURE_MARGIN * 2 * CUP_RADIUS_M)
 
 

@@ -120,8 +120,8 @@ class SuctionPointDetector(LeafSystem):
         self._nms_radius_m = float(nms_radius_m)
         self._min_score = float(min_score)
         self._seal_check = seal_check
-        if max_tilt_deg is not None and not 0 < max_tilt_deg <= 90:
-            raise ValueError(f"expected max_tilt_deg in (0, 90] or None, got {max_tilt_deg}")
+        if max_tilt_deg is not None and not 0 <= max_tilt_deg <= 90:
+            raise ValueError(f"expected max_tilt_deg in [0, 90] or None, got {max_tilt_deg}")
         self._max_tilt_deg = max_tilt_deg
         self._device = torch.device(device)
         self._model, self._mode, self._meta = load_weights(weights_path, mode=mode,

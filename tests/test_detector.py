@@ -137,8 +137,10 @@ def test_faces_steeper_than_max_tilt_are_not_offered(weights):
                            for c in leaning)
     assert len(offered(65)) == len(leaning)
     assert offered(50) == []
+    # 0 is a scenario's valid planner.max_tilt_deg (level faces only); past 90 is not.
+    assert offered(0) == []
     with pytest.raises(ValueError, match="max_tilt_deg"):
-        offered(0)
+        offered(91)
 
 
 def test_inference_runs_once_per_frame(weights):

@@ -11,7 +11,7 @@ from tests.conftest import CYLINDERS
 
 @pytest.mark.parametrize("source", ["unet", "heuristic"])
 @pytest.mark.parametrize("approach, max_tilt", [("auto", 35.0), ("normal", 50.0),
-                                                ("vertical", None)])
+                                                ("normal", 0.0), ("vertical", None)])
 def test_a_camera_source_offers_no_face_the_planner_would_refuse(source, approach, max_tilt):
     # The planner refuses a face leaning past planner.max_tilt_deg ('too_steep', a failed
     # attempt) unless it approaches every face vertically.

@@ -117,7 +117,12 @@ def _add_wall(attempt: dict, what: str, seconds: float) -> dict:
 
 def _tilt_deg(z_W: np.ndarray) -> float:
     """The angle of a cup direction from straight down (deg)."""
-    return math.degrees(math.acos(min(max(float(np.asarray(z_W) @ _DOWN), -1.0), 1.0)))
+    return _angle_deg(z_W, _DOWN)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between two unit vectors (deg)."""
+    return math.degrees(math.acos(min(max(float(np.asarray(a) @ np.asarray(b)), -1.0), 1.0)))
 
 
 @dataclass
@@ -140,6 +145,13 @@ class PlannerConfig:
     # face (the pull fades to nothing at the seal distance, so a seal at the edge of
     # range would not hold the object).
     seated_gap_m: float = 0.001
+    # Where the cup meets the face further than this off its normal (a fallback lean),
+    # the descent stops at the first seal and eases back askew_ease_off_m along its line,
+    # so that the pull draws the face onto the cup: pressing on along a slanted axis
+    # tips the object away until the seal breaks, and holding still leaves the lip
+    # pressed on one side, the face askew and short of the cup.
+    press_on_within_deg: float = 12.0
+    askew_ease_off_m: float = 0.003
     lift_height_m: float = 0.10  # straight lift before carrying
     # "up" (straight up, then along the cup axis if that is blocked) or "axis"
     # (back out along the cup axis first).
@@ -486,8 +498,12 @@ class PickAndPlaceSupervisor(LeafSystem):
             return self._begin(plan, t, mode="descend", trajectory=plan.attempt["_descend"],
                                vacuum=1.0)
         if plan.mode == "descend":
-            if sealed_on is not None and (finished or self._seated(context)):
-                hold = self._hold(plan, t)
+            if sealed_on is not None and (finished or self._seated(context)
+                                          or self._askew(plan)):
+                if self._askew(plan) and not self._seated(context):
+                    hold = self._eased_off(plan, t)
+                else:
+                    hold = self._hold(plan, t)
                 return self._begin(plan, t, mode="seal_wait", trajectory=hold,
                                    target_body=sealed_on)
             if elapsed >= plan.trajectory.end_time() + config.no_seal_wait_s:
@@ -697,6 +713,11 @@ class PickAndPlaceSupervisor(LeafSystem):
                   "target_n_W": [round(float(x), 4) for x in candidate.n_W],
                   "score": round(candidate.score, 4), "_descend": descend,
                   "object": self._objects[body].name() if body in self._objects else None}
+        # The cup's axis at the end of the descent: how far it points off straight down,
+        # and off the face's normal (a fallback lean, or the vertical cone).
+        z_W = self._tip_pose(descend.value(descend.end_time()).ravel()).rotation().matrix()[:, 2]
+        record["cup_tilt_deg"] = round(_tilt_deg(z_W), 2)
+        record["cup_off_normal_deg"] = round(_angle_deg(z_W, -candidate.n_W), 2)
         if candidate.pixel is not None:
             record["pixel"] = [int(candidate.pixel[0]), int(candidate.pixel[1])]
         return record
@@ -1245,6 +1266,36 @@ class PickAndPlaceSupervisor(LeafSystem):
             return []  # Not on the cup as measured (nothing to carry along).
         X_TB = X_WT.inverse() @ self._plant.GetFreeBodyPose(self._planning_context, body)
         return [Attached(body=body, frame=self._tip_frame, X_FB=X_TB)]
+
+    def _eased_off(self, plan: _Plan, t: float) -> PiecewisePolynomial:
+        """A move back along the descent, askew_ease_off_m from where the cup is now
+        (or to the descent's start, if that is nearer); a hold where that is 0."""
+        if self._config.askew_ease_off_m <= 0.0:
+            return self._hold(plan, t)
+        descend = plan.trajectory
+        now = min(max(t - plan.t0, descend.start_time()), descend.end_time())
+        q_now = descend.value(now).ravel()
+        X_WT = self._tip_pose(q_now)
+        p_WT, z_W = X_WT.translation().copy(), X_WT.rotation().matrix()[:, 2].copy()
+
+        def back_m(s: float) -> float:
+            return float((p_WT - self._tip_pose(descend.value(s).ravel()).translation()) @ z_W)
+
+        early, late = descend.start_time(), now
+        if back_m(early) > self._config.askew_ease_off_m:
+            for _ in range(20):  # The tip moves monotonically along the line.
+                middle = 0.5 * (early + late)
+                if back_m(middle) > self._config.askew_ease_off_m:
+                    early = middle
+                else:
+                    late = middle
+        return plan_joint_move(q_now, descend.value(early).ravel(), limits=self._limits)
+
+    def _askew(self, plan: _Plan) -> bool:
+        """Whether this attempt's cup meets its face further off the normal than
+        press_on_within_deg."""
+        off = (plan.attempt or {}).get("cup_off_normal_deg", 0.0)
+        return off > self._config.press_on_within_deg
 
     def _seated(self, context: Context) -> bool:
         """Whether the sealed object rests against the cup face (within seated_gap_m)."""

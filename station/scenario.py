@@ -386,14 +386,17 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
         raise ConfigProblem("fallback_lean_deg",
                             f"expected 0 <= lean < suction.max_seal_angle_deg "
                             f"({suction.max_seal_angle_deg}), got {planner.fallback_lean_deg}")
+    if not 0 <= planner.press_on_within_deg <= 90:
+        raise ConfigProblem("press_on_within_deg",
+                            f"expected 0..90 degrees, got {planner.press_on_within_deg}")
     if planner.lift_direction not in ("up", "axis"):
         raise ConfigProblem("lift_direction",
                             f"expected up or axis, got {planner.lift_direction!r}")
     for key in ("pregrasp_standoff_m", "lift_height_m", "carry_clearance_m", "drop_height_m",
                 "update_period_s", "velocity_limit", "acceleration_limit"):
         positive(key, getattr(planner, key))
-    for key in ("descend_overshoot_m", "seated_gap_m", "suppress_radius_m", "seal_wait_s",
-                "no_seal_wait_s", "release_wait_s"):
+    for key in ("descend_overshoot_m", "seated_gap_m", "askew_ease_off_m", "suppress_radius_m",
+                "seal_wait_s", "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
     if planner.max_no_seals_per_object < 0:

@@ -504,6 +504,69 @@ def test_a_tilted_face_out_of_reach_along_its_normal_is_approached_leaning(rig):
     assert off_normal == pytest.approx(lean, abs=1.5)  # Leaning, within the seal angle.
 
 
+def _leaning_descent(rig, *, config: PlannerConfig | None = None):
+    """A supervisor descending, leaning, onto a face tilted 40 degrees near the +y wall
+    (out of reach along its normal); and the face's normal."""
+    _, station = rig
+    supervisor = _make_supervisor(rig, config=config)
+    context = supervisor.CreateDefaultContext()
+    _fix_inputs(supervisor, context)
+    spec = station.handles.cylinders[0]
+    p_top = [0.24, 0.12, FLOOR_Z + spec.length]
+    poses = _poses(rig, [[0.24, 0.12, FLOOR_Z + spec.length / 2], [2.0, 2.0, 0.5]])
+    n_W = np.array([np.sin(np.radians(40.0)), 0.0, np.cos(np.radians(40.0))])
+    supervisor.body_poses_input_port().FixValue(context, poses)
+    supervisor.candidates_input_port().FixValue(
+        context, [SuctionCandidate(p_W=p_top, n_W=n_W, score=1.0)])
+    context.SetTime(START)
+    _step_until(supervisor, context, {"descend"})
+    return supervisor, context, n_W
+
+
+def test_a_leaning_attempt_records_how_far_the_cup_is_off_the_normal(rig):
+    supervisor, context, _ = _leaning_descent(rig)
+    attempt = supervisor._plan(context).attempt
+    lean = supervisor._config.fallback_lean_deg
+    assert attempt["cup_off_normal_deg"] == pytest.approx(lean, abs=1.5)
+    assert attempt["cup_tilt_deg"] == pytest.approx(40.0 - lean, abs=1.5)
+
+
+def test_a_seal_met_leaning_stops_the_descent_and_eases_back_along_it(rig):
+    _, station = rig
+    supervisor, context, _ = _leaning_descent(rig)
+    config = supervisor._config
+    descend = supervisor._plan(context).trajectory
+    context.SetTime(context.get_time() + 0.6 * descend.end_time())  # Most of the way down.
+    supervisor.ExecuteForcedEvents(context)
+    body = int(station.handles.cylinder_bodies[0].index())
+    # Sealed 1.5 mm off the face, as a lip pressed on one side leaves it.
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0015))
+    _step_until(supervisor, context, {"seal_wait"}, limit_s=0.02)
+    ease = supervisor._plan(context).trajectory
+    tip_at = _tip_along(station, ease)
+    _, p_start = tip_at(ease.start_time())
+    _, p_end = tip_at(ease.end_time())
+    z_W = supervisor._tip_pose(ease.value(ease.start_time()).ravel()).rotation().matrix()[:, 2]
+    back = p_start - p_end
+    assert float(back @ z_W) == pytest.approx(config.askew_ease_off_m, abs=3e-4)  # Back
+    assert np.linalg.norm(back - (back @ z_W) * z_W) < 3e-4  # along the cup's axis,
+    assert ease.end_time() < config.seal_wait_s + config.no_seal_wait_s  # in the wait.
+    # The pull draws the face onto the cup: it lifts.
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0005))
+    _step_until(supervisor, context, {"lift"})
+
+
+def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
+    _, station = rig
+    config = dataclasses.replace(load_scenario(CYLINDERS).planner, press_on_within_deg=30.0)
+    supervisor, context, _ = _leaning_descent(rig, config=config)
+    body = int(station.handles.cylinder_bodies[0].index())
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0015))
+    context.SetTime(context.get_time() + 0.02)
+    supervisor.ExecuteForcedEvents(context)
+    assert supervisor.status(context)[0] == "descend"  # On down the line, as before.
+
+
 def test_a_tall_object_grasped_at_the_edge_of_reach_gets_a_shorter_lift(rig):
     scenario, station = rig
     supervisor, context = _make(rig)

@@ -152,6 +152,10 @@ class PlannerConfig:
     # pressed on one side, the face askew and short of the cup.
     press_on_within_deg: float = 12.0
     askew_ease_off_m: float = 0.003
+    # Such a seal lifts once its face is this close: the lip touches on one side
+    # before the centre comes in (a 15-degree lean holds it 1-2 mm off), and the
+    # lift draws it home, where the pull is still over half the full one.
+    askew_seated_gap_m: float = 0.002
     lift_height_m: float = 0.10  # straight lift before carrying
     # "up" (straight up, then along the cup axis if that is blocked) or "axis"
     # (back out along the cup axis first).
@@ -498,9 +502,9 @@ class PickAndPlaceSupervisor(LeafSystem):
             return self._begin(plan, t, mode="descend", trajectory=plan.attempt["_descend"],
                                vacuum=1.0)
         if plan.mode == "descend":
-            if sealed_on is not None and (finished or self._seated(context)
+            if sealed_on is not None and (finished or self._seated(context, plan)
                                           or self._askew(plan)):
-                if self._askew(plan) and not self._seated(context):
+                if self._askew(plan) and not self._seated(context, plan):
                     hold = self._eased_off(plan, t)
                 else:
                     hold = self._hold(plan, t)
@@ -510,7 +514,7 @@ class PickAndPlaceSupervisor(LeafSystem):
                 return self._retreat(context, plan, t, outcome="no_seal")
             return plan
         if plan.mode == "seal_wait" and elapsed >= config.seal_wait_s:
-            if sealed_on is None or not self._seated(context):
+            if sealed_on is None or not self._seated(context, plan):
                 # Sealed at the edge of range and the object has not come to the cup.
                 if elapsed < config.seal_wait_s + config.no_seal_wait_s:
                     return plan
@@ -1297,10 +1301,13 @@ class PickAndPlaceSupervisor(LeafSystem):
         off = (plan.attempt or {}).get("cup_off_normal_deg", 0.0)
         return off > self._config.press_on_within_deg
 
-    def _seated(self, context: Context) -> bool:
-        """Whether the sealed object rests against the cup face (within seated_gap_m)."""
+    def _seated(self, context: Context, plan: _Plan) -> bool:
+        """Whether the sealed object rests against the cup face (within seated_gap_m, or
+        askew_seated_gap_m where the cup meets it askew)."""
         suction = self._suction.Eval(context)
-        return getattr(suction, "distance_m", 0.0) <= self._config.seated_gap_m
+        config = self._config
+        gap = config.askew_seated_gap_m if self._askew(plan) else config.seated_gap_m
+        return getattr(suction, "distance_m", 0.0) <= gap
 
     def _tip_pose(self, q: np.ndarray) -> RigidTransform:
         self._plant.SetPositions(self._planning_context, self._robot, q)

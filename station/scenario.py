@@ -395,8 +395,8 @@ def _check_planner(planner: PlannerConfig, *, suction: SuctionConfig) -> None:
     for key in ("pregrasp_standoff_m", "lift_height_m", "carry_clearance_m", "drop_height_m",
                 "update_period_s", "velocity_limit", "acceleration_limit"):
         positive(key, getattr(planner, key))
-    for key in ("descend_overshoot_m", "seated_gap_m", "askew_ease_off_m", "suppress_radius_m",
-                "seal_wait_s", "no_seal_wait_s", "release_wait_s"):
+    for key in ("descend_overshoot_m", "seated_gap_m", "askew_ease_off_m", "askew_seated_gap_m",
+                "suppress_radius_m", "seal_wait_s", "no_seal_wait_s", "release_wait_s"):
         non_negative(key, getattr(planner, key))
     at_least_one("max_candidates_tried", planner.max_candidates_tried)
     if planner.max_no_seals_per_object < 0:

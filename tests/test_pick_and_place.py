@@ -539,8 +539,8 @@ def test_a_seal_met_leaning_stops_the_descent_and_eases_back_along_it(rig):
     context.SetTime(context.get_time() + 0.6 * descend.end_time())  # Most of the way down.
     supervisor.ExecuteForcedEvents(context)
     body = int(station.handles.cylinder_bodies[0].index())
-    # Sealed 1.5 mm off the face, as a lip pressed on one side leaves it.
-    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0015))
+    # Sealed 2.5 mm off the face, the lip pressed on one side.
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0025))
     _step_until(supervisor, context, {"seal_wait"}, limit_s=0.02)
     ease = supervisor._plan(context).trajectory
     tip_at = _tip_along(station, ease)
@@ -551,8 +551,9 @@ def test_a_seal_met_leaning_stops_the_descent_and_eases_back_along_it(rig):
     assert float(back @ z_W) == pytest.approx(config.askew_ease_off_m, abs=3e-4)  # Back
     assert np.linalg.norm(back - (back @ z_W) * z_W) < 3e-4  # along the cup's axis,
     assert ease.end_time() < config.seal_wait_s + config.no_seal_wait_s  # in the wait.
-    # The pull draws the face onto the cup: it lifts.
-    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0005))
+    # The pull draws the face in until the lip holds it 1.5 mm off: it lifts.
+    assert config.seated_gap_m < 0.0015 < config.askew_seated_gap_m
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0015))
     _step_until(supervisor, context, {"lift"})
 
 
@@ -561,7 +562,7 @@ def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
     config = dataclasses.replace(load_scenario(CYLINDERS).planner, press_on_within_deg=30.0)
     supervisor, context, _ = _leaning_descent(rig, config=config)
     body = int(station.handles.cylinder_bodies[0].index())
-    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0015))
+    supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0025))
     context.SetTime(context.get_time() + 0.02)
     supervisor.ExecuteForcedEvents(context)
     assert supervisor.status(context)[0] == "descend"  # On down the line, as before.

@@ -103,6 +103,7 @@ def test_wrong_type(write_scenario):
     ("planner:\n  fallback_lean_deg: 25\n", "planner.fallback_lean_deg", "max_seal_angle"),
     ("planner:\n  press_on_within_deg: 120\n", "planner.press_on_within_deg", "0..90"),
     ("planner:\n  askew_ease_off_m: -0.003\n", "planner.askew_ease_off_m", ">= 0"),
+    ("planner:\n  askew_seated_gap_m: -0.002\n", "planner.askew_seated_gap_m", ">= 0"),
     ("suction:\n  lip_tilt_frequency_hz: 60\n", "suction.lip_tilt_frequency_hz", "time step 0.004"),
     ("suction:\n  lip_tilt_damping_ratio: -0.5\n", "suction.lip_tilt_damping_ratio", ">= 0"),
     ("drop_bin:\n  compliant_modulus: 0\n", "drop_bin.compliant_modulus", "positive"),

@@ -151,6 +151,8 @@ class PlannerConfig:
     # tips the object away until the seal breaks, and holding still leaves the lip
     # pressed on one side, the face askew and short of the cup.
     press_on_within_deg: float = 12.0
+    # How far such a seal eases back along the descent (about the cup radius x tan of
+    # the lean: the near side of the lip comes clear of the face); 0: it holds still.
     askew_ease_off_m: float = 0.003
     # Such a seal lifts once its face is this close: the lip touches on one side
     # before the centre comes in (a 15-degree lean holds it 1-2 mm off), and the

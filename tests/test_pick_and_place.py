@@ -557,12 +557,25 @@ def test_a_seal_met_leaning_stops_the_descent_and_eases_back_along_it(rig):
     _step_until(supervisor, context, {"lift"})
 
 
-def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
+def _leaning_seal(rig, **planner):
+    """A leaning descent (planner keys overridden) sealed 2.5 mm off the face."""
     _, station = rig
-    config = dataclasses.replace(load_scenario(CYLINDERS).planner, press_on_within_deg=30.0)
+    config = dataclasses.replace(load_scenario(CYLINDERS).planner, **planner)
     supervisor, context, _ = _leaning_descent(rig, config=config)
     body = int(station.handles.cylinder_bodies[0].index())
     supervisor.suction_state_input_port().FixValue(context, FakeSuction(True, body, 0.0025))
+    return supervisor, context
+
+
+def test_with_no_ease_off_a_leaning_seal_holds_still(rig):
+    supervisor, context = _leaning_seal(rig, askew_ease_off_m=0.0)
+    _step_until(supervisor, context, {"seal_wait"}, limit_s=0.02)
+    hold = supervisor._plan(context).trajectory
+    np.testing.assert_array_equal(hold.value(0.0), hold.value(1.0))
+
+
+def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
+    supervisor, context = _leaning_seal(rig, press_on_within_deg=30.0)
     context.SetTime(context.get_time() + 0.02)
     supervisor.ExecuteForcedEvents(context)
     assert supervisor.status(context)[0] == "descend"  # On down the line, as before.

@@ -479,31 +479,6 @@ def test_no_seal_retreats_and_suppresses_the_point(rig):
     assert supervisor.attempts(context)[-1]["outcome"] == "no_candidate"
 
 
-def test_a_tilted_face_out_of_reach_along_its_normal_is_approached_leaning(rig):
-    _, station = rig
-    supervisor, context = _make(rig)
-    spec = station.handles.cylinders[0]
-    # A face near the tote's +y wall, tilted 40 degrees away from the robot: the
-    # pre-grasp along its normal is out of reach.
-    p_top = [0.24, 0.12, FLOOR_Z + spec.length]
-    poses = _poses(rig, [[0.24, 0.12, FLOOR_Z + spec.length / 2], [2.0, 2.0, 0.5]])
-    n_W = np.array([np.sin(np.radians(40.0)), 0.0, np.cos(np.radians(40.0))])
-    supervisor.body_poses_input_port().FixValue(context, poses)
-    supervisor.candidates_input_port().FixValue(
-        context, [SuctionCandidate(p_W=p_top, n_W=n_W, score=1.0)])
-    context.SetTime(START)
-    t = _step_until(supervisor, context, {"descend"})
-    context.SetTime(t)
-    q = supervisor.desired_state_output_port().Eval(context)[:6]
-    plant = station.plant()
-    plant_context = plant.CreateDefaultContext()
-    plant.SetPositions(plant_context, station.handles.robot, q)
-    z_W = plant.GetFrameByName(TIP_FRAME).CalcPoseInWorld(plant_context).rotation().matrix()[:, 2]
-    off_normal = np.degrees(np.arccos(-z_W @ n_W))
-    lean = supervisor._config.fallback_lean_deg
-    assert off_normal == pytest.approx(lean, abs=1.5)  # Leaning, within the seal angle.
-
-
 def _leaning_descent(rig, *, config: PlannerConfig | None = None):
     """A supervisor descending, leaning, onto a face tilted 40 degrees near the +y wall
     (out of reach along its normal); and the face's normal."""
@@ -521,6 +496,19 @@ def _leaning_descent(rig, *, config: PlannerConfig | None = None):
     context.SetTime(START)
     _step_until(supervisor, context, {"descend"})
     return supervisor, context, n_W
+
+
+def test_a_tilted_face_out_of_reach_along_its_normal_is_approached_leaning(rig):
+    _, station = rig
+    supervisor, context, n_W = _leaning_descent(rig)
+    q = supervisor.desired_state_output_port().Eval(context)[:6]
+    plant = station.plant()
+    plant_context = plant.CreateDefaultContext()
+    plant.SetPositions(plant_context, station.handles.robot, q)
+    z_W = plant.GetFrameByName(TIP_FRAME).CalcPoseInWorld(plant_context).rotation().matrix()[:, 2]
+    off_normal = np.degrees(np.arccos(-z_W @ n_W))
+    lean = supervisor._config.fallback_lean_deg
+    assert off_normal == pytest.approx(lean, abs=1.5)  # Leaning, within the seal angle.
 
 
 def test_a_leaning_attempt_records_how_far_the_cup_is_off_the_normal(rig):

@@ -50,6 +50,12 @@ CURVATURE_MARGIN = 1.1
 # The curvature is fitted over this many cup radii: past the lip a curved surface falls
 # further from the plane, so the fit scatters less than over the lip's disc alone.
 CURVATURE_PATCH = 1.5
+# The curvature is fitted to about this many depth points of the patch: every pixel of a
+# 1.5 cup-radius patch from 0.35 m away, for the scenarios' 640x480 camera at 45 degrees.
+# With 900 (every second row and column at the household camera's 0.57 m) the fit
+# scattered enough under the camera's noise that balls the cup cannot seal passed the
+# lip-gap test in some frames (python -m perception.seal_scatter --curvature-points 900).
+CURVATURE_POINTS = 3000
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,9 @@ class SealCheck:
             points and the centre), predicted from the fitted curvatures; 0 turns
             the test off. Valid: >= 0.
         lip_samples: the gripper's lip points (its suction.rim_samples). Valid: >= 3.
+        curvature_points: about how many depth points of the patch the curvature is
+            fitted to (the patch's pixels on a stride that keeps about this many); more
+            points, less scatter under depth noise. Valid: >= 12.
     """
 
     tolerance_m: float = 0.003
@@ -84,15 +93,17 @@ class SealCheck:
     curvature_patch: float = CURVATURE_PATCH
     max_lip_gap_m: float = 0.0
     lip_samples: int = 8
+    curvature_points: int = CURVATURE_POINTS
 
     def __post_init__(self) -> None:
         if not self.tolerance_m > 0 or not 0 < self.min_on_plane <= 1 \
                 or not 0 <= self.min_known <= 1 or not self.min_radius_m >= 0 \
                 or not self.curvature_patch >= 1 or not self.max_lip_gap_m >= 0 \
-                or not self.lip_samples >= 3:
+                or not self.lip_samples >= 3 or not self.curvature_points >= _MIN_FIT_POINTS:
             raise ValueError("SealCheck expects tolerance_m > 0, 0 < min_on_plane <= 1, "
                              "0 <= min_known <= 1, min_radius_m >= 0, curvature_patch "
-                             f">= 1, max_lip_gap_m >= 0 and lip_samples >= 3, got {self}")
+                             ">= 1, max_lip_gap_m >= 0, lip_samples >= 3 and "
+                             f"curvature_points >= {_MIN_FIT_POINTS}, got {self}")
 
 
 def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:
@@ -141,12 +152,13 @@ def _tangent_frame(n_C: np.ndarray) -> np.ndarray:
 
 def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
                                n_C: np.ndarray, radius_m: float,
-                               near_C: np.ndarray | None = None) -> float:
+                               near_C: np.ndarray | None = None,
+                               max_points: int = CURVATURE_POINTS) -> float:
     """The smaller principal radius of curvature (m) of the measured surface within
     ``radius_m`` of p_C (see :func:`footprint_curvatures`); inf for a plane, NaN with too
     few points."""
     largest = abs(footprint_curvatures(depth, K=K, p_C=p_C, n_C=n_C, radius_m=radius_m,
-                                       near_C=near_C)[0])
+                                       near_C=near_C, max_points=max_points)[0])
     if np.isnan(largest):
         return float("nan")
     return float("inf") if largest < 1e-9 else 1.0 / largest
@@ -154,17 +166,20 @@ def footprint_curvature_radius(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndar
 
 def footprint_curvatures(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray,
                          n_C: np.ndarray, radius_m: float,
-                         near_C: np.ndarray | None = None) -> tuple[float, float]:
+                         near_C: np.ndarray | None = None,
+                         max_points: int = CURVATURE_POINTS) -> tuple[float, float]:
     """The two principal curvatures (1/m, signed, the larger in magnitude first) of the
     measured surface within ``radius_m`` of p_C: a quadric d = a x^2 + b xy + c y^2 + e x
     + f y + g fitted in the tangent frame, refitted to its inliers and corrected for a
     circle's sag (exact on a cylinder or a sphere); NaN with too few points. ``near_C``:
-    the points about p_C (:func:`perception.encoding.points_near`), if already gathered."""
+    the points about p_C (:func:`perception.encoding.points_near`), if already gathered;
+    else about ``max_points`` of the patch's pixels are read."""
     p_C = np.asarray(p_C, dtype=float)
     if near_C is None:
         uvw = np.asarray(K, dtype=float) @ p_C
         near_C = points_near(depth, K=K, u=int(round(uvw[0] / uvw[2])),
-                             v=int(round(uvw[1] / uvw[2])), p_C=p_C, radius_m=radius_m)
+                             v=int(round(uvw[1] / uvw[2])), p_C=p_C, radius_m=radius_m,
+                             max_points=max_points)
     local = (near_C - p_C) @ _tangent_frame(n_C).T  # x, y in the plane, d along the normal
     # The footprint only: within the radius along the plane, and not another surface far
     # off it (a neighbour seen past an edge).
@@ -237,7 +252,8 @@ def footprint_seals(depth: np.ndarray, *, K: np.ndarray, p_C: np.ndarray, n_C: n
         patch_m = check.curvature_patch * radius_m
         k_first, k_second = footprint_curvatures(
             depth, K=K, p_C=p_C, n_C=n_C, radius_m=patch_m,
-            near_C=near_C if patch_m == radius_m else None)
+            near_C=near_C if patch_m == radius_m else None,
+            max_points=check.curvature_points)
         if np.isnan(k_first):
             return True  # Too few points to fit: the on-plane test has judged it.
         if check.min_radius_m > 0 and abs(k_first) * check.min_radius_m > 1:

@@ -1,0 +1,75 @@
+"""The seal check under the station camera's depth noise (perception.seal_scatter)."""
+
+import numpy as np
+import pytest
+
+from perception.seal_check import SealCheck
+from perception.seal_scatter import (
+    camera_matrix,
+    cup_seals,
+    main,
+    scatter,
+    seal_check,
+    shape_depth,
+)
+
+GRIPPER = {"cup_radius_m": 0.01, "max_rim_gap_m": 0.002, "curvature_factor": 2.0,
+           "lip_samples": 8}
+
+
+def _passes(radius_m: float, *, shape: str = "ball", curvature_points: int = 3000,
+            frames: int = 60) -> float:
+    return scatter(shape, radius_m, frames=frames, distance_m=0.57,
+                   check=seal_check(1.1, curvature_points, **GRIPPER), cup_radius_m=0.01,
+                   noise_stddev_m=0.0005, noise_quadratic=0.002,
+                   rng=np.random.default_rng(0))["passed"]
+
+
+def test_the_tool_uses_the_station_cameras_noise_and_the_grippers_limits():
+    from station.camera import DepthNoiseConfig
+    from station.suction import SuctionConfig
+    noise, suction = DepthNoiseConfig(), SuctionConfig()
+    assert (noise.stddev_m, noise.stddev_quadratic) == (0.0005, 0.002)
+    assert (suction.cup_diameter / 2, suction.max_rim_gap,
+            suction.min_radius_of_curvature_factor, suction.rim_samples) \
+        == tuple(GRIPPER.values())
+
+
+def test_the_ideal_shapes_top_is_at_the_distance_and_the_cup_seals_balls_from_23_4_mm():
+    K = camera_matrix()
+    for shape in ("ball", "cylinder"):
+        depth = shape_depth(shape, 0.025, 0.57, K)
+        assert depth[240, 320] == pytest.approx(0.57, abs=2e-4)
+        assert depth.max() == pytest.approx(0.57 + 0.05)
+    assert not cup_seals("ball", 0.0233, **GRIPPER)
+    assert cup_seals("ball", 0.0236, **GRIPPER)
+    assert not cup_seals("cylinder", 0.0195, **GRIPPER)
+    assert cup_seals("cylinder", 0.0205, **GRIPPER)
+
+
+def test_balls_the_cup_cannot_seal_are_almost_never_offered_under_noise():
+    # The detector sees each ball afresh in every frame, so a few percent of frames is an
+    # attempt sooner or later. Fitted to every second row and column (900 points), the
+    # curvature scattered enough that these passed in 3 of these 180 frames (none now).
+    passed = sum(_passes(r) for r in (0.0225, 0.0230, 0.0233)) * 60
+    assert passed <= 1
+
+
+def test_sealable_balls_and_cylinders_well_past_the_limit_are_kept():
+    assert _passes(0.028) >= 0.9
+    assert _passes(0.024, shape="cylinder") >= 0.9
+
+
+def test_a_curvature_fit_needs_a_dozen_points():
+    with pytest.raises(ValueError, match="curvature_points"):
+        SealCheck(curvature_points=5)
+
+
+def test_the_cli_prints_each_radius_and_rejects_bad_values(capsys):
+    assert main(["--radii", "23", "28", "--frames", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "radius  23.0 mm: cup seals no" in out and "radius  28.0 mm: cup seals yes" in out
+    assert main(["--frames", "0"]) == 2
+    assert "--frames" in capsys.readouterr().err
+    assert main(["--curvature-points", "3"]) == 2
+    assert "--curvature-points" in capsys.readouterr().err

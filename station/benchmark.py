@@ -208,6 +208,10 @@ def aggregate(summaries: list[dict]) -> dict:
         "seal_lost_in": dict(Counter(a["seal_lost_in"] for a in attempts
                                      if "seal_lost_in" in a)),
         "stopped": dict(Counter(s["stopped"] for s in summaries)),
+        # The U-net's inference precision per episode (auto picks bfloat16 on a CPU with
+        # AVX-512 BF16 or AMX): its maps, and so the figures, differ between the two.
+        "detector_precision": dict(Counter(s["detector_precision"] for s in summaries
+                                           if s.get("detector_precision"))),
         "planner_fallbacks": sum(s.get("planner_fallbacks", 0) for s in summaries),
         "left_drop_bin": sum(len(s.get("left_drop_bin", ())) for s in summaries),
         "deliveries_kept_rate": (1 - sum(len(s.get("left_drop_bin", ())) for s in summaries)
@@ -297,6 +301,9 @@ def markdown(result: dict, *, title: str) -> str:
         ("deliveries kept in the drop bin", fmt(result.get("deliveries_kept_rate"))),
         ("median detection time (s)", fmt(result["median_detection_time_s"], 4)),
         ("simulation real-time factor (median)", fmt(result["realtime_factor"], 2)),
+        ("detector inference precision (episodes)",
+         ", ".join(f"{k}: {v}" for k, v in sorted(result.get("detector_precision", {}).items()))
+         or "-"),
         ("outcomes", ", ".join(f"{k}: {v}" for k, v in sorted(result["outcomes"].items()))),
         *[(f"outcomes, {family}", ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
           for family, counts in result.get("outcomes_by_family", {}).items()],

@@ -117,7 +117,9 @@ def _fake_episode(scenario_path: str, seed: int, source: str | None) -> dict:
     if source == "heuristic":
         outcomes = ["dropped", "unreachable", "success"]
     summary = _summary(outcomes, 1)
-    summary.update(scenario=scenario_path, seed=seed, wall_time_s=0.1, detector_source=source)
+    summary.update(scenario=scenario_path, seed=seed, wall_time_s=0.1, detector_source=source,
+                   detector_precision="bfloat16" if source == "unet" and seed else
+                   "float32" if source == "unet" else None)
     return summary
 
 
@@ -132,6 +134,11 @@ def test_several_sources_in_one_call_and_a_plot(monkeypatch, tmp_path):
     assert by_source["oracle"]["attempt_success_rate"] == 1.0
     assert by_source["unet"]["outcomes"] == {"no_seal": 2, "success": 2}
     assert by_source["heuristic"]["attempts"] == 6 and by_source["heuristic"]["seeds"] == [0, 1]
+    # Which inference precision each U-net episode ran (the heuristic has no network).
+    assert by_source["unet"]["detector_precision"] == {"float32": 1, "bfloat16": 1}
+    assert by_source["heuristic"]["detector_precision"] == {}
+    assert "| detector inference precision (episodes) | bfloat16: 1, float32: 1 |" \
+        in (out / "benchmark.md").read_text()
     assert (out / "benchmark.md").read_text().count("## ") == 3
     image = cv2.imread(str(out / "benchmark.png"))
     assert image is not None and image.shape[1] > 600

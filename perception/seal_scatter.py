@@ -37,6 +37,10 @@ from perception.seal_check import (
 )
 
 SHAPES = ("ball", "cylinder")
+# The station's defaults, station.camera.DepthNoiseConfig's and station.suction.SuctionConfig's
+# (perception does not import station; tests/test_seal_scatter.py checks that they agree).
+NOISE_STDDEV_M, NOISE_QUADRATIC = 0.0005, 0.002
+CUP_DIAMETER_M, MAX_RIM_GAP_M, CURVATURE_FACTOR, LIP_SAMPLES = 0.02, 0.002, 2.0, 8
 WIDTH, HEIGHT, FOV_Y_DEG = 640, 480, 45.0
 DEFAULT_RADII_MM = {"ball": (22.5, 23.0, 23.3, 23.6, 24.0, 24.5, 25.0, 25.5, 26.0, 27.0, 28.0),
                     "cylinder": (18.0, 19.0, 19.5, 20.0, 20.5, 21.0, 21.5, 22.0, 23.0, 24.0)}
@@ -126,32 +130,37 @@ def main(argv: list[str] | None = None) -> int:
                         help="the detector's seal_curvature_margin")
     parser.add_argument("--curvature-points", type=int, default=CURVATURE_POINTS,
                         help="depth points the curvature is fitted to")
-    parser.add_argument("--cup-diameter", type=float, default=0.02, help="(m)")
-    parser.add_argument("--max-rim-gap", type=float, default=0.002,
+    parser.add_argument("--cup-diameter", type=float, default=CUP_DIAMETER_M, help="(m)")
+    parser.add_argument("--max-rim-gap", type=float, default=MAX_RIM_GAP_M,
                         help="(m) the gripper's suction.max_rim_gap")
-    parser.add_argument("--curvature-factor", type=float, default=2.0,
+    parser.add_argument("--curvature-factor", type=float, default=CURVATURE_FACTOR,
                         help="the gripper's suction.min_radius_of_curvature_factor")
-    parser.add_argument("--lip-samples", type=int, default=8,
+    parser.add_argument("--lip-samples", type=int, default=LIP_SAMPLES,
                         help="the gripper's suction.rim_samples")
-    parser.add_argument("--noise-stddev", type=float, default=0.0005, help="(m)")
-    parser.add_argument("--noise-quadratic", type=float, default=0.002, help="(1/m)")
+    parser.add_argument("--noise-stddev", type=float, default=NOISE_STDDEV_M, help="(m)")
+    parser.add_argument("--noise-quadratic", type=float, default=NOISE_QUADRATIC, help="(1/m)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     radii_mm = args.radii or DEFAULT_RADII_MM[args.shape]
-    if args.frames < 1:
-        raise UserError(f"expected at least 1 frame, got {args.frames}", key="--frames")
-    if not all(r > 0 for r in radii_mm):
-        raise UserError(f"expected radii > 0 (mm), got {radii_mm}", key="--radii")
-    if not 0.2 <= args.distance <= 2.0:
-        raise UserError(f"expected a distance in 0.2..2 (m), got {args.distance}",
-                        key="--distance")
-    if not args.margin > 0:
-        raise UserError(f"expected a margin > 0, got {args.margin}", key="--margin")
-    if not args.noise_stddev >= 0 or not args.noise_quadratic >= 0:
-        raise UserError("expected noise >= 0", key="--noise-stddev")
+    for key, value, valid, expected in (
+            ("--frames", args.frames, args.frames >= 1, "at least 1 frame"),
+            ("--radii", radii_mm, all(r > 0 for r in radii_mm), "radii > 0 (mm)"),
+            ("--distance", args.distance, 0.2 <= args.distance <= 2.0, "0.2..2 (m)"),
+            ("--margin", args.margin, args.margin > 0, "a margin > 0"),
+            ("--cup-diameter", args.cup_diameter, 0 < args.cup_diameter <= 0.2,
+             "a diameter in (0, 0.2] (m)"),
+            ("--max-rim-gap", args.max_rim_gap, args.max_rim_gap > 0, "a gap > 0 (m)"),
+            ("--curvature-factor", args.curvature_factor, args.curvature_factor >= 0,
+             "a factor >= 0"),
+            ("--lip-samples", args.lip_samples, args.lip_samples >= 3, "at least 3"),
+            ("--noise-stddev", args.noise_stddev, args.noise_stddev >= 0, "noise >= 0 (m)"),
+            ("--noise-quadratic", args.noise_quadratic, args.noise_quadratic >= 0,
+             "noise >= 0 (1/m)")):
+        if not valid:
+            raise UserError(f"expected {expected}, got {value}", key=key)
     gripper = {"cup_radius_m": args.cup_diameter / 2, "max_rim_gap_m": args.max_rim_gap,
                "curvature_factor": args.curvature_factor, "lip_samples": args.lip_samples}
-    try:
+    try:  # Every other value is checked above: what is left is the points' floor.
         check = seal_check(args.margin, args.curvature_points, **gripper)
     except ValueError as error:
         raise UserError(str(error), key="--curvature-points") from None

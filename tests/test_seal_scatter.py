@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from perception import seal_scatter
 from perception.seal_check import SealCheck
 from perception.seal_scatter import (
     camera_matrix,
@@ -13,15 +14,20 @@ from perception.seal_scatter import (
     shape_depth,
 )
 
-GRIPPER = {"cup_radius_m": 0.01, "max_rim_gap_m": 0.002, "curvature_factor": 2.0,
-           "lip_samples": 8}
+GRIPPER = {"cup_radius_m": seal_scatter.CUP_DIAMETER_M / 2,
+           "max_rim_gap_m": seal_scatter.MAX_RIM_GAP_M,
+           "curvature_factor": seal_scatter.CURVATURE_FACTOR,
+           "lip_samples": seal_scatter.LIP_SAMPLES}
 
 
-def _passes(radius_m: float, *, shape: str = "ball", curvature_points: int = 3000,
+def _passes(radius_m: float, *, shape: str = "ball",
+            curvature_points: int = seal_scatter.CURVATURE_POINTS,
             frames: int = 60) -> float:
     return scatter(shape, radius_m, frames=frames, distance_m=0.57,
-                   check=seal_check(1.1, curvature_points, **GRIPPER), cup_radius_m=0.01,
-                   noise_stddev_m=0.0005, noise_quadratic=0.002,
+                   check=seal_check(1.1, curvature_points, **GRIPPER),
+                   cup_radius_m=GRIPPER["cup_radius_m"],
+                   noise_stddev_m=seal_scatter.NOISE_STDDEV_M,
+                   noise_quadratic=seal_scatter.NOISE_QUADRATIC,
                    rng=np.random.default_rng(0))["passed"]
 
 
@@ -29,10 +35,11 @@ def test_the_tool_uses_the_station_cameras_noise_and_the_grippers_limits():
     from station.camera import DepthNoiseConfig
     from station.suction import SuctionConfig
     noise, suction = DepthNoiseConfig(), SuctionConfig()
-    assert (noise.stddev_m, noise.stddev_quadratic) == (0.0005, 0.002)
-    assert (suction.cup_diameter / 2, suction.max_rim_gap,
-            suction.min_radius_of_curvature_factor, suction.rim_samples) \
-        == tuple(GRIPPER.values())
+    assert (noise.stddev_m, noise.stddev_quadratic) \
+        == (seal_scatter.NOISE_STDDEV_M, seal_scatter.NOISE_QUADRATIC)
+    assert (suction.cup_diameter, suction.max_rim_gap, suction.min_radius_of_curvature_factor,
+            suction.rim_samples) == (seal_scatter.CUP_DIAMETER_M, seal_scatter.MAX_RIM_GAP_M,
+                                     seal_scatter.CURVATURE_FACTOR, seal_scatter.LIP_SAMPLES)
 
 
 def test_the_ideal_shapes_top_is_at_the_distance_and_the_cup_seals_balls_from_23_4_mm():
@@ -71,5 +78,9 @@ def test_the_cli_prints_each_radius_and_rejects_bad_values(capsys):
     assert "radius  23.0 mm: cup seals no" in out and "radius  28.0 mm: cup seals yes" in out
     assert main(["--frames", "0"]) == 2
     assert "--frames" in capsys.readouterr().err
-    assert main(["--curvature-points", "3"]) == 2
-    assert "--curvature-points" in capsys.readouterr().err
+    for key, bad in (("--curvature-points", "3"), ("--lip-samples", "2"),
+                     ("--cup-diameter", "0"), ("--max-rim-gap", "-0.001"),
+                     ("--noise-quadratic", "-1"), ("--distance", "5")):
+        assert main([key, bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and key in err and len(err.splitlines()) == 1

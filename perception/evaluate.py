@@ -36,7 +36,8 @@ As the detector runs (``candidates``): the first candidate that
 :func:`perception.postprocess.select_candidates` offers from the full-size
 depth (a 20 mm cup, a ``min_score`` of 0.05: the station's U-net offers from
 0.3), without and with the seal check (:mod:`perception.seal_check`, the
-gripper's 20 mm curvature limit with the station's margin): the share of
+station's: the gripper's 20 mm curvature limit and 2 mm lip gap, with the
+station's margin or ``--seal-curvature-margin``): the share of
 images whose first candidate is on a graspable pixel (none offered counts as
 a miss), the share with none, and per family of the object it lands on.
 
@@ -47,6 +48,7 @@ seal check. Scored on sets of one object family each (``station.datagen.dataset
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -64,10 +66,10 @@ from perception.encoding import (
     points_encoding,
     split_entries,
 )
-from perception.errors import cli_entry
+from perception.errors import UserError, cli_entry
 from perception.postprocess import select_candidates, suction_map
 from perception.scene_files import object_family
-from perception.seal_check import CURVATURE_MARGIN, SealCheck
+from perception.seal_check import CURVATURE_MARGIN, SealCheck, gripper_seal_check
 from perception.unet import SuctionUNet, load_weights
 
 THRESHOLDS = (0.98, 0.85)
@@ -82,11 +84,9 @@ MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
 # station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
-# The station's curvature limit for its 20 mm cup. The station also asks for a lip gap
-# under suction.max_rim_gap / CURVATURE_MARGIN (a ball under 25.5 mm fails it); that test
-# came after the model card's "first candidate" figures and is left out here, so they
-# stand as measured.
-STATION_SEAL_CHECK = SealCheck(min_radius_m=CURVATURE_MARGIN * 2 * CUP_RADIUS_M)
+# The station's check for its 20 mm cup at its default margin: the curvature limit and
+# the lip gap (perception.seal_check.gripper_seal_check).
+STATION_SEAL_CHECK = gripper_seal_check(CURVATURE_MARGIN, cup_radius_m=CUP_RADIUS_M)
 
 
 def threshold_precision(maps: np.ndarray, masks: np.ndarray, threshold: float) -> dict:
@@ -338,10 +338,12 @@ def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dic
 
 
 def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size: int = 8,
-             splits: tuple[str, ...] = ("test",), dihedral: bool = False) -> dict:
+             splits: tuple[str, ...] = ("test",), dihedral: bool = False,
+             seal_check: SealCheck = STATION_SEAL_CHECK) -> dict:
     """Scores every weights file on the test split (or ``splits``: "all" of a dataset no
     model trained on) and writes the reports; returns the JSON. ``dihedral``: with
-    test-time augmentation (see :func:`predict`)."""
+    test-time augmentation (see :func:`predict`); ``seal_check``: the check the first
+    candidates are scored with."""
     splits = SPLITS if "all" in splits else tuple(splits)
     data_dirs = [data] if isinstance(data, str | Path) else list(data)
     cache: dict[tuple[str, str], tuple] = {}
@@ -353,7 +355,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
             cache[key] = _load_test(data_dirs, *key, splits=splits)
         x, masks, families, views = cache[key]
         prob = predict(model, x, batch_size=batch_size, dihedral=dihedral)
-        checked = first_candidates(prob, views, STATION_SEAL_CHECK)
+        checked = first_candidates(prob, views, seal_check)
         candidates = {"unchecked": candidate_scores(prob, views, None),
                       "seal_check": summarise_candidates(checked)}
         gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
@@ -367,6 +369,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
               "test_time_augmentation": "dihedral" if dihedral else None,
+              "seal_check": dataclasses.asdict(seal_check),
               "definition": "precision = #(pred >= t AND label = 1) / #(pred >= t) on the "
                             "min-max-normalised 64x64 map; per_image = mean over images that "
                             "select a pixel, pooled = over all pixels",
@@ -383,6 +386,16 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
 
 def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.4f}"
+
+
+def _seal_check_words(check: dict | None) -> str:
+    """The seal check's limits, in words (reports written before it was recorded: unknown)."""
+    if not check:
+        return "not recorded"
+    if not check["min_radius_m"] and not check["max_lip_gap_m"]:
+        return "footprint only, no curvature test"
+    return (f"curvature radius at least {check['min_radius_m'] * 1000:.1f} mm, lip gap at "
+            f"most {check['max_lip_gap_m'] * 1000:.2f} mm")
 
 
 def markdown_report(report: dict) -> str:
@@ -437,7 +450,8 @@ def markdown_report(report: dict) -> str:
         lines += ["", "## The detector's first candidate (full-size depth, 20 mm cup)", "",
                   "On a graspable pixel, over all images (none offered is a miss); in "
                   "brackets the share of images with none. Per family: over the images "
-                  "whose first candidate lands on it.", "",
+                  "whose first candidate lands on it. The seal check: "
+                  f"{_seal_check_words(report.get('seal_check'))}.", "",
                   "| model | post-processing | top-1 | per family |", "|---|---|---|---|"]
         for head, m in zip(heads, models, strict=True):
             for kind, title in (("unchecked", "map only"), ("seal_check", "seal check")):
@@ -526,10 +540,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-time-augmentation", action="store_true",
                         help="score the mean map over the 8 flips and quarter turns that "
                              "training augments with (8 passes an image)")
+    parser.add_argument("--seal-curvature-margin", type=float, default=CURVATURE_MARGIN,
+                        help="the first candidates' seal check at this margin over the "
+                             "20 mm cup's curvature limit and lip gap (the station's "
+                             "detector.seal_curvature_margin; 0: no curvature test)")
     args = parser.parse_args(argv)
+    if not args.seal_curvature_margin >= 0:
+        raise UserError(f"expected >= 0, got {args.seal_curvature_margin}",
+                        key="--seal-curvature-margin")
     torch.set_num_threads(args.threads)
     evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size,
-             splits=tuple(args.splits), dihedral=args.test_time_augmentation)
+             splits=tuple(args.splits), dihedral=args.test_time_augmentation,
+             seal_check=gripper_seal_check(args.seal_curvature_margin,
+                                           cup_radius_m=CUP_RADIUS_M))
     print((Path(args.out) / "metrics.md").read_text())
     return 0
 

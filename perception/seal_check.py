@@ -56,6 +56,10 @@ CURVATURE_PATCH = 1.5
 # scattered enough under the camera's noise that balls the cup cannot seal passed the
 # lip-gap test in some frames (python -m perception.seal_scatter --curvature-points 900).
 CURVATURE_POINTS = 3000
+# The station's default gripper, station.suction.SuctionConfig's: a 20 mm cup, a 2 mm rim
+# gap, a curvature limit of 2 cup radii and 8 lip points (perception does not import
+# station; tests/test_seal_check.py checks that they agree).
+CUP_DIAMETER_M, MAX_RIM_GAP_M, CURVATURE_FACTOR, LIP_SAMPLES = 0.02, 0.002, 2.0, 8
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,20 @@ class SealCheck:
                              "0 <= min_known <= 1, min_radius_m >= 0, curvature_patch "
                              ">= 1, max_lip_gap_m >= 0, lip_samples >= 3 and "
                              f"curvature_points >= {_MIN_FIT_POINTS}, got {self}")
+
+
+def gripper_seal_check(margin: float = CURVATURE_MARGIN, *,
+                       cup_radius_m: float = CUP_DIAMETER_M / 2,
+                       max_rim_gap_m: float = MAX_RIM_GAP_M,
+                       curvature_factor: float = CURVATURE_FACTOR,
+                       lip_samples: int = LIP_SAMPLES, **settings) -> SealCheck:
+    """The check a detector runs for a gripper (the station's default one unless told):
+    its curvature limit (``curvature_factor`` cup radii) times ``margin``, and its rim
+    test's gap (``max_rim_gap_m`` over ``lip_samples`` lip points) over ``margin``; a
+    margin of 0 turns both curvature tests off. ``settings``: SealCheck's other fields."""
+    return SealCheck(min_radius_m=margin * curvature_factor * cup_radius_m,
+                     max_lip_gap_m=max_rim_gap_m / margin if margin > 0 else 0.0,
+                     lip_samples=int(lip_samples), **settings)
 
 
 def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:

@@ -27,20 +27,24 @@ from perception.encoding import window_median_depth
 from perception.errors import UserError, cli_entry
 from perception.postprocess import fit_normal
 from perception.seal_check import (
+    CUP_DIAMETER_M,
+    CURVATURE_FACTOR,
     CURVATURE_MARGIN,
-    CURVATURE_PATCH,
     CURVATURE_POINTS,
+    LIP_SAMPLES,
+    MAX_RIM_GAP_M,
     SealCheck,
     footprint_curvatures,
     footprint_seals,
+    gripper_seal_check,
     lip_gap,
 )
 
 SHAPES = ("ball", "cylinder")
-# The station's defaults, station.camera.DepthNoiseConfig's and station.suction.SuctionConfig's
-# (perception does not import station; tests/test_seal_scatter.py checks that they agree).
+# The station camera's noise, station.camera.DepthNoiseConfig's (perception does not import
+# station; tests/test_seal_scatter.py checks that they agree). The gripper's defaults are
+# perception.seal_check's.
 NOISE_STDDEV_M, NOISE_QUADRATIC = 0.0005, 0.002
-CUP_DIAMETER_M, MAX_RIM_GAP_M, CURVATURE_FACTOR, LIP_SAMPLES = 0.02, 0.002, 2.0, 8
 WIDTH, HEIGHT, FOV_Y_DEG = 640, 480, 45.0
 DEFAULT_RADII_MM = {"ball": (22.5, 23.0, 23.3, 23.6, 24.0, 24.5, 25.0, 25.5, 26.0, 27.0, 28.0),
                     "cylinder": (18.0, 19.0, 19.5, 20.0, 20.5, 21.0, 21.5, 22.0, 23.0, 24.0)}
@@ -68,15 +72,6 @@ def shape_depth(shape: str, radius_m: float, distance_m: float, K: np.ndarray) -
     t = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0.0))) / a, np.inf)
     floor_z = distance_m + 2 * radius_m
     return np.minimum(t, floor_z)  # z of t * r, since the rays have unit z
-
-
-def seal_check(margin: float, curvature_points: int, *, cup_radius_m: float,
-               max_rim_gap_m: float, curvature_factor: float,
-               lip_samples: int) -> SealCheck:
-    """The station's footprint check for this gripper and margin."""
-    return SealCheck(min_radius_m=margin * curvature_factor * cup_radius_m,
-                     curvature_patch=CURVATURE_PATCH, max_lip_gap_m=max_rim_gap_m / margin,
-                     lip_samples=lip_samples, curvature_points=curvature_points)
 
 
 def cup_seals(shape: str, radius_m: float, *, cup_radius_m: float, max_rim_gap_m: float,
@@ -161,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     gripper = {"cup_radius_m": args.cup_diameter / 2, "max_rim_gap_m": args.max_rim_gap,
                "curvature_factor": args.curvature_factor, "lip_samples": args.lip_samples}
     try:  # Every other value is checked above: what is left is the points' floor.
-        check = seal_check(args.margin, args.curvature_points, **gripper)
+        check = gripper_seal_check(args.margin, curvature_points=args.curvature_points,
+                                   **gripper)
     except ValueError as error:
         raise UserError(str(error), key="--curvature-points") from None
     rng = np.random.default_rng(args.seed)

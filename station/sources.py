@@ -15,7 +15,7 @@ from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
-from perception.seal_check import CURVATURE_MARGIN, CURVATURE_PATCH, SealCheck
+from perception.seal_check import CURVATURE_MARGIN, CURVATURE_PATCH, SealCheck, gripper_seal_check
 from perception.shipped import shipped_weights_path
 from perception.tiling import MAX_MM_PER_PIXEL
 from station.bins import bin_region, workspace_box
@@ -195,14 +195,14 @@ def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
     (suction.max_rim_gap over suction.rim_samples lip points) over the margin."""
     if not config.seal_check:
         return None
-    margin = config.seal_curvature_margin
-    return SealCheck(tolerance_m=config.seal_tolerance_m,
-                     min_on_plane=config.seal_min_on_plane,
-                     min_radius_m=(margin * suction.min_radius_of_curvature_factor
-                                   * suction.cup_diameter / 2),
-                     curvature_patch=config.seal_curvature_patch,
-                     max_lip_gap_m=suction.max_rim_gap / margin if margin > 0 else 0.0,
-                     lip_samples=int(suction.rim_samples))
+    return gripper_seal_check(config.seal_curvature_margin,
+                              cup_radius_m=suction.cup_diameter / 2,
+                              max_rim_gap_m=suction.max_rim_gap,
+                              curvature_factor=suction.min_radius_of_curvature_factor,
+                              lip_samples=suction.rim_samples,
+                              tolerance_m=config.seal_tolerance_m,
+                              min_on_plane=config.seal_min_on_plane,
+                              curvature_patch=config.seal_curvature_patch)
 
 
 def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:

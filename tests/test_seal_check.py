@@ -8,6 +8,7 @@ from perception.seal_check import (
     footprint_curvature_radius,
     footprint_distances,
     footprint_seals,
+    gripper_seal_check,
     lip_gap,
 )
 
@@ -242,6 +243,23 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path, capsys):
     capsys.readouterr()
     assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0  # no specs recorded
     assert "no lying cylinder" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("margin", [1.1, 1.05, 1.0, 0.0])
+def test_the_default_gripper_check_is_the_stations(margin):
+    # Tools that run without the station (perception.evaluate, perception.seal_scatter)
+    # build the station's check from perception's copy of the gripper's defaults.
+    from station.sources import DetectorConfig, seal_check_of
+    from station.suction import SuctionConfig
+
+    station = seal_check_of(DetectorConfig(seal_curvature_margin=margin), SuctionConfig())
+    assert gripper_seal_check(margin) == station
+    assert gripper_seal_check() == seal_check_of(DetectorConfig(), SuctionConfig())
+    if margin:
+        assert station.max_lip_gap_m == pytest.approx(0.002 / margin)
+        assert station.min_radius_m == pytest.approx(0.02 * margin)
+    else:
+        assert station.max_lip_gap_m == station.min_radius_m == 0.0
 
 
 def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():

@@ -4,13 +4,12 @@ import numpy as np
 import pytest
 
 from perception import seal_scatter
-from perception.seal_check import SealCheck
+from perception.seal_check import SealCheck, gripper_seal_check
 from perception.seal_scatter import (
     camera_matrix,
     cup_seals,
     main,
     scatter,
-    seal_check,
     shape_depth,
 )
 
@@ -24,22 +23,18 @@ def _passes(radius_m: float, *, shape: str = "ball",
             curvature_points: int = seal_scatter.CURVATURE_POINTS,
             frames: int = 60) -> float:
     return scatter(shape, radius_m, frames=frames, distance_m=0.57,
-                   check=seal_check(1.1, curvature_points, **GRIPPER),
+                   check=gripper_seal_check(1.1, curvature_points=curvature_points, **GRIPPER),
                    cup_radius_m=GRIPPER["cup_radius_m"],
                    noise_stddev_m=seal_scatter.NOISE_STDDEV_M,
                    noise_quadratic=seal_scatter.NOISE_QUADRATIC,
                    rng=np.random.default_rng(0))["passed"]
 
 
-def test_the_tool_uses_the_station_cameras_noise_and_the_grippers_limits():
+def test_the_tool_uses_the_station_cameras_noise():
     from station.camera import DepthNoiseConfig
-    from station.suction import SuctionConfig
-    noise, suction = DepthNoiseConfig(), SuctionConfig()
+    noise = DepthNoiseConfig()
     assert (noise.stddev_m, noise.stddev_quadratic) \
         == (seal_scatter.NOISE_STDDEV_M, seal_scatter.NOISE_QUADRATIC)
-    assert (suction.cup_diameter, suction.max_rim_gap, suction.min_radius_of_curvature_factor,
-            suction.rim_samples) == (seal_scatter.CUP_DIAMETER_M, seal_scatter.MAX_RIM_GAP_M,
-                                     seal_scatter.CURVATURE_FACTOR, seal_scatter.LIP_SAMPLES)
 
 
 def test_the_ideal_shapes_top_is_at_the_distance_and_the_cup_seals_balls_from_23_4_mm():

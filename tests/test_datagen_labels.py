@@ -26,6 +26,7 @@ from station.datagen.labels import (
 from station.objects import CylinderSpec, bin_sdf, cylinder_sdf
 from station.oracle import side_seals
 from station.scenario import load_scenario
+from station.sources import DetectorConfig
 from station.suction import SuctionConfig
 from tests.conftest import CYLINDERS
 
@@ -259,8 +260,11 @@ def test_the_first_candidates_of_the_shipped_model_are_picked_up(tmp_path, write
     summary, results = check_first_candidates(tmp_path / "data", weights=shipped_weights_path(
         "rgbpoints"), scenes=2)
     assert summary["scenes"] == 2 and summary["offered"] == 2 and len(results) == 2
+    assert summary["seal_curvature_margin"] == DetectorConfig().seal_curvature_margin
     # Both picked up here (bf16); at least one wherever float32 moves a candidate a pixel.
     assert summary["first_candidate_success"] >= 0.5, results
     assert summary["families"]["cylinder"]["success_rate"] >= 0.5
     assert label_check_main(["--data", str(tmp_path / "data"), "--weights", "x.pt",
                              "--scenes", "0"]) == 2
+    assert label_check_main(["--data", str(tmp_path / "data"), "--weights", "x.pt",
+                             "--seal-curvature-margin", "-1"]) == 2

@@ -1,7 +1,8 @@
 """Checks that the graspable labels mean what they say, with the suction physics.
 
     python -m station.datagen.label_check --data DIR [--samples 200] [--seed 0]
-        [--scenario FILE] [--workers 1] [--out report.json] [--weights FILE [--scenes N]]
+        [--scenario FILE] [--workers 1] [--out report.json]
+    [--weights FILE [--scenes N] [--seal-curvature-margin M]]
 
 For pixels sampled from a dataset's masks (half from the positive label, half
 from object pixels of the negative label) it rebuilds the scene from the saved
@@ -24,6 +25,7 @@ suction) to rebuild scenes; the rest of perception does not.
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -343,17 +345,22 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
 
 def check_first_candidates(data: str | Path, *, weights: str | Path,
                            scenario_path: str | Path | None = None, workers: int = 1,
-                           scenes: int | None = None,
+                           scenes: int | None = None, seal_curvature_margin: float | None = None,
                            progress: bool = False) -> tuple[dict, list[TrialResult]]:
     """One trial per scene (the first ``scenes``) at the detector's first candidate from
-    ``weights``; a scene with none offered counts as a failed pick."""
+    ``weights``; a scene with none offered counts as a failed pick. The seal check is the
+    scenario's detector's, at ``seal_curvature_margin`` if given."""
     from perception.encoding import encode_scene, load_scene, points_encoding
-    from perception.evaluate import CUP_RADIUS_M, MIN_SCORE, STATION_SEAL_CHECK, predict
+    from perception.evaluate import CUP_RADIUS_M, MIN_SCORE, predict
     from perception.postprocess import select_candidates
     from perception.unet import load_weights
+    from station.sources import seal_check_of
 
     data = Path(data)
     entries, scenario, scenario_path = _dataset(data, scenario_path)
+    detector = scenario.detector if seal_curvature_margin is None else dataclasses.replace(
+        scenario.detector, seal_curvature_margin=seal_curvature_margin)
+    seal_check = seal_check_of(detector, scenario.suction)
     model, mode, meta = load_weights(weights)
     plan, offered = [], 0
     for entry in entries[:scenes]:
@@ -363,7 +370,7 @@ def check_first_candidates(data: str | Path, *, weights: str | Path,
                                    K=scene["K"], X_WC=scene["X_WC"], cup_radius_m=CUP_RADIUS_M,
                                    k=1, workspace=(scene["workspace_min_W"],
                                                    scene["workspace_max_W"]),
-                                   min_score=MIN_SCORE, seal_check=STATION_SEAL_CHECK)
+                                   min_score=MIN_SCORE, seal_check=seal_check)
         if not chosen:
             continue
         offered += 1
@@ -374,6 +381,7 @@ def check_first_candidates(data: str | Path, *, weights: str | Path,
                                    workers=workers, progress=progress)
     n = len(entries[:scenes])
     summary.update({"weights": str(weights), "scenes": n, "offered": offered,
+                    "seal_curvature_margin": detector.seal_curvature_margin,
                     "first_candidate_success": sum(r.success for r in results) / max(n, 1),
                     "first_candidate_label_positive": sum(r.positive for r in results)
                     / max(n, 1)})
@@ -463,7 +471,13 @@ def main(argv: list[str] | None = None) -> int:
                         "weights instead of sampled pixels")
     parser.add_argument("--scenes", type=int, help="with --weights: the first N scenes "
                         "(default: all)")
+    parser.add_argument("--seal-curvature-margin", type=float,
+                        help="with --weights: the seal check at this detector."
+                             "seal_curvature_margin (default: the scenario's)")
     args = parser.parse_args(argv)
+    if args.seal_curvature_margin is not None and not args.seal_curvature_margin >= 0:
+        raise PerceptionError(f"expected >= 0, got {args.seal_curvature_margin}",
+                              key="--seal-curvature-margin")
     if args.workers < 1:
         raise PerceptionError(f"expected at least 1 worker, got {args.workers}",
                               key="--workers")
@@ -472,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.weights:
         summary, results = check_first_candidates(
             args.data, weights=args.weights, scenario_path=args.scenario,
-            workers=args.workers, scenes=args.scenes, progress=True)
+            workers=args.workers, scenes=args.scenes,
+            seal_curvature_margin=args.seal_curvature_margin, progress=True)
     else:
         summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
                                          scenario_path=args.scenario, workers=args.workers,

@@ -37,7 +37,8 @@ As the detector runs (``candidates``): the first candidate that
 depth (a 20 mm cup, a ``min_score`` of 0.05: the station's U-net offers from
 0.3), without and with the seal check (:mod:`perception.seal_check`, the
 station's: the gripper's 20 mm curvature limit and 2 mm lip gap, with the
-station's margin or ``--seal-curvature-margin``): the share of
+station's margins or ``--seal-curvature-margin`` and ``--seal-lip-gap-margin``):
+the share of
 images whose first candidate is on a graspable pixel (none offered counts as
 a miss), the share with none, and per family of the object it lands on.
 
@@ -69,7 +70,12 @@ from perception.encoding import (
 from perception.errors import UserError, cli_entry
 from perception.postprocess import select_candidates, suction_map
 from perception.scene_files import object_family
-from perception.seal_check import CURVATURE_MARGIN, SealCheck, gripper_seal_check
+from perception.seal_check import (
+    CURVATURE_MARGIN,
+    LIP_GAP_MARGIN,
+    SealCheck,
+    gripper_seal_check,
+)
 from perception.unet import SuctionUNet, load_weights
 
 THRESHOLDS = (0.98, 0.85)
@@ -84,9 +90,10 @@ MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
 # station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
-# The station's check for its 20 mm cup at its default margin: the curvature limit and
+# The station's check for its 20 mm cup at its default margins: the curvature limit and
 # the lip gap (perception.seal_check.gripper_seal_check).
-STATION_SEAL_CHECK = gripper_seal_check(CURVATURE_MARGIN, cup_radius_m=CUP_RADIUS_M)
+STATION_SEAL_CHECK = gripper_seal_check(CURVATURE_MARGIN, LIP_GAP_MARGIN,
+                                        cup_radius_m=CUP_RADIUS_M)
 
 
 def threshold_precision(maps: np.ndarray, masks: np.ndarray, threshold: float) -> dict:
@@ -542,16 +549,21 @@ def main(argv: list[str] | None = None) -> int:
                              "training augments with (8 passes an image)")
     parser.add_argument("--seal-curvature-margin", type=float, default=CURVATURE_MARGIN,
                         help="the first candidates' seal check at this margin over the "
-                             "20 mm cup's curvature limit and lip gap (the station's "
+                             "20 mm cup's curvature limit (the station's "
                              "detector.seal_curvature_margin; 0: no curvature test)")
+    parser.add_argument("--seal-lip-gap-margin", type=float, default=LIP_GAP_MARGIN,
+                        help="and the 2 mm rim gap over this (detector.seal_lip_gap_margin; "
+                             "0: no lip-gap test)")
     args = parser.parse_args(argv)
-    if not args.seal_curvature_margin >= 0:
-        raise UserError(f"expected >= 0, got {args.seal_curvature_margin}",
-                        key="--seal-curvature-margin")
+    for key, value in (("--seal-curvature-margin", args.seal_curvature_margin),
+                       ("--seal-lip-gap-margin", args.seal_lip_gap_margin)):
+        if not value >= 0:
+            raise UserError(f"expected >= 0, got {value}", key=key)
     torch.set_num_threads(args.threads)
     evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size,
              splits=tuple(args.splits), dihedral=args.test_time_augmentation,
              seal_check=gripper_seal_check(args.seal_curvature_margin,
+                                           args.seal_lip_gap_margin,
                                            cup_radius_m=CUP_RADIUS_M))
     print((Path(args.out) / "metrics.md").read_text())
     return 0

@@ -47,6 +47,10 @@ _INLIER_FLOOR_M = 0.0005
 # 123 lying 16-20 mm cylinders and capsules passed a 20 mm limit at 1.0, 8% at 1.1
 # (python -m perception.seal_agreement --cylinder-radii, over 1.5 cup radii).
 CURVATURE_MARGIN = 1.1
+# The predicted lip gap must be at most the gripper's rim gap over this. A ball sags under
+# the lip in every direction, so this is the test that skips balls the cup cannot seal
+# (the curvature limit skips thin cylinders lying down): each test has its own margin.
+LIP_GAP_MARGIN = 1.1
 # The curvature is fitted over this many cup radii: past the lip a curved surface falls
 # further from the plane, so the fit scatters less than over the lip's disc alone.
 CURVATURE_PATCH = 1.5
@@ -110,18 +114,20 @@ class SealCheck:
                              f"curvature_points >= {_MIN_FIT_POINTS}, got {self}")
 
 
-def gripper_seal_check(margin: float = CURVATURE_MARGIN, *,
+def gripper_seal_check(curvature_margin: float = CURVATURE_MARGIN,
+                       lip_gap_margin: float = LIP_GAP_MARGIN, *,
                        cup_radius_m: float = CUP_DIAMETER_M / 2,
                        max_rim_gap_m: float = MAX_RIM_GAP_M,
                        curvature_factor: float = CURVATURE_FACTOR,
                        lip_samples: int = LIP_SAMPLES, **settings) -> SealCheck:
     """The check a detector runs for a gripper (the station's default one unless told):
-    its curvature limit (``curvature_factor`` cup radii) times ``margin``, and its rim
-    test's gap (``max_rim_gap_m`` over ``lip_samples`` lip points) over ``margin``; a
-    margin of 0 turns both curvature tests off. ``settings``: SealCheck's other fields."""
-    return SealCheck(min_radius_m=margin * curvature_factor * cup_radius_m,
-                     max_lip_gap_m=max_rim_gap_m / margin if margin > 0 else 0.0,
-                     lip_samples=int(lip_samples), **settings)
+    its curvature limit (``curvature_factor`` cup radii) times ``curvature_margin``, and
+    its rim test's gap (``max_rim_gap_m`` over ``lip_samples`` lip points) over
+    ``lip_gap_margin``; a margin of 0 turns its test off. ``settings``: SealCheck's other
+    fields."""
+    return SealCheck(min_radius_m=curvature_margin * curvature_factor * cup_radius_m,
+                     max_lip_gap_m=max_rim_gap_m / lip_gap_margin if lip_gap_margin > 0
+                     else 0.0, lip_samples=int(lip_samples), **settings)
 
 
 def footprint_samples(p_C: np.ndarray, n_C: np.ndarray, radius_m: float) -> np.ndarray:

@@ -1,7 +1,8 @@
 """How often the seal check passes a ball or a lying cylinder of each radius under depth noise.
 
     python -m perception.seal_scatter [--shape ball|cylinder] [--radii 22 23 ...] [--frames 60]
-        [--distance 0.57] [--margin 1.1] [--curvature-points 3000] [--seed 0]
+        [--distance 0.57] [--curvature-margin 1.1] [--lip-gap-margin 1.1]
+        [--curvature-points 3000] [--seed 0]
 
 Renders the ideal depth of one ball, or of one cylinder lying across the view, its
 top ``--distance`` straight ahead of a 640x480 camera with a 45 degree vertical field
@@ -10,7 +11,8 @@ camera's Gaussian depth noise afresh (``--noise-stddev`` + ``--noise-quadratic``
 per pixel, ``station.camera.DepthNoiseConfig``'s defaults) and runs the detector's
 footprint check at the top as the detector does: the point at the 3x3 median depth,
 the normal fitted over the cup's radius, the gripper's curvature limit times
-``--margin`` and its rim gap over ``--margin`` (``station.sources.seal_check_of``).
+``--curvature-margin`` and its rim gap over ``--lip-gap-margin``
+(``station.sources.seal_check_of``).
 Prints per radius whether the gripper's cup seals there (its rim test on the true
 surface), the share of frames the check passes, and the fitted curvature radius. A
 radius the cup cannot seal should pass in no frame: the detector sees every object
@@ -31,6 +33,7 @@ from perception.seal_check import (
     CURVATURE_FACTOR,
     CURVATURE_MARGIN,
     CURVATURE_POINTS,
+    LIP_GAP_MARGIN,
     LIP_SAMPLES,
     MAX_RIM_GAP_M,
     SealCheck,
@@ -121,8 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=60, help="noisy frames per radius")
     parser.add_argument("--distance", type=float, default=0.57,
                         help="(m) camera to the shape's top (household: about 0.57)")
-    parser.add_argument("--margin", type=float, default=CURVATURE_MARGIN,
+    parser.add_argument("--curvature-margin", type=float, default=CURVATURE_MARGIN,
                         help="the detector's seal_curvature_margin")
+    parser.add_argument("--lip-gap-margin", type=float, default=LIP_GAP_MARGIN,
+                        help="the detector's seal_lip_gap_margin")
     parser.add_argument("--curvature-points", type=int, default=CURVATURE_POINTS,
                         help="depth points the curvature is fitted to")
     parser.add_argument("--cup-diameter", type=float, default=CUP_DIAMETER_M, help="(m)")
@@ -141,7 +146,10 @@ def main(argv: list[str] | None = None) -> int:
             ("--frames", args.frames, args.frames >= 1, "at least 1 frame"),
             ("--radii", radii_mm, all(r > 0 for r in radii_mm), "radii > 0 (mm)"),
             ("--distance", args.distance, 0.2 <= args.distance <= 2.0, "0.2..2 (m)"),
-            ("--margin", args.margin, args.margin > 0, "a margin > 0"),
+            ("--curvature-margin", args.curvature_margin, args.curvature_margin > 0,
+             "a margin > 0"),
+            ("--lip-gap-margin", args.lip_gap_margin, args.lip_gap_margin > 0,
+             "a margin > 0"),
             ("--cup-diameter", args.cup_diameter, 0 < args.cup_diameter <= 0.2,
              "a diameter in (0, 0.2] (m)"),
             ("--max-rim-gap", args.max_rim_gap, args.max_rim_gap > 0, "a gap > 0 (m)"),
@@ -156,14 +164,15 @@ def main(argv: list[str] | None = None) -> int:
     gripper = {"cup_radius_m": args.cup_diameter / 2, "max_rim_gap_m": args.max_rim_gap,
                "curvature_factor": args.curvature_factor, "lip_samples": args.lip_samples}
     try:  # Every other value is checked above: what is left is the points' floor.
-        check = gripper_seal_check(args.margin, curvature_points=args.curvature_points,
-                                   **gripper)
+        check = gripper_seal_check(args.curvature_margin, args.lip_gap_margin,
+                                   curvature_points=args.curvature_points, **gripper)
     except ValueError as error:
         raise UserError(str(error), key="--curvature-points") from None
     rng = np.random.default_rng(args.seed)
     rows = []
     print(f"{args.shape}, top {args.distance} m away, {args.frames} frames per radius, "
-          f"margin {args.margin}, {args.curvature_points} curvature points")
+          f"margins {args.curvature_margin} (curvature) and {args.lip_gap_margin} (lip gap), "
+          f"{args.curvature_points} curvature points")
     for radius_mm in radii_mm:
         result = scatter(args.shape, radius_mm / 1000, frames=args.frames,
                          distance_m=args.distance, check=check,

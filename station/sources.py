@@ -15,7 +15,13 @@ from perception.detector import SuctionPointDetector
 from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
-from perception.seal_check import CURVATURE_MARGIN, CURVATURE_PATCH, SealCheck, gripper_seal_check
+from perception.seal_check import (
+    CURVATURE_MARGIN,
+    CURVATURE_PATCH,
+    LIP_GAP_MARGIN,
+    SealCheck,
+    gripper_seal_check,
+)
 from perception.shipped import shipped_weights_path
 from perception.tiling import MAX_MM_PER_PIXEL
 from station.bins import bin_region, workspace_box
@@ -57,13 +63,16 @@ class DetectorConfig:
     # Share of the footprint (where it has depth) that must lie on the plane.
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
-    # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii),
-    # and the gap its rim test would find under the lip, predicted from the two fitted
-    # curvatures, at most suction.max_rim_gap over this (a ball sags under the lip in
-    # every direction: a 2 mm gap is a 23.4 mm ball but a 16 mm cylinder). The fit
-    # scatters by about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed a 20 mm
-    # limit, at 1.1 8%. 0 turns both curvature tests off.
+    # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii):
+    # the test that skips thin cylinders and capsules lying down. The fit scatters by
+    # about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed a 20 mm limit, at
+    # 1.1 8%. 0 turns the test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
+    # The gap the gripper's rim test would find under the lip, predicted from the two
+    # fitted curvatures, must be at most suction.max_rim_gap over this: the test that
+    # skips balls (a ball sags under the lip in every direction: a 2 mm gap is a 23.4 mm
+    # ball but a 16 mm cylinder). 0 turns the test off.
+    seal_lip_gap_margin: float = LIP_GAP_MARGIN
     # The disc the curvature is fitted over, in cup radii (>= 1). Wider than the lip, the
     # surface falls further from the plane, so the fit scatters less.
     seal_curvature_patch: float = CURVATURE_PATCH
@@ -113,6 +122,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if not detector.seal_curvature_margin >= 0:
         raise ConfigProblem("seal_curvature_margin", f"expected >= 0 (0: no curvature test), "
                             f"got {detector.seal_curvature_margin}")
+    if not detector.seal_lip_gap_margin >= 0:
+        raise ConfigProblem("seal_lip_gap_margin", f"expected >= 0 (0: no lip-gap test), "
+                            f"got {detector.seal_lip_gap_margin}")
     if not detector.max_mm_per_pixel >= 0:
         raise ConfigProblem("max_mm_per_pixel", f"expected >= 0 (0: one crop), got "
                             f"{detector.max_mm_per_pixel}")
@@ -191,11 +203,11 @@ def _camera_settings(scenario) -> dict:
 
 def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
     """The footprint check the detector section asks for (None when it is off), with the
-    gripper's own curvature limit times the detector's margin, and its rim test's gap
-    (suction.max_rim_gap over suction.rim_samples lip points) over the margin."""
+    gripper's own curvature limit times seal_curvature_margin, and its rim test's gap
+    (suction.max_rim_gap over suction.rim_samples lip points) over seal_lip_gap_margin."""
     if not config.seal_check:
         return None
-    return gripper_seal_check(config.seal_curvature_margin,
+    return gripper_seal_check(config.seal_curvature_margin, config.seal_lip_gap_margin,
                               cup_radius_m=suction.cup_diameter / 2,
                               max_rim_gap_m=suction.max_rim_gap,
                               curvature_factor=suction.min_radius_of_curvature_factor,

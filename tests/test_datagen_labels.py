@@ -261,6 +261,7 @@ def test_the_first_candidates_of_the_shipped_model_are_picked_up(tmp_path, write
         "rgbpoints"), scenes=2)
     assert summary["scenes"] == 2 and summary["offered"] == 2 and len(results) == 2
     assert summary["seal_curvature_margin"] == DetectorConfig().seal_curvature_margin
+    assert summary["seal_lip_gap_margin"] == DetectorConfig().seal_lip_gap_margin
     # Both picked up here (bf16); at least one wherever float32 moves a candidate a pixel.
     assert summary["first_candidate_success"] >= 0.5, results
     assert summary["families"]["cylinder"]["success_rate"] >= 0.5
@@ -268,3 +269,5 @@ def test_the_first_candidates_of_the_shipped_model_are_picked_up(tmp_path, write
                              "--scenes", "0"]) == 2
     assert label_check_main(["--data", str(tmp_path / "data"), "--weights", "x.pt",
                              "--seal-curvature-margin", "-1"]) == 2
+    assert label_check_main(["--data", str(tmp_path / "data"), "--weights", "x.pt",
+                             "--seal-lip-gap-margin", "-1"]) == 2

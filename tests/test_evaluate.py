@@ -134,11 +134,12 @@ def test_reports_for_two_models(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     # --splits all scores every scene (a dataset no model trained on).
     assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
-                 "--splits", "all", "--seal-curvature-margin", "1.05"]) == 0
+                 "--splits", "all", "--seal-curvature-margin", "1.05",
+                 "--seal-lip-gap-margin", "1.2"]) == 0
     report = json.loads((out / "metrics.json").read_text())
     assert report["models"][0]["images"] == 3 and report["split"] == "train+val+test"
     assert report["seal_check"]["min_radius_m"] == pytest.approx(0.021)
-    assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.05)
+    assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.2)
 
 
 def test_errors_are_one_line(tmp_path, capsys):
@@ -156,6 +157,9 @@ def test_errors_are_one_line(tmp_path, capsys):
                  "--seal-curvature-margin", "-1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--seal-curvature-margin" in err and "\n" not in err
+    assert main(["--data", str(data), "--weights", str(weights), "--out", str(tmp_path),
+                 "--seal-lip-gap-margin", "-1"]) == 2
+    assert "--seal-lip-gap-margin" in capsys.readouterr().err
     with pytest.raises(ValueError):
         evaluate(data=str(data), weights=[str(tmp_path / "none.pt")], out=str(tmp_path))
 

@@ -245,21 +245,29 @@ def test_agreement_with_labels_on_a_tiny_dataset(tmp_path, capsys):
     assert "no lying cylinder" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("margin", [1.1, 1.05, 1.0, 0.0])
-def test_the_default_gripper_check_is_the_stations(margin):
+@pytest.mark.parametrize(("curvature", "lip_gap"),
+                         [(1.1, 1.1), (1.05, 1.1), (1.0, 1.05), (0.0, 1.1), (1.1, 0.0)])
+def test_the_default_gripper_check_is_the_stations(curvature, lip_gap):
     # Tools that run without the station (perception.evaluate, perception.seal_scatter)
-    # build the station's check from perception's copy of the gripper's defaults.
+    # build the station's check from perception's copy of the gripper's defaults; each
+    # test has its own margin, 0 turning it off.
     from station.sources import DetectorConfig, seal_check_of
     from station.suction import SuctionConfig
 
-    station = seal_check_of(DetectorConfig(seal_curvature_margin=margin), SuctionConfig())
-    assert gripper_seal_check(margin) == station
+    station = seal_check_of(DetectorConfig(seal_curvature_margin=curvature,
+                                           seal_lip_gap_margin=lip_gap), SuctionConfig())
+    assert gripper_seal_check(curvature, lip_gap) == station
     assert gripper_seal_check() == seal_check_of(DetectorConfig(), SuctionConfig())
-    if margin:
-        assert station.max_lip_gap_m == pytest.approx(0.002 / margin)
-        assert station.min_radius_m == pytest.approx(0.02 * margin)
-    else:
-        assert station.max_lip_gap_m == station.min_radius_m == 0.0
+    assert station.min_radius_m == pytest.approx(0.02 * curvature)
+    assert station.max_lip_gap_m == (pytest.approx(0.002 / lip_gap) if lip_gap else 0.0)
+
+
+def test_a_negative_lip_gap_margin_is_refused():
+    from station.checks import ConfigProblem
+    from station.sources import DetectorConfig, check_detector_config
+
+    with pytest.raises(ConfigProblem, match="seal_lip_gap_margin"):
+        check_detector_config(DetectorConfig(source="oracle", seal_lip_gap_margin=-0.1))
 
 
 def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():

@@ -2,7 +2,7 @@
 
     python -m station.datagen.label_check --data DIR [--samples 200] [--seed 0]
         [--scenario FILE] [--workers 1] [--out report.json]
-    [--weights FILE [--scenes N] [--seal-curvature-margin M]]
+    [--weights FILE [--scenes N] [--seal-curvature-margin M] [--seal-lip-gap-margin M]]
 
 For pixels sampled from a dataset's masks (half from the positive label, half
 from object pixels of the negative label) it rebuilds the scene from the saved
@@ -345,11 +345,12 @@ def check_dataset(data: str | Path, *, samples: int, seed: int = 0,
 
 def check_first_candidates(data: str | Path, *, weights: str | Path,
                            scenario_path: str | Path | None = None, workers: int = 1,
-                           scenes: int | None = None, seal_curvature_margin: float | None = None,
+                           scenes: int | None = None, margins: dict | None = None,
                            progress: bool = False) -> tuple[dict, list[TrialResult]]:
     """One trial per scene (the first ``scenes``) at the detector's first candidate from
     ``weights``; a scene with none offered counts as a failed pick. The seal check is the
-    scenario's detector's, at ``seal_curvature_margin`` if given."""
+    scenario's detector's, with ``margins`` (seal_curvature_margin, seal_lip_gap_margin)
+    in place of its own where given."""
     from perception.encoding import encode_scene, load_scene, points_encoding
     from perception.evaluate import CUP_RADIUS_M, MIN_SCORE, predict
     from perception.postprocess import select_candidates
@@ -358,8 +359,7 @@ def check_first_candidates(data: str | Path, *, weights: str | Path,
 
     data = Path(data)
     entries, scenario, scenario_path = _dataset(data, scenario_path)
-    detector = scenario.detector if seal_curvature_margin is None else dataclasses.replace(
-        scenario.detector, seal_curvature_margin=seal_curvature_margin)
+    detector = dataclasses.replace(scenario.detector, **(margins or {}))
     seal_check = seal_check_of(detector, scenario.suction)
     model, mode, meta = load_weights(weights)
     plan, offered = [], 0
@@ -382,6 +382,7 @@ def check_first_candidates(data: str | Path, *, weights: str | Path,
     n = len(entries[:scenes])
     summary.update({"weights": str(weights), "scenes": n, "offered": offered,
                     "seal_curvature_margin": detector.seal_curvature_margin,
+                    "seal_lip_gap_margin": detector.seal_lip_gap_margin,
                     "first_candidate_success": sum(r.success for r in results) / max(n, 1),
                     "first_candidate_label_positive": sum(r.positive for r in results)
                     / max(n, 1)})
@@ -474,10 +475,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seal-curvature-margin", type=float,
                         help="with --weights: the seal check at this detector."
                              "seal_curvature_margin (default: the scenario's)")
+    parser.add_argument("--seal-lip-gap-margin", type=float,
+                        help="with --weights: and at this detector.seal_lip_gap_margin "
+                             "(default: the scenario's)")
     args = parser.parse_args(argv)
-    if args.seal_curvature_margin is not None and not args.seal_curvature_margin >= 0:
-        raise PerceptionError(f"expected >= 0, got {args.seal_curvature_margin}",
-                              key="--seal-curvature-margin")
+    margins = {}
+    for key, value in (("seal_curvature_margin", args.seal_curvature_margin),
+                       ("seal_lip_gap_margin", args.seal_lip_gap_margin)):
+        if value is not None and not value >= 0:
+            raise PerceptionError(f"expected >= 0, got {value}",
+                                  key="--" + key.replace("_", "-"))
+        if value is not None:
+            margins[key] = value
     if args.workers < 1:
         raise PerceptionError(f"expected at least 1 worker, got {args.workers}",
                               key="--workers")
@@ -487,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         summary, results = check_first_candidates(
             args.data, weights=args.weights, scenario_path=args.scenario,
             workers=args.workers, scenes=args.scenes,
-            seal_curvature_margin=args.seal_curvature_margin, progress=True)
+            margins=margins, progress=True)
     else:
         summary, results = check_dataset(args.data, samples=args.samples, seed=args.seed,
                                          scenario_path=args.scenario, workers=args.workers,

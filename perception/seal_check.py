@@ -42,14 +42,17 @@ _MIN_FIT_POINTS = 12
 _FIT_ROUNDS = 5
 _INLIER_SIGMAS = 2.5
 _INLIER_FLOOR_M = 0.0005
-# The curvature radius fitted to the depth scatters by about a tenth, so a detector asks
-# this much over the gripper's limit: on the randomised depth of four datasets, 20% of
-# 123 lying 16-20 mm cylinders and capsules passed a 20 mm limit at 1.0, 8% at 1.1
-# (python -m perception.seal_agreement --cylinder-radii, over 1.5 cup radii).
-CURVATURE_MARGIN = 1.1
+# The curvature radius fitted to the depth scatters, so a detector asks this much over the
+# gripper's limit. Fitted to every pixel of the patch it scatters by about +-4% (10-90%) at
+# household's 0.57 m: at 1.05 lying cylinders under 20 mm pass in at most 2% of frames of
+# the station camera's noise, where 1.1 skipped most of the 20-21.5 mm ones the cup seals
+# (python -m perception.seal_scatter --shape cylinder); closed loop, the cylinders
+# scenario's clearance was 0.955 at 1.1, 0.985 at 1.05 (README "The seal check").
+CURVATURE_MARGIN = 1.05
 # The predicted lip gap must be at most the gripper's rim gap over this. A ball sags under
 # the lip in every direction, so this is the test that skips balls the cup cannot seal
-# (the curvature limit skips thin cylinders lying down): each test has its own margin.
+# (the curvature limit skips thin cylinders lying down): each test has its own margin. At
+# 1.05 household's 23.2 mm balls (unsealable) were tried again; at 1.1 they are not.
 LIP_GAP_MARGIN = 1.1
 # The curvature is fitted over this many cup radii: past the lip a curved surface falls
 # further from the plane, so the fit scatters less than over the lip's disc alone.

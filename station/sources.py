@@ -64,9 +64,11 @@ class DetectorConfig:
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
     # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii):
-    # the test that skips thin cylinders and capsules lying down. The fit scatters by
-    # about a tenth: at 1.0, 20% of lying 16-20 mm cylinders passed a 20 mm limit, at
-    # 1.1 8%. 0 turns the test off.
+    # the test that skips thin cylinders and capsules lying down. Fitted to every pixel of
+    # its patch the radius scatters by about 4% under the station camera's noise: at 1.05
+    # lying cylinders under 20 mm pass in at most 2% of frames, and the 20.5-21.5 mm ones
+    # the cup seals in 17-73% (at 1.1: none, and 0-20%; python -m perception.seal_scatter
+    # --shape cylinder). 0 turns the test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
     # The gap the gripper's rim test would find under the lip, predicted from the two
     # fitted curvatures, must be at most suction.max_rim_gap over this: the test that

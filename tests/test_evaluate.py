@@ -127,18 +127,18 @@ def test_reports_for_two_models(tmp_path):
     assert "RGB-Points (red.pt)" in md and "RGB (grey.pt)" in md
     # The first candidates are checked as the station checks them: its curvature limit
     # and lip gap at its margin (or the one asked for, below).
-    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.022)
+    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.021)
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.1)
-    assert "curvature radius at least 22.0 mm, lip gap at most 1.82 mm" in md
+    assert "curvature radius at least 21.0 mm, lip gap at most 1.82 mm" in md
     png = (out / "pr_curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     # --splits all scores every scene (a dataset no model trained on).
     assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
-                 "--splits", "all", "--seal-curvature-margin", "1.05",
+                 "--splits", "all", "--seal-curvature-margin", "1.15",
                  "--seal-lip-gap-margin", "1.2"]) == 0
     report = json.loads((out / "metrics.json").read_text())
     assert report["models"][0]["images"] == 3 and report["split"] == "train+val+test"
-    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.021)
+    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.023)
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.2)
 
 

@@ -271,12 +271,13 @@ def test_a_negative_lip_gap_margin_is_refused():
 
 
 def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():
-    # A lying 21 mm cylinder: over the gripper's 20 mm limit, but within the tenth that a
-    # curvature fitted to depth scatters by, so the station's default check skips it.
+    # A lying 20.5 mm cylinder: over the gripper's 20 mm limit, but within the margin a
+    # curvature fitted to depth needs for its scatter, so the station's default check
+    # skips it.
     from station.sources import DetectorConfig, seal_check_of
     from station.suction import SuctionConfig
 
-    radius = 0.021
+    radius = 0.0205
     axis_z = 0.5 + radius
     depth = _render(lambda p: (((np.abs(p[..., 0]) < radius) & (
         p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0))))
@@ -288,7 +289,7 @@ def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():
         return footprint_seals(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
                                radius_m=RADIUS, check=check)
 
-    assert seal_check_of(DetectorConfig(), SuctionConfig()).min_radius_m == pytest.approx(0.022)
+    assert seal_check_of(DetectorConfig(), SuctionConfig()).min_radius_m == pytest.approx(0.021)
     assert not seals(DetectorConfig())
     assert seals(DetectorConfig(seal_curvature_margin=1.0))
     assert seals(DetectorConfig(seal_curvature_margin=0.0))  # no curvature test

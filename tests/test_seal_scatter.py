@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from perception import seal_scatter
-from perception.seal_check import SealCheck, gripper_seal_check
+from perception.seal_check import (
+    CURVATURE_MARGIN,
+    LIP_GAP_MARGIN,
+    SealCheck,
+    gripper_seal_check,
+)
 from perception.seal_scatter import (
     camera_matrix,
     cup_seals,
@@ -19,11 +24,15 @@ GRIPPER = {"cup_radius_m": seal_scatter.CUP_DIAMETER_M / 2,
            "lip_samples": seal_scatter.LIP_SAMPLES}
 
 
+STATION_MARGINS = (CURVATURE_MARGIN, LIP_GAP_MARGIN)
+
+
 def _passes(radius_m: float, *, shape: str = "ball",
             curvature_points: int = seal_scatter.CURVATURE_POINTS,
-            frames: int = 60) -> float:
+            frames: int = 60, margins: tuple[float, float] = STATION_MARGINS) -> float:
     return scatter(shape, radius_m, frames=frames, distance_m=0.57,
-                   check=gripper_seal_check(1.1, curvature_points=curvature_points, **GRIPPER),
+                   check=gripper_seal_check(*margins, curvature_points=curvature_points,
+                                            **GRIPPER),
                    cup_radius_m=GRIPPER["cup_radius_m"],
                    noise_stddev_m=seal_scatter.NOISE_STDDEV_M,
                    noise_quadratic=seal_scatter.NOISE_QUADRATIC,
@@ -55,6 +64,18 @@ def test_balls_the_cup_cannot_seal_are_almost_never_offered_under_noise():
     # curvature scattered enough that these passed in 3 of these 180 frames (none now).
     passed = sum(_passes(r) for r in (0.0225, 0.0230, 0.0233)) * 60
     assert passed <= 1
+
+
+def test_the_curvature_margin_keeps_lying_cylinders_the_cup_seals_and_skips_thinner_ones():
+    # At the station's 1.05 lying cylinders under the gripper's 20 mm almost never pass
+    # under the camera's noise (19.5 mm in 1% of frames, 19.8 mm in 2%); at 1.1 (the
+    # margin before) most of the 20.5-21.5 mm ones that the cup seals were skipped, which
+    # cost the cylinders scenario 3 points of clearance.
+    assert sum(_passes(r, shape="cylinder") for r in (0.018, 0.019, 0.0195)) * 60 <= 1
+    kept = sum(_passes(r, shape="cylinder") for r in (0.0205, 0.021, 0.0215))
+    kept_at_1_1 = sum(_passes(r, shape="cylinder", margins=(1.1, 1.1))
+                      for r in (0.0205, 0.021, 0.0215))
+    assert kept >= kept_at_1_1 + 0.5, (kept, kept_at_1_1)
 
 
 def test_sealable_balls_and_cylinders_well_past_the_limit_are_kept():

@@ -399,10 +399,11 @@ def _seal_check_words(check: dict | None) -> str:
     """The seal check's limits, in words (reports written before it was recorded: unknown)."""
     if not check:
         return "not recorded"
-    if not check["min_radius_m"] and not check["max_lip_gap_m"]:
-        return "footprint only, no curvature test"
-    return (f"curvature radius at least {check['min_radius_m'] * 1000:.1f} mm, lip gap at "
-            f"most {check['max_lip_gap_m'] * 1000:.2f} mm")
+    tests = [f"curvature radius at least {check['min_radius_m'] * 1000:.1f} mm"
+             if check["min_radius_m"] else "no curvature test",
+             f"lip gap at most {check['max_lip_gap_m'] * 1000:.2f} mm"
+             if check["max_lip_gap_m"] else "no lip-gap test"]
+    return ", ".join(tests)
 
 
 def markdown_report(report: dict) -> str:

@@ -140,6 +140,9 @@ def test_reports_for_two_models(tmp_path):
     assert report["models"][0]["images"] == 3 and report["split"] == "train+val+test"
     assert report["seal_check"]["min_radius_m"] == pytest.approx(0.023)
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.2)
+    assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
+                 "--seal-lip-gap-margin", "0"]) == 0
+    assert "curvature radius at least 21.0 mm, no lip-gap test" in (out / "metrics.md").read_text()
 
 
 def test_errors_are_one_line(tmp_path, capsys):

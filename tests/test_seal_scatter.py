@@ -96,7 +96,8 @@ def test_the_cli_prints_each_radius_and_rejects_bad_values(capsys):
     assert "--frames" in capsys.readouterr().err
     for key, bad in (("--curvature-points", "3"), ("--lip-samples", "2"),
                      ("--cup-diameter", "0"), ("--max-rim-gap", "-0.001"),
-                     ("--noise-quadratic", "-1"), ("--distance", "5")):
+                     ("--noise-quadratic", "-1"), ("--distance", "5"),
+                     ("--curvature-margin", "-0.1"), ("--lip-gap-margin", "-1")):
         assert main([key, bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error:") and key in err and len(err.splitlines()) == 1

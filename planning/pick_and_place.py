@@ -69,6 +69,8 @@ _PARKED = RigidTransform([5.0, 5.0, -5.0])
 _HIGHER_CARRY_M = 0.08
 # Shorter lifts tried, as fractions of lift_height_m, when the full one is out of reach.
 _SHORT_LIFTS = (1.0, 0.6, 0.3)
+# Where the full lift is out of reach, the highest one is found to within this (m).
+_LIFT_SEARCH_M = 0.01
 # The attempt's phases by supervisor mode (simulated time spent in each, per attempt).
 _PHASES = {"approach": "approach", "descend": "descend", "seal_wait": "seal", "lift": "lift",
            "carry": "carry", "release": "release", "retreat": "return"}
@@ -1050,28 +1052,44 @@ class PickAndPlaceSupervisor(LeafSystem):
             ways.append((up, _DOWN))
         else:
             ways = ways[:1]
-        # Prefer a lift that clears the wall; settle for a shorter one if it is all the
-        # arm can do (a tall object grasped high near the edge of the reach; the carry,
-        # checked with the object on the cup, then starts lower).
-        options = []
+        # Prefer a lift that clears the wall; where the arm cannot reach that high (a
+        # tall object grasped high near the edge of the reach), the highest it reaches:
+        # the longest of the shorter lifts that works, lengthened toward the full one by
+        # bisection, so that the carry starts as far above the rim as it can.
         lift_height = self._config.lift_height_m
-        for length_of in (None, *_SHORT_LIFTS):
-            for direction, z_end in ways:
-                rise = max(float(direction[2]), 0.3)
-                clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
-                full = max(lift_height, clear)
-                length = full if length_of is None else length_of * lift_height
-                if length_of is not None and length >= full - 1e-9:
-                    continue  # The full lift was this one already.
-                options.append((direction, length, z_end))
-        lift = None
-        for direction, length, z_end in options:
-            lift = plan_straight_path(
+
+        def line(direction, length, z_end):
+            return plan_straight_path(
                 self._ik, self._planning_context, p_start_W=p_start,
                 p_end_W=p_start + length * direction, z_W=z_W, z_end_W=z_end,
                 q_start=q_now, limits=self._limits, ignore_bodies=ignore)
+
+        fulls = []
+        for direction, z_end in ways:
+            rise = max(float(direction[2]), 0.3)
+            clear = (rim_z_W + self._config.carry_clearance_m - p_start[2]) / rise
+            fulls.append(max(lift_height, clear))
+            lift = line(direction, fulls[-1], z_end)
             if lift is not None:
-                break
+                return lift
+        for length_of in _SHORT_LIFTS:
+            for (direction, z_end), full in zip(ways, fulls, strict=True):
+                length = length_of * lift_height
+                if length >= full - 1e-9:
+                    continue  # The full lift was this one already.
+                lift = line(direction, length, z_end)
+                if lift is None:
+                    continue
+                short, long = length, full
+                while long - short > _LIFT_SEARCH_M:
+                    middle = 0.5 * (short + long)
+                    longer = line(direction, middle, z_end)
+                    if longer is None:
+                        long = middle
+                    else:
+                        short, lift = middle, longer
+                return lift
+        return None
         return lift
 
     def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,

@@ -569,7 +569,7 @@ def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
     assert supervisor.status(context)[0] == "descend"  # On down the line, as before.
 
 
-def test_a_tall_object_grasped_at_the_edge_of_reach_gets_a_shorter_lift(rig):
+def test_a_tall_object_grasped_at_the_edge_of_reach_lifts_as_high_as_the_arm_reaches(rig):
     scenario, station = rig
     supervisor, context = _make(rig)
     supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5],
@@ -592,6 +592,40 @@ def test_a_tall_object_grasped_at_the_edge_of_reach_gets_a_shorter_lift(rig):
     p_end = _tip(rig, lift.value(lift.end_time()).ravel())
     np.testing.assert_allclose(p_end[:2], p_grasp[:2], atol=2e-3)  # Straight up.
     assert 0.02 < p_end[2] - p_grasp[2] < config.lift_height_m
+    # As high as the arm reaches with the cup down (to the search's centimetre): the
+    # carry starts as far above the rim as it can.
+    highest = p_grasp[2]
+    for z in np.arange(p_grasp[2], full_top, 0.002):
+        if not ik.solve(planning, p_WS=[*p_grasp[:2], z], z_W=[0, 0, -1], q_seed=grasp.q).success:
+            break
+        highest = z
+    assert p_end[2] > highest - 0.012
+
+
+def test_where_the_full_lift_is_out_of_reach_the_lift_is_longer_than_the_lift_height(rig):
+    scenario, station = rig
+    supervisor, context = _make(rig)
+    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5],
+                                                                      [2.2, 2, 0.5]]))
+    # A box top 7 cm above the floor at the tote's far corner: the full lift (to
+    # carry_clearance_m over the rim) is out of reach, a lift of lift_height_m is not,
+    # and the arm reaches higher than that.
+    p_grasp = np.array([0.38, 0.11, 0.07])
+    ik, planning = supervisor._ik, supervisor._planning_context
+    grasp = ik.solve(planning, p_WS=p_grasp, z_W=[0, 0, -1], q_seed=scenario.robot.home_positions)
+    assert grasp.success
+    config = scenario.planner
+    full_top = bin_region(scenario.bin).point_above_centre(0.0)[2] + config.carry_clearance_m
+    assert not ik.solve(planning, p_WS=[*p_grasp[:2], full_top], z_W=[0, 0, -1],
+                        q_seed=grasp.q).success
+    assert ik.solve(planning, p_WS=p_grasp + [0, 0, config.lift_height_m + 0.04],
+                    z_W=[0, 0, -1], q_seed=grasp.q).success
+    plan = dataclasses.replace(supervisor._plan(context),
+                               trajectory=PiecewisePolynomial(grasp.q.reshape(-1, 1)), t0=0.0)
+    lift = supervisor._plan_lift(context, plan, 0.0)
+    p_end = _tip(rig, lift.value(lift.end_time()).ravel())
+    np.testing.assert_allclose(p_end[:2], p_grasp[:2], atol=2e-3)
+    assert p_end[2] - p_grasp[2] > config.lift_height_m + 0.03
 
 
 def test_unreachable_candidate_is_reported(rig):

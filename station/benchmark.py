@@ -185,6 +185,7 @@ def aggregate(summaries: list[dict]) -> dict:
     low, high = wilson_interval(successes, len(real))
     sealable = [o for s in summaries for o in s["objects"] if o.get("sealable_at_start")]
     sealable_delivered = sum(o["location"] == "drop_bin" for o in sealable)
+    offered = [s for s in summaries if all("offered_at_end" in o for o in s["objects"])]
     return {
         "episodes": len(summaries),
         "attempts": len(real),
@@ -201,6 +202,11 @@ def aggregate(summaries: list[dict]) -> dict:
         "median_detection_time_s": statistics.median(detection) if detection else None,
         "realtime_factor": statistics.median(s["realtime_factor"] for s in summaries),
         "sealable_objects": len(sealable),
+        # Objects left in the tote that the oracle would still offer (episodes that
+        # record it; None for runs from before it was recorded).
+        "left_offered": (sum(o.get("offered_at_end", False) for s in offered
+                             for o in s["objects"] if o["location"] == "tote")
+                         if offered else None),
         "sealable_clearance_rate": (sealable_delivered / len(sealable) if sealable
                                     else None),
         "outcomes": dict(Counter(a["outcome"] for a in attempts)),
@@ -281,6 +287,7 @@ def markdown(result: dict, *, title: str) -> str:
         ("objects with a sealable face at the start", fmt(result.get("sealable_objects"))),
         ("clearance of those (delivered / sealable)",
          fmt(result.get("sealable_clearance_rate"))),
+        ("objects left that the oracle would still offer", fmt(result.get("left_offered"))),
         ("attempts per object", fmt(result["attempts_per_object"], 2)),
         ("picks per hour (simulated time)", fmt(result["picks_per_hour_sim"], 0)),
         ("mean cycle time of a successful pick (s)", fmt(result["mean_cycle_time_s"], 2)),
@@ -393,6 +400,8 @@ def _episode_row(summary: dict) -> dict:
             "sealable_picked": sum(bool(o.get("sealable_at_start"))
                                    and o["location"] == "drop_bin"
                                    for o in summary["objects"]),
+            "left_offered": sum(bool(o.get("offered_at_end")) and o["location"] == "tote"
+                                for o in summary["objects"]),
             "outcomes": dict(Counter(a["outcome"] for a in summary["attempts"])),
             "planner_fallbacks": summary.get("planner_fallbacks", 0),
             "left_drop_bin": len(summary.get("left_drop_bin", ())),

@@ -187,6 +187,13 @@ class OracleCandidates(LeafSystem):
                     break
         return found
 
+    def offered_bodies(self, query: QueryObject, poses: list[RigidTransform]) -> set[int]:
+        """The objects the oracle offers a candidate on now: a sealable face inside the
+        region, exposed, with a clear approach corridor (what a perfect detector could
+        still pick; a face under another object is sealable but not offered)."""
+        return {body_index for body_index, geometries in self._items
+                if self._object_candidates(query, poses[body_index], body_index, geometries)}
+
     def _allowed_tilt_deg(self) -> float:
         if self._max_tilt_deg is None:
             return self._suction.max_seal_angle_deg - self._params.tilt_margin_deg

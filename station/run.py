@@ -31,7 +31,7 @@ from station.events import SuctionEventLog
 from station.replay import ReplayRecorder, write_atomically
 from station.report import find_captures, find_detector, write_attempt_images
 from station.scenario import Scenario, load_scenario, scenario_warnings, validate_scenario
-from station.sources import DETECTOR_SOURCES, sealable_objects
+from station.sources import DETECTOR_SOURCES, offered_objects, sealable_objects
 from station.suction import heavy_objects_warning
 from station.summary import object_report
 
@@ -253,8 +253,13 @@ def run(scenario: Scenario, *, scenario_path: str, out: Path, replay: bool = Tru
     sim_time = simulator.get_context().get_time()
     objects = object_report(station.handles, plant_context, tote=scenario.bin,
                             drop_bin=scenario.drop_bin)
+    # A diverged plant has no poses to judge by.
+    offered = set() if diverged_at is not None else offered_objects(station, station_context,
+                                                                    scenario)
     for report, body in zip(objects, station.handles.object_bodies, strict=True):
         report["sealable_at_start"] = int(body.index()) in sealable
+        # Left in the tote with a face the oracle would still offer: a pick missed.
+        report["offered_at_end"] = int(body.index()) in offered
     mode, reason = supervisor.status(supervisor_context)
     if stop_requested():
         reason = "interrupted"

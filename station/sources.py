@@ -173,6 +173,15 @@ def sealable_objects(station, station_context, scenario) -> set[int]:
     return _oracle(station, scenario).sealable_bodies(query, poses)
 
 
+def offered_objects(station, station_context, scenario) -> set[int]:
+    """Body indices of the objects the oracle offers a candidate on in this station
+    context (a sealable, exposed face in the tote with a clear approach): at the end of
+    a run, the objects left that a perfect detector could still have picked."""
+    query = station.GetOutputPort("query_object").Eval(station_context)
+    poses = station.GetOutputPort("plant.body_poses").Eval(station_context)
+    return _oracle(station, scenario).offered_bodies(query, poses)
+
+
 def _add_oracle(builder: DiagramBuilder, station, scenario) -> OracleCandidates:
     """The ground-truth source: sealable, exposed faces of the objects."""
     oracle = builder.AddSystem(_oracle(station, scenario))

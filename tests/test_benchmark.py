@@ -40,6 +40,19 @@ def test_aggregate_counts_attempts_and_clearance():
     assert result["picks_per_hour_sim"] == pytest.approx(3600 * 4 / 30.0)
 
 
+def test_aggregate_counts_the_objects_left_that_the_oracle_would_still_offer():
+    left = _summary(["success"], 1)
+    left["objects"] = [{"location": "drop_bin", "offered_at_end": False},
+                       {"location": "tote", "offered_at_end": True},
+                       {"location": "tote", "offered_at_end": False}]
+    old = _summary(["success"], 1)  # From before it was recorded: not counted.
+    old["objects"] = [{"location": "tote"}]
+    assert aggregate([left, old])["left_offered"] == 1
+    assert aggregate([old])["left_offered"] is None
+    assert "| objects left that the oracle would still offer | 1 |" in benchmark.markdown(
+        aggregate([left, old]), title="t")
+
+
 def test_aggregate_breaks_the_cycle_into_phases_and_counts_fallbacks_and_lost_deliveries():
     first = _summary(["success", "success", "no_seal"], 2)
     first["attempts"][0].update(phases_s={"approach": 1.0, "descend": 0.4, "carry": 1.2},

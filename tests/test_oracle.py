@@ -75,6 +75,31 @@ def test_covered_cylinder_gives_nothing(scene):
     assert all(c.p_W[2] > top_of_low + high.radius for c in candidates)
 
 
+def test_a_top_under_an_overhang_is_sealable_but_not_offered(scene):
+    station, oracle = scene
+    low, high = station.handles.cylinders[0], station.handles.cylinders[1]
+    top_of_low = FLOOR_Z + low.length
+    context = station.CreateDefaultContext()
+    plant = station.plant()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    # A lying cylinder held 3 cm over the standing one's top: the cup could seal there,
+    # but its approach is blocked.
+    poses = [_standing(low, 0.30, 0.0),
+             RigidTransform(RollPitchYaw(np.pi / 2, 0, 0),
+                            [0.30, 0.0, top_of_low + 0.03 + high.radius]),
+             _standing(station.handles.cylinders[2], 0.22, 0.09), _far(3)]
+    for body, X_WO in zip(station.handles.cylinder_bodies, poses, strict=True):
+        plant.SetFreeBodyPose(plant_context, body, X_WO)
+    query = station.GetOutputPort("query_object").Eval(context)
+    body_poses = station.GetOutputPort("plant.body_poses").Eval(context)
+    index = [int(b.index()) for b in station.handles.cylinder_bodies]
+    offered = oracle.offered_bodies(query, body_poses)
+    assert index[0] in oracle.sealable_bodies(query, body_poses)
+    assert index[0] not in offered
+    assert index[2] in offered  # Standing alone in the tote.
+    assert index[3] not in offered  # Outside the tote.
+
+
 def test_tilted_cylinder_gives_nothing_for_a_vertical_approach(scene):
     station, _ = scene
     tilted = RigidTransform(RollPitchYaw(np.radians(45), 0, 0), [0.30, 0.0, 0.06])

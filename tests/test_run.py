@@ -34,6 +34,11 @@ def test_run_writes_replay_summary_and_images(short_run):
     assert SUMMARY_KEYS <= set(summary)
     assert summary["sim_time_s"] == pytest.approx(2.2)
     assert len(summary["objects"]) == 10
+    # Nothing picked yet: the oracle still offers exposed faces, and only on objects in
+    # the tote with a sealable face (a covered one is sealable but not offered).
+    offered = [o for o in summary["objects"] if o["offered_at_end"]]
+    assert 0 < len(offered) <= sum(o["sealable_at_start"] for o in summary["objects"])
+    assert all(o["location"] == "tote" and o["sealable_at_start"] for o in offered)
     for name in ("camera_rgb.png", "camera_depth.png", "camera_depth_preview.png"):
         assert (short_run / name).stat().st_size > 1000
 

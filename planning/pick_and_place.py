@@ -1090,7 +1090,6 @@ class PickAndPlaceSupervisor(LeafSystem):
                         short, lift = middle, longer
                 return lift
         return None
-        return lift
 
     def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,
                     held: int | None, spot: int = 0) -> SmoothMove:

@@ -569,63 +569,61 @@ def test_with_press_on_within_past_the_lean_a_leaning_seal_presses_on(rig):
     assert supervisor.status(context)[0] == "descend"  # On down the line, as before.
 
 
-def test_a_tall_object_grasped_at_the_edge_of_reach_lifts_as_high_as_the_arm_reaches(rig):
-    scenario, station = rig
+def _lift_at_the_edge_of_reach(rig, p_grasp: np.ndarray):
+    """(the tip at the end of the lift planned from a cup-down grasp at p_grasp, the
+    grasp's joint positions); asserts that the full lift is out of reach there."""
+    scenario, _ = rig
     supervisor, context = _make(rig)
     supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5],
                                                                       [2.2, 2, 0.5]]))
-    # The top of a standing object 15 cm tall at the far side of the tote.
-    p_grasp = np.array([0.40, 0.0, 0.16])
     ik, planning = supervisor._ik, supervisor._planning_context
     grasp = ik.solve(planning, p_WS=p_grasp, z_W=[0, 0, -1], q_seed=scenario.robot.home_positions)
     assert grasp.success
-    config = scenario.planner
-    full_top = (bin_region(scenario.bin).point_above_centre(0.0)[2]
-                + config.carry_clearance_m)
-    assert not ik.solve(planning, p_WS=[*p_grasp[:2], full_top], z_W=[0, 0, -1],
-                        q_seed=grasp.q).success  # The full lift is out of reach.
-    plan = supervisor._plan(context)
-    plan = dataclasses.replace(plan, trajectory=PiecewisePolynomial(grasp.q.reshape(-1, 1)),
-                               t0=0.0)
+    assert not _reaches(rig, supervisor, [*p_grasp[:2], _full_lift_top(rig)], grasp.q)
+    plan = dataclasses.replace(supervisor._plan(context),
+                               trajectory=PiecewisePolynomial(grasp.q.reshape(-1, 1)), t0=0.0)
     lift = supervisor._plan_lift(context, plan, 0.0)
     assert lift is not None
     p_end = _tip(rig, lift.value(lift.end_time()).ravel())
     np.testing.assert_allclose(p_end[:2], p_grasp[:2], atol=2e-3)  # Straight up.
-    assert 0.02 < p_end[2] - p_grasp[2] < config.lift_height_m
+    return p_end, grasp.q, supervisor
+
+
+def _full_lift_top(rig) -> float:
+    scenario, _ = rig
+    return bin_region(scenario.bin).point_above_centre(0.0)[2] + scenario.planner.carry_clearance_m
+
+
+def _reaches(rig, supervisor, p_W, q_seed) -> bool:
+    return supervisor._ik.solve(supervisor._planning_context, p_WS=p_W, z_W=[0, 0, -1],
+                                q_seed=q_seed).success
+
+
+def test_a_tall_object_grasped_at_the_edge_of_reach_lifts_as_high_as_the_arm_reaches(rig):
+    scenario, _ = rig
+    # The top of a standing object 15 cm tall at the far side of the tote.
+    p_grasp = np.array([0.40, 0.0, 0.16])
+    p_end, q_grasp, supervisor = _lift_at_the_edge_of_reach(rig, p_grasp)
+    assert 0.02 < p_end[2] - p_grasp[2] < scenario.planner.lift_height_m
     # As high as the arm reaches with the cup down (to the search's centimetre): the
     # carry starts as far above the rim as it can.
     highest = p_grasp[2]
-    for z in np.arange(p_grasp[2], full_top, 0.002):
-        if not ik.solve(planning, p_WS=[*p_grasp[:2], z], z_W=[0, 0, -1], q_seed=grasp.q).success:
+    for z in np.arange(p_grasp[2], _full_lift_top(rig), 0.002):
+        if not _reaches(rig, supervisor, [*p_grasp[:2], z], q_grasp):
             break
         highest = z
     assert p_end[2] > highest - 0.012
 
 
 def test_where_the_full_lift_is_out_of_reach_the_lift_is_longer_than_the_lift_height(rig):
-    scenario, station = rig
-    supervisor, context = _make(rig)
-    supervisor.body_poses_input_port().FixValue(context, _poses(rig, [[2, 2, 0.5],
-                                                                      [2.2, 2, 0.5]]))
+    scenario, _ = rig
     # A box top 7 cm above the floor at the tote's far corner: the full lift (to
-    # carry_clearance_m over the rim) is out of reach, a lift of lift_height_m is not,
-    # and the arm reaches higher than that.
+    # carry_clearance_m over the rim) is out of reach, one of lift_height_m + 4 cm is not.
     p_grasp = np.array([0.38, 0.11, 0.07])
-    ik, planning = supervisor._ik, supervisor._planning_context
-    grasp = ik.solve(planning, p_WS=p_grasp, z_W=[0, 0, -1], q_seed=scenario.robot.home_positions)
-    assert grasp.success
-    config = scenario.planner
-    full_top = bin_region(scenario.bin).point_above_centre(0.0)[2] + config.carry_clearance_m
-    assert not ik.solve(planning, p_WS=[*p_grasp[:2], full_top], z_W=[0, 0, -1],
-                        q_seed=grasp.q).success
-    assert ik.solve(planning, p_WS=p_grasp + [0, 0, config.lift_height_m + 0.04],
-                    z_W=[0, 0, -1], q_seed=grasp.q).success
-    plan = dataclasses.replace(supervisor._plan(context),
-                               trajectory=PiecewisePolynomial(grasp.q.reshape(-1, 1)), t0=0.0)
-    lift = supervisor._plan_lift(context, plan, 0.0)
-    p_end = _tip(rig, lift.value(lift.end_time()).ravel())
-    np.testing.assert_allclose(p_end[:2], p_grasp[:2], atol=2e-3)
-    assert p_end[2] - p_grasp[2] > config.lift_height_m + 0.03
+    lift_height = scenario.planner.lift_height_m
+    p_end, q_grasp, supervisor = _lift_at_the_edge_of_reach(rig, p_grasp)
+    assert _reaches(rig, supervisor, p_grasp + [0, 0, lift_height + 0.04], q_grasp)
+    assert p_end[2] - p_grasp[2] > lift_height + 0.03
 
 
 def test_unreachable_candidate_is_reported(rig):

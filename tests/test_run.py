@@ -35,7 +35,7 @@ def test_run_writes_replay_summary_and_images(short_run):
     assert summary["sim_time_s"] == pytest.approx(2.2)
     assert len(summary["objects"]) == 10
     # Nothing picked yet: the oracle still offers exposed faces, and only on objects in
-    # the tote with a sealable face (a covered one is sealable but not offered).
+    # the tote with a sealable face (one whose approach is blocked is not offered).
     offered = [o for o in summary["objects"] if o["offered_at_end"]]
     assert 0 < len(offered) <= sum(o["sealable_at_start"] for o in summary["objects"])
     assert all(o["location"] == "tote" and o["sealable_at_start"] for o in offered)
@@ -256,4 +256,5 @@ def test_a_diverging_task_phase_writes_the_run_so_far_and_exits_3(
     assert 0.3 <= summary["diverged_at_s"] < 0.5
     (cylinder,) = summary["objects"]
     assert cylinder["location"] == "elsewhere" and cylinder["p_WO"] is None
+    assert cylinder["offered_at_end"] is False  # No poses to judge by.
     assert (out / "camera_rgb.png").is_file()

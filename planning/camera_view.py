@@ -17,7 +17,17 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.geometry import Box, Capsule, ColorRenderCamera, Cylinder, Ellipsoid, Shape, Sphere
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    ColorRenderCamera,
+    Convex,
+    Cylinder,
+    Ellipsoid,
+    Mesh,
+    Shape,
+    Sphere,
+)
 from pydrake.math import RigidTransform
 
 
@@ -95,10 +105,12 @@ def box_corners(X_WG: RigidTransform, half_extents: np.ndarray) -> np.ndarray:
 def bounding_half_extents(shape: Shape, *, unknown_radius_m: float = 0.1) -> np.ndarray:
     """Half extents of a box about the shape's origin, along its axes, that holds it.
 
-    Shapes without a closed form here (meshes) get a cube of ``unknown_radius_m``
-    (0.1 m, the size of a WidowX link); a caller that needs better should pass
-    its own boxes.
+    Meshes and convex meshes are bounded by their convex hull's vertices. Shapes
+    without a bound here get a cube of ``unknown_radius_m`` (0.1 m, the size of a
+    WidowX link); a caller that needs better should pass its own boxes.
     """
+    if (vertices := hull_vertices(shape)) is not None:
+        return np.max(np.abs(vertices), axis=0)
     if isinstance(shape, Box):
         return 0.5 * np.asarray(shape.size(), dtype=float)
     if isinstance(shape, Cylinder):
@@ -113,10 +125,12 @@ def bounding_half_extents(shape: Shape, *, unknown_radius_m: float = 0.1) -> np.
 def bounding_radius(shape: Shape, *, unknown_radius_m: float = 0.1) -> float:
     """The radius of a sphere about the shape's origin that holds the shape.
 
-    Shapes without a closed form here (meshes) get ``unknown_radius_m`` (0.1 m,
-    the size of a WidowX link); a caller that needs better should pass its own
-    spheres.
+    Meshes and convex meshes are bounded by their convex hull's vertices. Shapes
+    without a bound here get ``unknown_radius_m`` (0.1 m, the size of a WidowX link);
+    a caller that needs better should pass its own spheres.
     """
+    if (vertices := hull_vertices(shape)) is not None:
+        return float(np.max(np.linalg.norm(vertices, axis=1)))
     if isinstance(shape, Sphere):
         return shape.radius()
     if isinstance(shape, Box):
@@ -128,3 +142,25 @@ def bounding_radius(shape: Shape, *, unknown_radius_m: float = 0.1) -> float:
     if isinstance(shape, Ellipsoid):
         return max(shape.a(), shape.b(), shape.c())
     return unknown_radius_m
+
+
+def hull_vertices(shape: Shape) -> np.ndarray | None:
+    """The vertices (rows, in the shape's frame, scaled) of a mesh's or convex mesh's
+    convex hull; None for other shapes, or where the hull cannot be computed."""
+    if not isinstance(shape, Mesh | Convex):
+        return None
+    try:
+        hull = shape.GetConvexHull()
+    except RuntimeError:  # A file Drake cannot read or a degenerate mesh.
+        return None
+    vertices = np.array([hull.vertex(i) for i in range(hull.num_vertices())], dtype=float)
+    return vertices if len(vertices) else None
+
+
+def body_boxes(plant, inspector, body) -> list[tuple[RigidTransform, np.ndarray]]:
+    """Bounding boxes (pose in the body frame, half extents) of a body's visual and
+    collision geometries, in geometry id order; ``inspector`` is the scene graph's."""
+    ids = (set(plant.GetVisualGeometriesForBody(body))
+           | set(plant.GetCollisionGeometriesForBody(body)))
+    return [(inspector.GetPoseInFrame(g), bounding_half_extents(inspector.GetShape(g)))
+            for g in sorted(ids, key=lambda g: g.get_value())]

@@ -32,7 +32,7 @@ lowest pile (:meth:`PickAndPlaceSupervisor._next_drop_spot`).
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +44,7 @@ from pydrake.systems.framework import Context, LeafSystem, State
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
 from perception.candidates import SuctionCandidate
-from planning.camera_view import CameraView, bounding_half_extents, box_corners
+from planning.camera_view import CameraView, body_boxes, box_corners
 from planning.ik import IkOptions, SuctionIk
 from planning.regions import BinRegion
 from planning.trajectory import (
@@ -125,6 +125,22 @@ def _tilt_deg(z_W: np.ndarray) -> float:
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """The angle between two unit vectors (deg)."""
     return math.degrees(math.acos(min(max(float(np.asarray(a) @ np.asarray(b)), -1.0), 1.0)))
+
+
+def lengthened_line(line: Callable[[float], PiecewisePolynomial | None],
+                    path: PiecewisePolynomial, *, short_m: float, long_m: float,
+                    tolerance_m: float = _LIFT_SEARCH_M) -> tuple[PiecewisePolynomial, float]:
+    """The longest straight line that works, and its length: ``path`` is ``line(short_m)``,
+    which works, and ``line(long_m)`` does not; bisection between them, to tolerance_m.
+    ``line(length)`` returns the path of that length or None where it fails."""
+    while long_m - short_m > tolerance_m:
+        middle = 0.5 * (short_m + long_m)
+        longer = line(middle)
+        if longer is None:
+            long_m = middle
+        else:
+            short_m, path = middle, longer
+    return path, short_m
 
 
 @dataclass
@@ -762,10 +778,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         """Bounding boxes (pose in the body frame, half extents) of a body's geometries."""
         inspector = self._plant.get_geometry_query_input_port().Eval(
             self._planning_context).inspector()
-        ids = (set(self._plant.GetVisualGeometriesForBody(body))
-               | set(self._plant.GetCollisionGeometriesForBody(body)))
-        return [(inspector.GetPoseInFrame(g), bounding_half_extents(inspector.GetShape(g)))
-                for g in sorted(ids, key=lambda g: g.get_value())]
+        return body_boxes(self._plant, inspector, body)
 
     def _prepare_next(self, context: Context, plan: _Plan, t: float) -> _Plan:
         """Captures and plans the next pick from the drop pose, while carrying.
@@ -1078,17 +1091,9 @@ class PickAndPlaceSupervisor(LeafSystem):
                 if length >= full - 1e-9:
                     continue  # The full lift was this one already.
                 lift = line(direction, length, z_end)
-                if lift is None:
-                    continue
-                short, long = length, full
-                while long - short > _LIFT_SEARCH_M:
-                    middle = 0.5 * (short + long)
-                    longer = line(direction, middle, z_end)
-                    if longer is None:
-                        long = middle
-                    else:
-                        short, lift = middle, longer
-                return lift
+                if lift is not None:
+                    return lengthened_line(lambda m, d=direction, z=z_end: line(d, m, z), lift,
+                                           short_m=length, long_m=full)[0]
         return None
 
     def _plan_carry(self, context: Context, q_lifted: np.ndarray, *,

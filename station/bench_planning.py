@@ -4,7 +4,9 @@
 
 Prints Markdown: IK solve times over random tote points (vertical approach, the
 clutter parked out of the way), then the planning time of a full pick of every
-settled object from above (pre-grasp IK, grasp IK, descend line, lift path, and,
+settled object the oracle offers a face on, at its best face, from above (any object
+family; pre-grasp IK, grasp IK, descend line, lift path (where the full lift is out of
+reach, the highest the arm reaches, as the supervisor's), and,
 as the supervisor does, the lift flowing into the carry, checked for collisions
 with the held object on the cup and timed as one move, or where that fails the
 lift line, then the carry move and its check), the motion time of lift and carry
@@ -27,11 +29,12 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import RigidBody
+from pydrake.multibody.tree import BodyIndex, RigidBody
 from pydrake.systems.framework import Context
 
-from planning.camera_view import box_corners
+from planning.camera_view import body_boxes, box_corners
 from planning.ik import SuctionIk
+from planning.pick_and_place import lengthened_line
 from planning.trajectory import (
     Attached,
     JointLimits,
@@ -45,16 +48,16 @@ from planning.trajectory import (
     plan_straight_path,
     retime_path,
 )
+from station.bins import bin_region
 from station.build import TIP_FRAME, build_station, home_desired_state
 from station.errors import ScenarioError
+from station.oracle import OracleCandidates
 from station.scenario import load_scenario
 
 DOWN = np.array([0.0, 0.0, -1.0])
 STANDOFF_M = 0.06
 LIFT_M = 0.08  # at least; up to CARRY_CLEARANCE_M above the tote's rim, as the supervisor
 CARRY_CLEARANCE_M = 0.16  # planner.carry_clearance_m's default
-# Objects whose axis is within this of vertical are picked on their end face.
-_END_FACE_TILT_DEG = 30.0
 _WALL_MARGIN_M = 0.025
 # The supervisor's lift flows into the carry once the held object is this far above
 # the rim and the other objects (planning.pick_and_place._BLEND_CLEARANCE_M), joining
@@ -94,25 +97,21 @@ def tote_points(count: int, *, centre: np.ndarray, half: np.ndarray, floor_z: fl
                             rng.uniform(floor_z + 0.01, floor_z + 0.08, count)])
 
 
-def top_point(X_WO: RigidTransform, *, radius: float, length: float) -> np.ndarray:
-    """The highest point of a cylinder's end face (if nearly upright) or of its side."""
-    z_O = X_WO.rotation().matrix()[:, 2]
-    p_WO = X_WO.translation()
-    if abs(z_O[2]) >= math.cos(math.radians(_END_FACE_TILT_DEG)):
-        return p_WO + math.copysign(length / 2, z_O[2]) * z_O
-    up = np.array([0.0, 0.0, 1.0]) - z_O[2] * z_O
-    return p_WO + radius * up / np.linalg.norm(up)
+def top_of(X_WB: RigidTransform, boxes: list[tuple[RigidTransform, np.ndarray]]) -> float:
+    """The highest corner (world z) of a body's bounding boxes at pose X_WB."""
+    return max(float(np.max(box_corners(X_WB @ X_BG, half)[:, 2])) for X_BG, half in boxes)
 
 
 def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
               robot, target: RigidBody, p_WS: np.ndarray, q_now: np.ndarray,
               q_drop: np.ndarray, limits: JointLimits, rim_z: float = -math.inf,
-              target_half: np.ndarray | None = None, clutter_top_z: float = -math.inf
+              target_boxes: list | None = None, clutter_top_z: float = -math.inf
               ) -> PickTiming:
     """Times each step of planning one vertical pick of target at p_WS; the lift rises
-    LIFT_M, or until the tip is CARRY_CLEARANCE_M above rim_z, as the supervisor's, and
-    flows into the carry once the target (a box of half extents ``target_half`` about
-    its origin) is BLEND_CLEARANCE_M above rim_z and ``clutter_top_z``."""
+    until the tip is CARRY_CLEARANCE_M above rim_z, at least LIFT_M (where the arm cannot
+    reach that high, as high as it reaches, as the supervisor's), and flows into the carry
+    once the target (its bounding boxes, ``target_boxes``) is BLEND_CLEARANCE_M above
+    rim_z and ``clutter_top_z``."""
     start = time.perf_counter()
     lift_m = max(LIFT_M, rim_z + CARRY_CLEARANCE_M - float(p_WS[2]))
     ignore = (target,)
@@ -135,13 +134,17 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
         return timing
     step = time.perf_counter()
     q_grasped = descend.value(descend.end_time()).ravel()
-    for rise in dict.fromkeys((lift_m, LIFT_M)):  # The shorter lift if the arm can no more.
-        lift_path = plan_straight_path(ik, plant_context, p_start_W=p_WS,
-                                       p_end_W=p_WS - rise * DOWN, z_W=DOWN,
-                                       q_start=q_grasped, limits=limits, ignore_bodies=ignore)
+    def lift_line(rise: float):
+        return plan_straight_path(ik, plant_context, p_start_W=p_WS,
+                                  p_end_W=p_WS - rise * DOWN, z_W=DOWN,
+                                  q_start=q_grasped, limits=limits, ignore_bodies=ignore)
+
+    lift_path = lift_line(lift_m)
+    if lift_path is None and lift_m > LIFT_M:  # As high as the arm reaches, if it can LIFT_M.
+        lift_path = lift_line(LIFT_M)
         if lift_path is not None:
-            lift_m = rise
-            break
+            lift_path, lift_m = lengthened_line(lift_line, lift_path, short_m=LIFT_M,
+                                                long_m=lift_m)
     timing.lift = time.perf_counter() - step
     if lift_path is None:
         timing.total = time.perf_counter() - start
@@ -151,7 +154,7 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
     held = _held(ik, plant, plant_context, target=target, q_grasped=q_grasped)
     blended = None
     s_clear = _clear_knot(ik, plant, plant_context, lift_path, held=held,
-                          half=target_half, top_z=max(rim_z, clutter_top_z))
+                          boxes=target_boxes, top_z=max(rim_z, clutter_top_z))
     if s_clear is not None:
         blended = plan_path_into_line(plant, plant_context, lift_path, s_clear, q_drop,
                                       robot=robot, limits=limits, attached=held,
@@ -213,11 +216,11 @@ def plan_pick(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context, *,
 
 
 def _clear_knot(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context,
-                lift_path, *, held: list[Attached], half: np.ndarray | None,
+                lift_path, *, held: list[Attached], boxes: list | None,
                 top_z: float) -> float | None:
     """The first knot of the lift path from which on the tip and the held object's box
     stay BLEND_CLEARANCE_M above top_z (as the supervisor's), or None."""
-    if half is None or not math.isfinite(top_z):
+    if not boxes or not math.isfinite(top_z):
         return None
     q_saved = plant.GetPositions(plant_context, ik.robot).copy()
     clear = None
@@ -226,7 +229,8 @@ def _clear_knot(ik: SuctionIk, plant: MultibodyPlant, plant_context: Context,
             plant.SetPositions(plant_context, ik.robot, lift_path.value(s).ravel())
             X_WT = ik.tip_frame.CalcPoseInWorld(plant_context)
             lowest = min(X_WT.translation()[2],
-                         float(np.min(box_corners(X_WT @ held[0].X_FB, half)[:, 2])))
+                         min(float(np.min(box_corners(X_WT @ held[0].X_FB @ X_BG, half)[:, 2]))
+                             for X_BG, half in boxes))
             if lowest < top_z + BLEND_CLEARANCE_M:
                 break
             clear = float(s)
@@ -271,6 +275,16 @@ def _higher_carry(ik: SuctionIk, plant_context: Context, q_lifted: np.ndarray,
     return plan_smooth_move(q_lifted, q_drop, limits=limits, via=[higher.q]).trajectory
 
 
+def pick_points(station, station_context: Context, scenario) -> dict[int, np.ndarray]:
+    """The best face (point p_WS) of each object the oracle offers for a vertical
+    approach in this station context, by body index."""
+    query = station.GetOutputPort("query_object").Eval(station_context)
+    poses = station.GetOutputPort("plant.body_poses").Eval(station_context)
+    oracle = OracleCandidates(station.plant(), bodies=station.handles.object_bodies,
+                              suction=scenario.suction, region=bin_region(scenario.bin))
+    return {body: found[0].p_W for body, found in oracle.candidates_by_body(query, poses).items()}
+
+
 def _ms(values: list[float]) -> str:
     return f"{1e3 * float(np.median(values)):.1f}" if values else "-"
 
@@ -307,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     limits = JointLimits()
 
     # 1. IK over tote points with the clutter parked far away.
-    for i, body in enumerate(handles.cylinder_bodies):
+    for i, body in enumerate(handles.object_bodies):
         plant.SetFreeBodyPose(plant_context, body, RigidTransform([2.0 + 0.3 * i, 2.0, 0.5]))
     X_WB = scenario.bin.pose.GetDeterministicValue()
     floor_z = X_WB.translation()[2] + scenario.bin.floor_thickness
@@ -318,9 +332,10 @@ def main(argv: list[str] | None = None) -> int:
     times = [s.solve_time_s for s in solutions]
     solved = sum(s.success for s in solutions)
 
-    # 2. Whole picks of every object, in the settled clutter.
+    # 2. Whole picks of every object the oracle offers a face on, in the settled clutter.
     plant.SetPositions(plant_context, settled)
     plant.SetPositions(plant_context, handles.robot, home_q)
+    offered = pick_points(station, planning, scenario)
     X_WD = scenario.drop_bin.pose.GetDeterministicValue()
     p_drop = X_WD.translation() + [0.0, 0.0, scenario.drop_bin.floor_thickness
                                    + scenario.drop_bin.wall_height + 0.10]
@@ -329,19 +344,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"the drop pose above {np.round(p_drop, 3)} has no IK solution", file=sys.stderr)
         return 1
     rim_z = floor_z + scenario.bin.wall_height
-    halves = {int(b.index()): np.array([spec.radius, spec.radius, spec.length / 2])
-              for b, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True)}
-    tops = {int(b.index()): float(np.max(box_corners(
-        plant.EvalBodyPoseInWorld(plant_context, b), halves[int(b.index())])[:, 2]))
-        for b in handles.cylinder_bodies}
+    inspector = plant.get_geometry_query_input_port().Eval(plant_context).inspector()
+    boxes = {int(b.index()): body_boxes(plant, inspector, b) for b in handles.object_bodies}
+    tops = {i: top_of(plant.EvalBodyPoseInWorld(plant_context, plant.get_body(BodyIndex(i))),
+                      b) for i, b in boxes.items()}
     picks = []
-    for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
-        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
-        p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
+    for body in handles.object_bodies:
+        if int(body.index()) not in offered:
+            continue
+        p_WS = offered[int(body.index())]
         others = [z for i, z in tops.items() if i != int(body.index())]
         picks.append(plan_pick(ik, plant, plant_context, robot=handles.robot, target=body,
                                p_WS=p_WS, q_now=home_q, q_drop=drop.q, limits=limits,
-                               rim_z=rim_z, target_half=halves[int(body.index())],
+                               rim_z=rim_z, target_boxes=boxes[int(body.index())],
                                clutter_top_z=max(others, default=-math.inf)))
     planned = [p for p in picks if p.success]
 
@@ -351,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| tote points solved (vertical approach) | {solved} / {len(points)} |")
     print(f"| IK solve time, median | {_ms(times)} ms |")
     print(f"| IK solve time, 95th percentile | {1e3 * np.percentile(times, 95):.1f} ms |")
-    print(f"| picks planned (top of each settled object) | {len(planned)} / {len(picks)} |")
+    print(f"| picks planned (the best face of each object the oracle offers, of "
+          f"{len(handles.object_bodies)}) | {len(planned)} / {len(picks)} |")
     print(f"| pick planning time, median | {_ms([p.total for p in planned])} ms |")
     print(f"| pick planning time, max | "
           f"{1e3 * max((p.total for p in planned), default=math.nan):.1f} ms |")
@@ -396,9 +412,10 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|")
     returns = {"stopping at the waypoint": [], "one smooth Toppra move": [],
                "KinematicTrajectoryOptimization": []}
-    for body, spec in zip(handles.cylinder_bodies, handles.cylinders, strict=True):
-        X_WO = plant.EvalBodyPoseInWorld(plant_context, body)
-        p_WS = top_point(X_WO, radius=spec.radius, length=spec.length)
+    for body in handles.object_bodies:
+        if int(body.index()) not in offered:
+            continue
+        p_WS = offered[int(body.index())]
         pre = ik.solve(plant_context, p_WS=p_WS, z_W=DOWN, standoff_m=STANDOFF_M,
                        q_seed=drop.q, ignore_bodies=(body,))
         high = ik.solve(plant_context, p_WS=np.array([p_WS[0], p_WS[1], p_drop[2]]), z_W=DOWN,

@@ -191,8 +191,18 @@ class OracleCandidates(LeafSystem):
         """The objects the oracle offers a candidate on now: a sealable face inside the
         region, exposed, with a clear approach corridor (what a perfect detector could
         still pick; a face under another object is sealable but not offered)."""
-        return {body_index for body_index, geometries in self._items
-                if self._object_candidates(query, poses[body_index], body_index, geometries)}
+        return set(self.candidates_by_body(query, poses))
+
+    def candidates_by_body(self, query: QueryObject, poses: list[RigidTransform]
+                           ) -> dict[int, list[SuctionCandidate]]:
+        """The candidates offered now on each object (body index), best first; objects
+        with none are left out."""
+        offered = {}
+        for body_index, geometries in self._items:
+            found = self._object_candidates(query, poses[body_index], body_index, geometries)
+            if found:
+                offered[body_index] = found
+        return offered
 
     def _allowed_tilt_deg(self) -> float:
         if self._max_tilt_deg is None:

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from pydrake.geometry import Box, Cylinder, Sphere
+from pydrake.geometry import Box, Convex, Cylinder, Mesh, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from planning.camera_view import (
@@ -73,3 +73,16 @@ def test_bounding_half_extents_hold_the_shape():
     (Sphere(0.02), 0.02), (Box(0.02, 0.04, 0.04), 0.03), (Cylinder(0.03, 0.08), 0.05)])
 def test_bounding_radius_holds_the_shape(shape, radius):
     assert bounding_radius(shape) == pytest.approx(radius)
+
+
+@pytest.mark.parametrize("shape_type", [Mesh, Convex])
+def test_a_mesh_is_bounded_by_its_hull_not_by_a_link_sized_cube(tmp_path, shape_type):
+    # A 2 x 4 x 6 cm box mesh off its origin by 1 cm in x, at a scale of 0.5.
+    path = tmp_path / "block.obj"
+    corners = [(x, y, z) for x in (0.0, 0.04) for y in (-0.04, 0.04) for z in (-0.06, 0.06)]
+    faces = ["1 2 4 3", "5 7 8 6", "1 5 6 2", "3 4 8 7", "1 3 7 5", "2 6 8 4"]
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners)
+                    + "".join(f"f {f}\n" for f in faces))
+    shape = shape_type(str(path), 0.5)
+    np.testing.assert_allclose(bounding_half_extents(shape), [0.02, 0.02, 0.03], atol=1e-9)
+    assert bounding_radius(shape) == pytest.approx(float(np.linalg.norm([0.02, 0.02, 0.03])))

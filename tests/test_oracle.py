@@ -98,6 +98,10 @@ def test_a_top_under_an_overhang_is_sealable_but_not_offered(scene):
     assert index[0] not in offered
     assert index[2] in offered  # Standing alone in the tote.
     assert index[3] not in offered  # Outside the tote.
+    by_body = oracle.candidates_by_body(query, body_poses)
+    assert set(by_body) == offered
+    for candidate in by_body[index[2]]:  # On the standing one's top face.
+        assert np.hypot(*(candidate.p_W[:2] - [0.22, 0.09])) < station.handles.cylinders[2].radius
 
 
 def test_tilted_cylinder_gives_nothing_for_a_vertical_approach(scene):

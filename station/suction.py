@@ -24,17 +24,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
-    Box,
-    Capsule,
     Convex,
-    Cylinder,
-    Ellipsoid,
     GeometryId,
     Mesh,
     QueryObject,
     SceneGraph,
     Shape,
-    Sphere,
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce, SpatialVelocity
@@ -49,6 +44,7 @@ from pydrake.systems.framework import (
     State,
 )
 
+from planning.camera_view import bounding_radius
 from station.checks import ConfigProblem, non_negative, positive
 
 # Sphere-tracing ray cast: a ray has hit when |φ| is below this (m).
@@ -971,20 +967,7 @@ def connect_suction_inputs(builder: DiagramBuilder, suction: "SuctionGripper",
 
 def _shape_radius(shape: Shape) -> float:
     """Radius of a sphere about the shape's origin that holds it (inf when unknown)."""
-    if isinstance(shape, Sphere):
-        return shape.radius()
-    if isinstance(shape, Cylinder):
-        return math.hypot(shape.radius(), 0.5 * shape.length())
-    if isinstance(shape, Box):
-        return 0.5 * float(np.linalg.norm(shape.size()))
-    if isinstance(shape, Capsule):
-        return shape.radius() + 0.5 * shape.length()
-    if isinstance(shape, Ellipsoid):
-        return max(shape.a(), shape.b(), shape.c())
-    if isinstance(shape, Convex | Mesh):
-        hull = shape.GetConvexHull()
-        return max(float(np.linalg.norm(hull.vertex(i))) for i in range(hull.num_vertices()))
-    return math.inf
+    return bounding_radius(shape, unknown_radius_m=math.inf)
 
 
 def _free_bodies(plant: MultibodyPlant) -> list[RigidBody]:

@@ -11,7 +11,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.trajectories import PiecewisePolynomial
 
 from perception.candidates import SuctionCandidate
-from planning.camera_view import CameraView
+from planning.camera_view import CameraView, hull_vertices
 from planning.pick_and_place import (
     _VENT_LEAD_S,
     PickAndPlaceSupervisor,
@@ -22,6 +22,7 @@ from planning.regions import BinRegion
 from planning.trajectory import first_collision, max_rates, plan_joint_move, retime_path
 from station.bins import bin_region
 from station.build import TIP_FRAME, build_station
+from station.objects import FamilyConfig
 from station.scenario import load_scenario
 from tests.conftest import CYLINDERS
 
@@ -321,14 +322,15 @@ def test_a_tilted_grip_is_turned_upright_before_the_carry(rig):
 
 
 def _sealed_on_the_cup(rig, *, config: PlannerConfig | None = None,
-                       top: SuctionCandidate | None = None):
-    """A tracked supervisor that descended onto the standing cylinder until the cup
-    touched its top face, and sealed there."""
+                       top: SuctionCandidate | None = None, scene=None):
+    """A tracked supervisor that descended onto the standing object 0 (``scene``, poses
+    and its top candidate; the standing cylinder by default) until the cup touched its
+    top face, and sealed there."""
     _, station = rig
     supervisor = _make_supervisor(rig, config=config)
     context = supervisor.CreateDefaultContext()
     _fix_inputs(supervisor, context)
-    poses, standing_top = _standing_scene(rig)
+    poses, standing_top = scene or _standing_scene(rig)
     top = top or standing_top
     supervisor.body_poses_input_port().FixValue(context, poses)
     supervisor.candidates_input_port().FixValue(context, [top])
@@ -409,6 +411,45 @@ def test_the_lift_flows_into_the_carry_once_the_object_is_clear_of_the_tote(rig)
     assert phases["seal"] >= supervisor._config.seal_wait_s - 1e-6
     assert phases["lift"] == pytest.approx(t_carry - lift_start, abs=1e-6)
     assert phases["carry"] == pytest.approx(t_release - t_carry, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def jar_rig():
+    """The cylinders station with two procedural jars (convex meshes) for its objects."""
+    scenario = load_scenario(CYLINDERS)
+    scenario.clutter.count = 2
+    scenario.clutter.families = [FamilyConfig(family="procedural", kinds=["jar"],
+                                              size_range=[0.05, 0.05])]
+    return scenario, build_station(scenario)
+
+
+def test_the_lift_of_a_mesh_flows_into_the_carry_as_a_primitive_does(jar_rig):
+    # A mesh is bounded by its hull. Boxed as a 20 cm cube (before), a jar's lift turned
+    # into the carry only near its end, if at all, and a neighbour's top read 7 cm high.
+    _, station = jar_rig
+    plant = station.plant()
+    inspector = station.GetSubsystemByName("scene_graph").model_inspector()
+    body = station.handles.object_bodies[0]
+    (geometry,) = plant.GetCollisionGeometriesForBody(body)
+    z = hull_vertices(inspector.GetShape(geometry))[:, 2] + inspector.GetPoseInFrame(
+        geometry).translation()[2]
+    context = plant.CreateDefaultContext()
+    plant.SetFreeBodyPose(context, body, RigidTransform([0.30, 0.0, FLOOR_Z - z.min()]))
+    plant.SetFreeBodyPose(context, station.handles.object_bodies[1],
+                          RigidTransform([2.0, 2.0, 0.5]))
+    top = SuctionCandidate(p_W=[0.30, 0.0, FLOOR_Z + z.max() - z.min()], n_W=[0, 0, 1],
+                           score=1.0)
+    scene = (plant.get_body_poses_output_port().Eval(context), top)
+    supervisor, context, _ = _sealed_on_the_cup(jar_rig, scene=scene)
+    _step_until(supervisor, context, {"lift"}, track=True)
+    plan = supervisor._plan(context)
+    assert plan.carry_at is not None and plan.attempt["lift_into_carry"] is True
+    # It turns into the carry once the jar's bottom is 2 cm over the rim (a knot or so
+    # later), not once a 20 cm cube about it would be.
+    _step_until(supervisor, context, {"carry"}, track=True)
+    tip_z = _tip(jar_rig, supervisor.desired_state_output_port().Eval(context)[:6])[2]
+    rim_z = FLOOR_Z + jar_rig[0].bin.wall_height
+    assert tip_z - (z.max() - z.min()) < rim_z + 0.02 + 0.02
 
 
 def test_a_tilted_grip_turns_upright_on_the_way_when_the_lift_flows_into_the_carry(rig):

@@ -770,7 +770,7 @@ class PickAndPlaceSupervisor(LeafSystem):
         if plan.target_body in self._objects and not plan.lost:
             X_WO = self._poses.Eval(context)[plan.target_body]
             corners.extend(box_corners(X_WO @ X_OG, half)
-                           for X_OG, half in self._body_boxes(self._objects[plan.target_body]))
+                           for X_OG, half in self._cached_boxes(self._objects[plan.target_body]))
         return bool(np.any(self._camera.boxes_in_view(np.asarray(corners),
                                                       margin=self._config.view_margin_m)))
 

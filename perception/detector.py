@@ -74,7 +74,10 @@ class SuctionPointDetector(LeafSystem):
     camera (a real cell's one-off capture), candidates are offered only where most of the
     cup's footprint stands off it (:mod:`perception.background`). With ``max_tilt_deg``,
     a face whose normal leans further than that from the world's z is not offered (the
-    station passes its planner's steepest approach).
+    station passes its planner's steepest approach). Candidates score at least
+    ``min_score``; with ``fallback_min_score``, a frame with none that high offers its
+    best from ``fallback_min_score`` up instead (the last objects of a tote, on which the
+    map is faint, rather than nothing).
 
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
@@ -95,7 +98,7 @@ class SuctionPointDetector(LeafSystem):
                  max_mm_per_pixel: float | None = MAX_MM_PER_PIXEL,
                  empty_depth_m: np.ndarray | None = None,
                  empty_tolerance_m: float = DEFAULT_TOLERANCE_M,
-                 max_tilt_deg: float | None = None):
+                 max_tilt_deg: float | None = None, fallback_min_score: float | None = None):
         super().__init__()
         if (K is None) == (intrinsics is None):
             raise ValueError("SuctionPointDetector needs exactly one of K or intrinsics")
@@ -119,6 +122,10 @@ class SuctionPointDetector(LeafSystem):
         self._top_k = int(top_k)
         self._nms_radius_m = float(nms_radius_m)
         self._min_score = float(min_score)
+        if fallback_min_score is not None and not 0 <= fallback_min_score <= min_score:
+            raise ValueError(f"expected fallback_min_score in [0, min_score ({min_score})] or "
+                             f"None, got {fallback_min_score}")
+        self._fallback_min_score = fallback_min_score
         self._seal_check = seal_check
         if max_tilt_deg is not None and not 0 <= max_tilt_deg <= 90:
             raise ValueError(f"expected max_tilt_deg in [0, 90] or None, got {max_tilt_deg}")
@@ -243,11 +250,17 @@ class SuctionPointDetector(LeafSystem):
         if self._empty is not None:
             keep_C = self._empty.compare(depth, K=self._K,
                                          cup_radius_m=self._cup_radius_m).offerable_C
-        candidates = tile_candidates(
-            maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
-            nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,
-            min_score=self._min_score, seal_check=self._seal_check, keep_C=keep_C,
-            max_tilt_deg=self._max_tilt_deg)
+        def candidates_from(min_score: float) -> list:
+            return tile_candidates(
+                maps, tiles, depth=depth, K=self._K, X_BC=X_WC, k=self._top_k,
+                nms_radius_m=self._nms_radius_m, cup_radius_m=self._cup_radius_m,
+                min_score=min_score, seal_check=self._seal_check, keep_C=keep_C,
+                max_tilt_deg=self._max_tilt_deg)
+
+        candidates = candidates_from(self._min_score)
+        if not candidates and self._fallback_min_score is not None \
+                and self._fallback_min_score < self._min_score:
+            candidates = candidates_from(self._fallback_min_score)
         value.set_value(DetectorResult(prob=maps[0], crop=tiles[0].crop, candidates=candidates,
                                        time_s=context.get_time(),
                                        rgb=np.array(rgb[:, :, :3]),

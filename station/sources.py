@@ -53,6 +53,11 @@ class DetectorConfig:
     # times, 0.3-0.5 5 of 10, 0.5-0.7 7 of 9), and 0.05 for the heuristic, whose score
     # ranks surfaces (flat, upward, high) rather than giving odds.
     min_score: float | None = None
+    # U-net only: a capture with no candidate scoring min_score offers its best scoring
+    # at least this instead (seal-checked as ever), so that the last objects of a tote, on
+    # which the map is faint, are tried rather than the episode ending with them; None:
+    # none below min_score.
+    fallback_min_score: float | None = None
     # Skip candidates whose cup footprint, seen in the depth image, is not a surface the
     # lip can seal on (an edge, a thin side, a gap, an obstruction, or a curve tighter
     # than suction.min_radius_of_curvature_factor cup radii).
@@ -115,6 +120,10 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
                             f"capture can hold apart), got {detector.top_k}")
     if detector.nms_radius_m < 0 or not 0 <= min_score_of(detector) <= 1:
         raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
+    if detector.fallback_min_score is not None \
+            and not 0 <= detector.fallback_min_score <= min_score_of(detector):
+        raise ConfigProblem("fallback_min_score", f"expected null or 0..min_score "
+                            f"({min_score_of(detector)}), got {detector.fallback_min_score}")
     if not detector.seal_tolerance_m > 0:
         raise ConfigProblem("seal_tolerance_m", f"expected > 0 (m), got "
                             f"{detector.seal_tolerance_m}")
@@ -245,7 +254,8 @@ def _add_unet(builder: DiagramBuilder, station, scenario) -> SuctionPointDetecto
         mode=scenario.detector.mode,
         capture_log_period_s=scenario.planner.update_period_s,
         precision=scenario.detector.precision,
-        max_mm_per_pixel=scenario.detector.max_mm_per_pixel or None))
+        max_mm_per_pixel=scenario.detector.max_mm_per_pixel or None,
+        fallback_min_score=scenario.detector.fallback_min_score))
     detector.set_name("suction_point_detector")
     builder.Connect(station.GetOutputPort("camera.rgb_image"), detector.color_image_input_port())
     builder.Connect(station.GetOutputPort("camera.depth_image"), detector.depth_image_input_port())

@@ -113,6 +113,29 @@ def test_candidates_are_on_the_disc_in_the_world_frame(weights):
     assert np.any(image.data[200:280, 280:360, :3] != rgb[200:280, 280:360])
 
 
+def test_a_frame_with_nothing_at_min_score_offers_its_best_from_the_fallback(weights):
+    rgb, depth, K, X_WC = _frame()
+    # The network peaks at sigmoid(8 x 0.45) = 0.97 on the disc: nothing reaches 0.99.
+    strict = _detector(weights, K, min_score=0.99)
+    context = strict.CreateDefaultContext()
+    _fix(strict, context, rgb, depth, X_WC)
+    assert strict.candidates_output_port().Eval(context) == []
+    fallback = _detector(weights, K, top_k=3, min_score=0.99, fallback_min_score=0.8)
+    context = fallback.CreateDefaultContext()
+    _fix(fallback, context, rgb, depth, X_WC)
+    candidates = fallback.candidates_output_port().Eval(context)
+    assert candidates and all(0.8 <= c.score < 0.99 for c in candidates)
+    for c in candidates:
+        _assert_on_disc(c)
+    # Where min_score is reached, the fallback adds nothing below it.
+    both = _detector(weights, K, top_k=5, min_score=0.8, fallback_min_score=0.0)
+    context = both.CreateDefaultContext()
+    _fix(both, context, rgb, depth, X_WC)
+    assert all(c.score >= 0.8 for c in both.candidates_output_port().Eval(context))
+    with pytest.raises(ValueError, match="fallback_min_score"):
+        _detector(weights, K, min_score=0.3, fallback_min_score=0.5)
+
+
 def test_faces_steeper_than_max_tilt_are_not_offered(weights):
     rgb, depth, K, X_WC = _frame()
     # The same frame in a world V turned 60 degrees about x through the disc's centre: the

@@ -75,9 +75,9 @@ class SuctionPointDetector(LeafSystem):
     cup's footprint stands off it (:mod:`perception.background`). With ``max_tilt_deg``,
     a face whose normal leans further than that from the world's z is not offered (the
     station passes its planner's steepest approach). Candidates score at least
-    ``min_score``; with ``fallback_min_score``, a frame with none that high offers its
-    best from ``fallback_min_score`` up instead (the last objects of a tote, on which the
-    map is faint, rather than nothing).
+    ``min_score``; with a lower ``fallback_min_score``, a frame with none that high
+    offers its best from ``fallback_min_score`` up instead (the last objects of a tote,
+    on which the map is faint, rather than nothing).
 
     Inference is a cache entry that depends only on the three input ports, so
     it runs once per new frame when an output is evaluated, never on time or
@@ -122,9 +122,9 @@ class SuctionPointDetector(LeafSystem):
         self._top_k = int(top_k)
         self._nms_radius_m = float(nms_radius_m)
         self._min_score = float(min_score)
-        if fallback_min_score is not None and not 0 <= fallback_min_score <= min_score:
-            raise ValueError(f"expected fallback_min_score in [0, min_score ({min_score})] or "
-                             f"None, got {fallback_min_score}")
+        if fallback_min_score is not None and not 0 <= fallback_min_score <= 1:
+            raise ValueError(f"expected fallback_min_score in [0, 1] or None, got "
+                             f"{fallback_min_score}")
         self._fallback_min_score = fallback_min_score
         self._seal_check = seal_check
         if max_tilt_deg is not None and not 0 <= max_tilt_deg <= 90:

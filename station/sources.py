@@ -54,9 +54,9 @@ class DetectorConfig:
     # ranks surfaces (flat, upward, high) rather than giving odds.
     min_score: float | None = None
     # U-net only: a capture with no candidate scoring min_score offers its best scoring
-    # at least this instead (seal-checked as ever), so that the last objects of a tote, on
-    # which the map is faint, are tried rather than the episode ending with them; None:
-    # none below min_score.
+    # at least this instead, where it is lower (seal-checked as ever), so that the last
+    # objects of a tote, on which the map is faint, are tried rather than the episode
+    # ending with them; None: none below min_score.
     fallback_min_score: float | None = None
     # Skip candidates whose cup footprint, seen in the depth image, is not a surface the
     # lip can seal on (an edge, a thin side, a gap, an obstruction, or a curve tighter
@@ -120,10 +120,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
                             f"capture can hold apart), got {detector.top_k}")
     if detector.nms_radius_m < 0 or not 0 <= min_score_of(detector) <= 1:
         raise ConfigProblem("min_score", "expected nms_radius_m >= 0 and min_score in 0..1")
-    if detector.fallback_min_score is not None \
-            and not 0 <= detector.fallback_min_score <= min_score_of(detector):
-        raise ConfigProblem("fallback_min_score", f"expected null or 0..min_score "
-                            f"({min_score_of(detector)}), got {detector.fallback_min_score}")
+    if detector.fallback_min_score is not None and not 0 <= detector.fallback_min_score <= 1:
+        raise ConfigProblem("fallback_min_score", f"expected null or 0..1, got "
+                            f"{detector.fallback_min_score}")
     if not detector.seal_tolerance_m > 0:
         raise ConfigProblem("seal_tolerance_m", f"expected > 0 (m), got "
                             f"{detector.seal_tolerance_m}")

@@ -132,8 +132,13 @@ def test_a_frame_with_nothing_at_min_score_offers_its_best_from_the_fallback(wei
     context = both.CreateDefaultContext()
     _fix(both, context, rgb, depth, X_WC)
     assert all(c.score >= 0.8 for c in both.candidates_output_port().Eval(context))
+    # A fallback above min_score is not used.
+    higher = _detector(weights, K, min_score=0.99, fallback_min_score=0.995)
+    context = higher.CreateDefaultContext()
+    _fix(higher, context, rgb, depth, X_WC)
+    assert higher.candidates_output_port().Eval(context) == []
     with pytest.raises(ValueError, match="fallback_min_score"):
-        _detector(weights, K, min_score=0.3, fallback_min_score=0.5)
+        _detector(weights, K, min_score=0.3, fallback_min_score=1.5)
 
 
 def test_faces_steeper_than_max_tilt_are_not_offered(weights):

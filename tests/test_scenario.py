@@ -232,8 +232,8 @@ def test_min_score_defaults_per_source_and_a_set_one_wins(write_scenario):
     assert "min_score" in message and "0..1" in message
 
 
-def test_a_fallback_min_score_above_min_score_is_refused(write_scenario):
+def test_a_fallback_min_score_out_of_0_to_1_is_refused(write_scenario):
     ok = load_scenario(write_scenario("detector:\n  fallback_min_score: 0.1\n"))
     assert ok.detector.fallback_min_score == 0.1
-    message = _error(write_scenario("detector:\n  fallback_min_score: 0.5\n", name="bad.yaml"))
-    assert "bad.yaml" in message and "fallback_min_score" in message and "0.3" in message
+    message = _error(write_scenario("detector:\n  fallback_min_score: 1.5\n", name="bad.yaml"))
+    assert "bad.yaml" in message and "fallback_min_score" in message and "0..1" in message

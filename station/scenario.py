@@ -12,6 +12,7 @@ naming the file, the key path and what was expected.
 import dataclasses
 import math
 import re
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -231,7 +232,7 @@ def _check_keys_and_types(raw: typing.Any, schema: typing.Any, *, key: str, path
         schema = _pick_tagged_alternative(schema, raw.tag)
         raw = raw.value
     origin = typing.get_origin(schema)
-    if origin is typing.Union:
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X] and X | None
         options = [a for a in typing.get_args(schema) if a is not type(None)]
         if raw is None and len(options) < len(typing.get_args(schema)):
             return

@@ -237,3 +237,13 @@ def test_a_fallback_min_score_out_of_0_to_1_is_refused(write_scenario):
     assert ok.detector.fallback_min_score == 0.1
     message = _error(write_scenario("detector:\n  fallback_min_score: 1.5\n", name="bad.yaml"))
     assert "bad.yaml" in message and "fallback_min_score" in message and "0..1" in message
+
+
+@pytest.mark.parametrize("key", ["min_score", "fallback_min_score"])
+def test_an_optional_number_of_the_wrong_type_names_its_key(write_scenario, key):
+    # X | None fields are checked as X is (they once fell through to Drake's loader,
+    # whose message named no key); null still loads as None.
+    message = _error(write_scenario(f"detector:\n  {key}: abc\n", name="bad.yaml"))
+    assert f"detector.{key}" in message and "expected a number" in message
+    assert getattr(load_scenario(write_scenario(f"detector:\n  {key}: null\n")).detector,
+                   key) is None

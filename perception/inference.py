@@ -40,6 +40,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from perception.ensemble import PROBABILITY_EPS, SuctionUNetEnsemble
 from perception.unet import SuctionUNet
 
 Precision = Literal["auto", "float32", "bfloat16"]
@@ -151,8 +152,39 @@ class InferenceModel:
                 f"precision={self.precision!r})")
 
 
-def prepare_for_inference(model: SuctionUNet, precision: str = "auto") -> InferenceModel:
-    """The fast path for ``model`` (left unchanged) at ``precision`` (auto/float32/bfloat16)."""
+class EnsembleInference:
+    """The fast path of a `SuctionUNetEnsemble`: each member's `InferenceModel`, their
+    probabilities averaged (float32)."""
+
+    def __init__(self, ensemble: SuctionUNetEnsemble, *, precision: str = "auto"):
+        self.members = [InferenceModel(m, precision=precision) for m in ensemble.members]
+        self.precision: str = self.members[0].precision
+        self.in_channels = ensemble.in_channels
+        self.width = ensemble.width
+
+    @property
+    def bf16(self) -> bool:
+        return self.precision == "bfloat16"
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean probabilities (N, 1, H/2, W/2) in 0..1, float32."""
+        return torch.stack([member(x) for member in self.members]).mean(dim=0)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The logits of the mean map, float32."""
+        return torch.logit(self(x), eps=PROBABILITY_EPS)
+
+    def __repr__(self) -> str:
+        return (f"EnsembleInference({len(self.members)} x in_channels={self.in_channels}, "
+                f"width={self.width:g}, precision={self.precision!r})")
+
+
+def prepare_for_inference(model: SuctionUNet | SuctionUNetEnsemble,
+                          precision: str = "auto") -> InferenceModel | EnsembleInference:
+    """The fast path for ``model`` (left unchanged) at ``precision`` (auto/float32/bfloat16);
+    for an ensemble, each member's."""
+    if isinstance(model, SuctionUNetEnsemble):
+        return EnsembleInference(model, precision=precision)
     return InferenceModel(model, precision=precision)
 
 

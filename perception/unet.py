@@ -225,7 +225,8 @@ def _first_line(error: BaseException) -> str:
 
 def load_weights(path: str | Path, *, mode: str | None = None,
                  device: str = "cpu") -> tuple[SuctionUNet, str, dict]:
-    """Loads a weights file: (model in eval mode, its input mode, its meta).
+    """Loads a weights file: (model in eval mode, its input mode, its meta). A file of
+    several networks (`perception.ensemble`) loads as a `SuctionUNetEnsemble`.
 
     Raises PerceptionError (a ValueError) with one line naming the file if it is
     missing, unreadable, not a weights dict, or does not match its mode, its
@@ -241,6 +242,20 @@ def load_weights(path: str | Path, *, mode: str | None = None,
     except Exception as error:  # noqa: BLE001 - torch raises many types for bad files
         raise PerceptionError(f"cannot read weights ({_first_line(error)}); expected a "
                               "torch.save file written by perception.train", path=where) from None
+    if isinstance(payload, dict) and "members" in payload:
+        from perception.ensemble import ensemble_from_payload  # it builds on this module
+
+        return ensemble_from_payload(payload, where=where, mode=mode, device=device)
+    return network_from_payload(payload, where=where, mode=mode, device=device)
+
+
+def network_from_payload(payload: object, *, where: str, mode: str | None = None,
+                         device: str = "cpu") -> tuple[SuctionUNet, str, dict]:
+    """One network from a loaded weights dict: (model in eval mode, its mode, its meta).
+
+    Raises PerceptionError naming ``where`` if the dict does not hold a SuctionUNet of
+    its stated mode and width, or its mode is not ``mode``.
+    """
     required = ("state_dict", "mode", "in_channels", "width")
     if not isinstance(payload, dict) or any(k not in payload for k in required):
         raise PerceptionError(f"expected a dict with keys {list(required)}", path=where)

@@ -20,7 +20,7 @@ def _card_commands(module: str) -> list[list[str]]:
 
 
 def test_the_recipe_makes_the_sets_the_model_card_lists():
-    runs = recipe.commands(Path("data"), part="all", workers=2, train=None, seed=0)
+    runs = recipe.commands(Path("data"), part="all", workers=2, train=None)
     made = {tuple(argv) for _, argv in runs}
     listed = [argv for argv in _card_commands("station.datagen.dataset") if "$f" not in argv]
     assert len(listed) >= 10
@@ -92,8 +92,32 @@ def test_run_outside_the_repository_is_one_line(monkeypatch, tmp_path, capsys):
 @pytest.mark.parametrize("args, says", [
     (["--workers", "0"], "--workers"),
     (["--part", "held-out", "--train", "w.pt"], "--train"),
+    (["--train", "w.pt", "--seed", "1", "1"], "--seed"),
 ])
 def test_bad_arguments_are_one_line(args, says, capsys):
     assert recipe.main([*args, "--dry-run"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and says in err and err.count("\n") == 1
+
+
+def test_several_seeds_train_members_then_write_their_ensemble(monkeypatch, tmp_path):
+    monkeypatch.chdir(REPO)
+    calls = []
+    monkeypatch.setattr(recipe, "_entry", lambda module: lambda argv: calls.append(
+        (module, argv)) or 0)
+    assert recipe.main(["--data", str(tmp_path), "--part", "train", "--train", "e.pt",
+                        "--seed", "0", "2"]) == 0
+    trained = [argv for module, argv in calls if module == "perception.train"]
+    members = [str(tmp_path / "members" / f"seed{s}.pt") for s in (0, 2)]
+    assert [a[a.index("--out") + 1] for a in trained] == members
+    assert [a[a.index("--seed") + 1] for a in trained] == ["0", "2"]
+    assert all("--resume" in a for a in trained)  # a rerun keeps the members made
+    assert calls[-1] == ("perception.ensemble", [*members, "--out", "e.pt"])
+    assert [m for m, _ in calls].count("station.datagen.dataset") == len(recipe.TRAINING_SETS)
+
+
+def test_one_seed_trains_the_weights_themselves():
+    runs = recipe.commands(Path("data"), part="train", workers=2, train="w.pt", seeds=(3,))
+    module, argv = runs[-1]
+    assert module == "perception.train" and argv[argv.index("--out") + 1] == "w.pt"
+    assert "--resume" not in argv

@@ -1,7 +1,8 @@
 """The shipped U-net's recipe as one resumable command: its datasets, held-out sets, training.
 
     python -m station.datagen.recipe [--data data] [--part train|held-out|all]
-        [--train perception/weights/rgbpoints.pt [--seed 0]] [--workers 2] [--dry-run]
+        [--train perception/weights/rgbpoints.pt [--seed 0 [1 2 ...]]] [--workers 2]
+        [--dry-run]
 
 Runs, in order, the ``station.datagen.dataset`` commands of the model card
 (``perception/weights/README.md``, "Data"): the eight training sets
@@ -9,8 +10,10 @@ Runs, in order, the ``station.datagen.dataset`` commands of the model card
 from (``--part held-out``: the six one-family household sets, the widget set
 and ``dr_mesh_parts``). Each set is resumable (scene i depends only on the seed
 and i), so an interrupted recipe is rerun as it was. With ``--train OUT``, the
-card's training command follows on the training sets (``--seed`` its seed:
-the shipped weights are seed 0). ``--dry-run`` prints the commands only.
+card's training command follows on the training sets (``--seed`` its seed).
+With several seeds, each is trained to ``DATA/members/seedN.pt`` and OUT is
+their ensemble (``perception.ensemble``): the shipped weights are seeds 0, 1
+and 2. ``--dry-run`` prints the commands only.
 
 Generating with the current code gives the card's labels directly; its relabel
 steps are for sets made before the label fixes and are not part of the recipe.
@@ -85,13 +88,26 @@ def train_argv(data: Path, out: str, *, seed: int, workers: int) -> list[str]:
             "--out", out, "--seed", str(seed), "--workers", str(workers)]
 
 
+def member_path(data: Path, seed: int) -> Path:
+    """Where an ensemble's member of this seed is trained."""
+    return data / "members" / f"seed{seed}.pt"
+
+
 def commands(data: Path, *, part: str, workers: int, train: str | None,
-             seed: int) -> list[tuple[str, list[str]]]:
+             seeds: tuple[int, ...] = (0,)) -> list[tuple[str, list[str]]]:
     """(module, argv) of every command the recipe runs, in order."""
     runs = [("station.datagen.dataset", step.argv(data, workers)) for step in steps_of(part)]
-    if train is not None:
-        runs.append(("perception.train", train_argv(data, train, seed=seed, workers=workers)))
-    return runs
+    if train is None:
+        return runs
+    if len(seeds) == 1:
+        return runs + [("perception.train", train_argv(data, train, seed=seeds[0],
+                                                       workers=workers))]
+    members = [str(member_path(data, seed)) for seed in seeds]
+    # --resume: a rerun keeps the members already trained (and continues a cut one).
+    runs += [("perception.train", [*train_argv(data, member, seed=seed, workers=workers),
+                                   "--resume"])
+             for seed, member in zip(seeds, members, strict=True)]
+    return runs + [("perception.ensemble", [*members, "--out", train])]
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -103,7 +119,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="the training sets, the held-out sets, or both")
     parser.add_argument("--train", default=None, metavar="OUT.pt",
                         help="then train on the training sets and write these weights")
-    parser.add_argument("--seed", type=int, default=0, help="the training seed")
+    parser.add_argument("--seed", type=int, nargs="+", default=[0],
+                        help="the training seed; several: an ensemble of one network each")
     parser.add_argument("--workers", type=int, default=2, help="processes per command")
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     return parser.parse_args(argv)
@@ -118,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.train is not None and args.part == "held-out":
         raise UserError("expected --part train or all with --train (it trains on the "
                         "training sets)", key="--train")
+    if len(set(args.seed)) != len(args.seed):
+        raise UserError(f"expected distinct seeds, got {args.seed}", key="--seed")
     runs = commands(Path(args.data), part=args.part, workers=args.workers, train=args.train,
-                    seed=args.seed)
+                    seeds=tuple(args.seed))
     missing = sorted({s.scenario for s in steps_of(args.part) if not Path(s.scenario).is_file()})
     if missing and not args.dry_run:
         raise UserError(f"expected to run from the repository root (the recipe's scenarios are "
@@ -145,6 +164,9 @@ def _entry(module: str):
     if module == "perception.train":
         from perception.train import main as train_main
         return train_main
+    if module == "perception.ensemble":
+        from perception.ensemble import main as ensemble_main
+        return ensemble_main
     from station.datagen.dataset import main as dataset_main
     return dataset_main
 

@@ -15,7 +15,9 @@ from perception.bench_detector import (
     make_synthetic_scene,
 )
 from perception.encoding import MODES, encode, encode_mask
+from perception.ensemble import SuctionUNetEnsemble
 from perception.inference import (
+    EnsembleInference,
     InferenceModel,
     bf16_supported,
     fold_batch_norm,
@@ -29,9 +31,26 @@ needs_bf16 = pytest.mark.skipif(not bf16_supported(), reason="CPU has no bf16 su
 
 
 @pytest.fixture(scope="module")
-def shipped() -> SuctionUNet:
-    model, mode, _ = load_weights(WEIGHTS, mode="rgbpoints")
+def shipped_file():
+    """The shipped weights as the station loads them: a seed ensemble."""
+    model, _, _ = load_weights(WEIGHTS, mode="rgbpoints")
     return model
+
+
+@pytest.fixture(scope="module")
+def shipped(shipped_file) -> SuctionUNet:
+    """One trained network: the shipped ensemble's first member."""
+    return shipped_file.members[0]
+
+
+def test_the_shipped_ensemble_runs_as_the_mean_of_its_fast_members(shipped_file, scenes):
+    assert isinstance(shipped_file, SuctionUNetEnsemble) and len(shipped_file.members) == 3
+    x = _encoded(scenes[:4])
+    fast = prepare_for_inference(shipped_file, precision="float32")
+    assert isinstance(fast, EnsembleInference)
+    torch.testing.assert_close(fast(x), _eager(shipped_file, x), rtol=1e-4, atol=2e-5)
+    members = torch.stack([_eager(m, x) for m in shipped_file.members])
+    assert (members.amax(0) - members.amin(0)).max() > 1e-3  # the members differ
 
 
 @pytest.fixture(scope="module")

@@ -37,15 +37,21 @@ def test_the_recipe_makes_the_sets_the_model_card_lists():
 
 def test_the_recipe_trains_as_the_model_card_does():
     (card,) = [argv for argv in _card_commands("perception.train")
-               if "perception/weights/rgbpoints.pt" in argv]
-    ours = recipe.train_argv(Path("data"), "perception/weights/rgbpoints.pt", seed=0, workers=2)
+               if "data/members/seed0.pt" in argv]
+    runs = recipe.commands(Path("data"), part="train", workers=2,
+                           train="perception/weights/rgbpoints.pt", seeds=(0, 1, 2))
+    ours = next(argv for module, argv in runs if module == "perception.train")
 
     def options(argv):
         data_end = next(i for i, a in enumerate(argv[1:], 1) if a.startswith("--"))
-        pairs = dict(zip(argv[data_end::2], argv[data_end + 1::2], strict=True))
-        return argv[1:data_end], pairs
+        flags = [a for a in argv[data_end:] if a == "--resume"]
+        rest = [a for a in argv[data_end:] if a != "--resume"]
+        pairs = dict(zip(rest[::2], rest[1::2], strict=True))
+        return argv[1:data_end], pairs, flags
 
     assert options(ours) == options(card)
+    (ensemble,) = _card_commands("perception.ensemble")
+    assert runs[-1] == ("perception.ensemble", ensemble)
 
 
 def test_runs_each_step_in_order_and_stops_at_a_failure(monkeypatch, tmp_path, capsys):

@@ -221,16 +221,33 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
                           "family_of_body": _families_of_bodies(scene),
+                          "spec_of_body": _specs_of_bodies(scene),
                           "label": scene["label"], "dataset": str(data_dir)})
     return np.stack(xs), np.stack(masks), families, views
 
 
-def _families_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, str]:
+def _specs_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, dict]:
+    """Each clutter object's spec (from the scene's ``objects_json``) by its label value."""
     if "objects_json" not in scene:
         return {}
     specs = json.loads(str(scene["objects_json"]))
     bodies = scene["object_specs"][:, 3].astype(int)
-    return {int(b): object_family(spec) for spec, b in zip(specs, bodies, strict=True)}
+    return {int(b): spec for spec, b in zip(specs, bodies, strict=True)}
+
+
+def _families_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, str]:
+    return {b: object_family(spec) for b, spec in _specs_of_bodies(scene).items()}
+
+
+_SUMMARY_KEYS = ("kind", "radius", "length", "sides", "semi_axes", "extents")
+
+
+def object_summary(spec: dict | None) -> dict | None:
+    """An object's name, kind and sizes (m) from its spec, for a miss record: which object
+    the map preferred (colours, masses and mesh data left out)."""
+    if spec is None:
+        return None
+    return {"name": spec.get("name"), **{k: spec[k] for k in _SUMMARY_KEYS if k in spec}}
 
 
 def candidate_scores(prob: np.ndarray, views: list[dict],
@@ -299,7 +316,9 @@ def top1_misses(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict])
     """Where the map's top-1 (with the Gaussian) lands when it misses: on an object beside a
     graspable patch of that same object (with the distance in cells to it), on an object
     with no graspable cell at all, or off every object (the tote, the table). Counts per
-    kind, and one record per miss (dataset, scene, cell)."""
+    kind, and one record per miss: dataset, scene, cell and score, the object there (name
+    and sizes), and the best-scored graspable cell with its score and object, the one the
+    map ranked lower."""
     records = []
     for prob, mask, view in zip(gaussian_maps, masks, views, strict=True):
         row, col = np.unravel_index(int(np.argmax(prob)), prob.shape)
@@ -307,6 +326,13 @@ def top1_misses(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict])
             continue
         cells = view["object_cells"]
         body = int(cells[row, col])
+        specs = view.get("spec_of_body", {})
+        best = None
+        if np.any(mask > 0):
+            b_row, b_col = np.unravel_index(int(np.argmax(np.where(mask > 0, prob, -np.inf))),
+                                            prob.shape)
+            best = {"cell": [int(b_row), int(b_col)], "score": float(prob[b_row, b_col]),
+                    "object": object_summary(specs.get(int(cells[b_row, b_col])))}
         own = np.argwhere((cells == body) & (mask > 0)) if body >= 0 else np.empty((0, 2))
         if body < 0:
             kind, distance = "off_objects", None
@@ -318,7 +344,9 @@ def top1_misses(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict])
         records.append({"dataset": Path(view["dataset"]).name, "scene": view["scene"],
                         "cell": [int(row), int(col)], "kind": kind,
                         "family": view["family_of_body"].get(body) if body >= 0 else None,
-                        "cells_to_patch": distance})
+                        "cells_to_patch": distance, "score": float(prob[row, col]),
+                        "object": object_summary(specs.get(body)),
+                        "best_graspable": best})
     near = [r["cells_to_patch"] for r in records if r["cells_to_patch"] is not None]
     return {"images": len(masks), "misses": len(records),
             "kinds": {kind: sum(r["kind"] == kind for r in records) for kind in MISS_KINDS},
@@ -473,7 +501,8 @@ def markdown_report(report: dict) -> str:
                   "A miss's best cell lies on an object beside a graspable patch of that same "
                   "object (in brackets: within 2 cells of it), on an object with no graspable "
                   "cell, or off every object. "
-                  "Each miss is listed in metrics.json.", "",
+                  "Each miss is listed in metrics.json, with the object it lands on (name "
+                  "and sizes) and the best-scored graspable cell the map ranked under it.", "",
                   "| model | misses | beside a graspable patch (within 2 cells) | on an object "
                   "without one | off objects |", "|---|---|---|---|---|"]
         for head, m in zip(heads, models, strict=True):

@@ -233,7 +233,11 @@ def test_top1_misses_say_where_the_best_cell_lands():
     cells[10:20, 10:20] = 7  # an object with a graspable patch at its middle
     mask[14:16, 14:16] = 1
     cells[40:50, 40:50] = 8  # an object with none
-    view = {"object_cells": cells, "dataset": "d", "scene": "s", "family_of_body": {7: "box"}}
+    view = {"object_cells": cells, "dataset": "d", "scene": "s", "family_of_body": {7: "box"},
+            "spec_of_body": {7: {"name": "box_00", "sides": [0.05, 0.04, 0.03], "mass": 0.1,
+                                 "rgba": [1, 0, 0, 1], "class": "BoxSpec"},
+                             8: {"name": "capsule_01", "radius": 0.019, "length": 0.04,
+                                 "class": "CapsuleSpec"}}}
 
     def peak(row, col):
         prob = np.zeros((64, 64), np.float32)
@@ -247,3 +251,11 @@ def test_top1_misses_say_where_the_best_cell_lands():
                                "off_objects": 1}
     beside = result["records"][0]
     assert beside["cells_to_patch"] == 2.0 and beside["family"] == "box"
+    # Each record names the object the map preferred and the graspable cell it ranked lower.
+    thin = result["records"][1]
+    assert thin["object"] == {"name": "capsule_01", "radius": 0.019, "length": 0.04}
+    assert thin["score"] == 1.0
+    assert thin["best_graspable"]["object"] == {"name": "box_00", "sides": [0.05, 0.04, 0.03]}
+    assert thin["best_graspable"]["score"] == 0.0
+    assert 14 <= thin["best_graspable"]["cell"][0] < 16
+    assert result["records"][2]["object"] is None  # off every object

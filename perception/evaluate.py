@@ -212,6 +212,7 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
             scene = load_scene(data_dir, entry)
             x, target, crop = encode_scene(scene, mode, points=points)
             index_map, names = family_map(scene, crop)
+            specs = _specs_of_bodies(scene)
             xs.append(x)
             masks.append(target)
             families.append(np.array([""] + names, dtype=object)[index_map + 1])
@@ -220,8 +221,8 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
                           "object_cells": encode_mask(scene["label"].astype(np.int32), crop),
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
-                          "family_of_body": _families_of_bodies(scene),
-                          "spec_of_body": _specs_of_bodies(scene),
+                          "family_of_body": {b: object_family(s) for b, s in specs.items()},
+                          "spec_of_body": specs,
                           "label": scene["label"], "dataset": str(data_dir)})
     return np.stack(xs), np.stack(masks), families, views
 
@@ -234,9 +235,6 @@ def _specs_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, dict]:
     bodies = scene["object_specs"][:, 3].astype(int)
     return {int(b): spec for spec, b in zip(specs, bodies, strict=True)}
 
-
-def _families_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, str]:
-    return {b: object_family(spec) for b, spec in _specs_of_bodies(scene).items()}
 
 
 _SUMMARY_KEYS = ("kind", "radius", "length", "sides", "semi_axes", "extents")

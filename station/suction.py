@@ -112,8 +112,8 @@ class SuctionConfig:
             millimetres inside the rigid cup, where it tips until the seal
             breaks. None (default): no limit. Experimental: with 30 and 300,
             closed-loop attempt success was level on household seeds 0-39 and
-            lower on mixed (README "The pull on light objects"). Valid: None or
-            > 0.
+            lower on mixed (docs/motion_and_suction.md, "The pull on light
+            objects"). Valid: None or > 0.
         max_pull_in_speed: If set, until a sealed object has first touched the
             cup face the pull on it never closes it on the cup faster than this
             (m/s; e.g. 0.3): each plant step the pull is at most the object's
@@ -122,8 +122,8 @@ class SuctionConfig:
             more in one 4 ms step, and barely on heavy ones (a 200 g object
             reaches 0.7 m/s over a 3 mm pull-in). Default 0.3: with it and
             max_pull_acceleration 300, closed-loop attempt success rose on
-            household and was level on mixed and cylinders (README "The pull on
-            light objects"). Applies on a discrete plant only (a continuous one
+            household and was level on mixed and cylinders (docs/motion_and_suction.md,
+            "The pull on light objects"). Applies on a discrete plant only (a continuous one
             has no step to overshoot in) and needs body_spatial_velocities.
             None: no limit. Valid: None or > 0.
         max_pull_acceleration: If set, once the object has touched the face the

@@ -42,6 +42,12 @@ the share of
 images whose first candidate is on a graspable pixel (none offered counts as
 a miss), the share with none, and per family of the object it lands on.
 
+``object_recall``: of the objects with a graspable cell, the share whose best graspable
+cell scores at least the station's floor (0.3, the U-net's ``detector.min_score``) with
+the Gaussian, overall and per family. Top-1 scores each image's best object only; this
+scores every object, so the ones the map barely marks, which an episode leaves in the
+tote when nothing else is offered, show here.
+
 With several dataset directories, ``datasets`` scores each one on its own too:
 top-1 and precision at 0.98 with the Gaussian, and the first candidate with the
 seal check. Scored on sets of one object family each (``station.datagen.dataset
@@ -90,6 +96,7 @@ MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
 # station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
+STATION_FLOOR = 0.3  # the station's detector.min_score for the U-net (station.sources.MIN_SCORE)
 # The station's check for its 20 mm cup at its default margins: the curvature limit and
 # the lip gap (perception.seal_check.gripper_seal_check).
 STATION_SEAL_CHECK = gripper_seal_check(CURVATURE_MARGIN, LIP_GAP_MARGIN,
@@ -351,6 +358,30 @@ def top1_misses(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict])
             "within_2_cells": sum(d <= 2 for d in near), "records": records}
 
 
+def object_recall(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict], *,
+                  floor: float = STATION_FLOOR) -> dict:
+    """Of the objects with a graspable cell, the share whose best graspable cell scores at
+    least ``floor`` (the station's ``detector.min_score``): what the map would still offer
+    of each object once the ones it ranks higher are gone. Top-1 scores the best object of
+    an image only; this scores every one, so a family the map barely marks (the last objects
+    an episode leaves) shows here. Overall and per family, with the objects each rests on."""
+    found: dict[str, list[bool]] = {}
+    for prob, mask, view in zip(gaussian_maps, masks, views, strict=True):
+        cells = view["object_cells"]
+        graspable = mask > 0
+        for body in np.unique(cells[graspable]):
+            if body < 0:
+                continue
+            best = float(prob[graspable & (cells == body)].max())
+            family = view["family_of_body"].get(int(body), "none")
+            found.setdefault(family, []).append(best >= floor)
+    every = [hit for hits in found.values() for hit in hits]
+    return {"floor": floor, "objects": len(every),
+            "recall": float(np.mean(every)) if every else None,
+            "families": {name: {"objects": len(h), "recall": float(np.mean(h))}
+                         for name, h in sorted(found.items())}}
+
+
 def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict],
                    checked: list[tuple[bool, str | None]]) -> dict:
     """Per dataset directory: top-1 and precision at 0.98 with the Gaussian, and the first
@@ -398,6 +429,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
                        "families": family_scores(gaussian_maps, masks, families),
                        "datasets": dataset_scores(gaussian_maps, masks, views, checked),
                        "top1_misses": top1_misses(gaussian_maps, masks, views),
+                       "object_recall": object_recall(gaussian_maps, masks, views),
                        "candidates": candidates})
     data = ", ".join(str(d) for d in data_dirs)
     report = {"data": str(data), "split": "+".join(splits), "thresholds": list(THRESHOLDS),
@@ -509,6 +541,19 @@ def markdown_report(report: dict) -> str:
             lines.append(f"| {head} | {t['misses']} of {t['images']} | "
                          f"{k['beside_a_graspable_patch']} ({t['within_2_cells']}) | "
                          f"{k['object_without_one']} | {k['off_objects']} |")
+    if models and "object_recall" in models[0]:
+        floor = models[0]["object_recall"]["floor"]
+        lines += ["", f"## Graspable objects the map offers at the station's floor ({floor:g})", "",
+                  "Of the objects with a graspable cell, the share whose best graspable cell "
+                  f"scores at least {floor:g} with the Gaussian (the station's U-net "
+                  "`detector.min_score`): what the map still offers once the objects it ranks "
+                  "higher are picked. In brackets the objects each share rests on.", "",
+                  "| model | all | per family |", "|---|---|---|"]
+        for head, m in zip(heads, models, strict=True):
+            r = m["object_recall"]
+            fams = ", ".join(f"{n} {_fmt(f['recall'])} ({f['objects']})"
+                             for n, f in r["families"].items())
+            lines.append(f"| {head} | {_fmt(r['recall'])} ({r['objects']}) | {fams} |")
     if models and len(models[0].get("datasets", {})) > 1:
         lines += ["", "## Per dataset (with the Gaussian)", "",
                   "Each directory's images alone: top-1, precision at 0.98, and the first "

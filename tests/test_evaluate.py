@@ -259,3 +259,29 @@ def test_top1_misses_say_where_the_best_cell_lands():
     assert thin["best_graspable"]["score"] == 0.0
     assert 14 <= thin["best_graspable"]["cell"][0] < 16
     assert result["records"][2]["object"] is None  # off every object
+
+
+def test_object_recall_counts_every_graspable_object_at_the_floor():
+    from perception.evaluate import STATION_FLOOR, object_recall
+    from station.sources import MIN_SCORE
+
+    assert STATION_FLOOR == MIN_SCORE["unet"]  # the floor is the station's own
+    mask = np.zeros((64, 64), np.uint8)
+    cells = np.full((64, 64), -1, np.int32)
+    cells[5:15, 5:15], mask[8:10, 8:10] = 3, 1  # a box, graspable in the middle
+    cells[30:40, 30:40], mask[33:35, 33:35] = 4, 1  # a puck, graspable in the middle
+    cells[50:60, 50:60] = 5  # a capsule with no graspable cell: not counted
+    view = {"object_cells": cells, "family_of_body": {3: "box", 4: "procedural", 5: "capsule"}}
+    prob = np.zeros((64, 64), np.float32)
+    prob[9, 9] = 0.9  # the box's patch is offered
+    prob[31, 31] = 0.95  # the puck scores high only beside its patch...
+    prob[33, 34] = 0.29  # ...and under the floor on it
+    prob[55, 55] = 1.0  # the capsule does not count, however it scores
+    result = object_recall(prob[None], mask[None], [view])
+    assert result["objects"] == 2 and result["recall"] == 0.5
+    assert result["families"] == {"box": {"objects": 1, "recall": 1.0},
+                                  "procedural": {"objects": 1, "recall": 0.0}}
+    prob[33, 34] = 0.3  # at the floor is offered
+    assert object_recall(prob[None], mask[None], [view])["recall"] == 1.0
+    assert object_recall(prob[None], mask[None], [view], floor=0.85)["recall"] == 0.5
+    assert object_recall(prob[None], mask[None], [view], floor=0.95)["recall"] == 0.0

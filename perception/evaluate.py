@@ -364,22 +364,31 @@ def object_recall(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict
     least ``floor`` (the station's ``detector.min_score``): what the map would still offer
     of each object once the ones it ranks higher are gone. Top-1 scores the best object of
     an image only; this scores every one, so a family the map barely marks (the last objects
-    an episode leaves) shows here. Overall and per family, with the objects each rests on."""
+    an episode leaves) shows here. Overall, per family and per kind of the families that
+    have kinds ("procedural/puck"), with the objects each rests on."""
     found: dict[str, list[bool]] = {}
+    by_kind: dict[str, list[bool]] = {}
     for prob, mask, view in zip(gaussian_maps, masks, views, strict=True):
         cells = view["object_cells"]
         graspable = mask > 0
         for body in np.unique(cells[graspable]):
             if body < 0:
                 continue
-            best = float(prob[graspable & (cells == body)].max())
+            offered = float(prob[graspable & (cells == body)].max()) >= floor
             family = view["family_of_body"].get(int(body), "none")
-            found.setdefault(family, []).append(best >= floor)
+            found.setdefault(family, []).append(offered)
+            kind = (view.get("spec_of_body", {}).get(int(body)) or {}).get("kind")
+            if kind:
+                by_kind.setdefault(f"{family}/{kind}", []).append(offered)
     every = [hit for hits in found.values() for hit in hits]
+
+    def shares(table: dict[str, list[bool]]) -> dict:
+        return {name: {"objects": len(h), "recall": float(np.mean(h))}
+                for name, h in sorted(table.items())}
+
     return {"floor": floor, "objects": len(every),
             "recall": float(np.mean(every)) if every else None,
-            "families": {name: {"objects": len(h), "recall": float(np.mean(h))}
-                         for name, h in sorted(found.items())}}
+            "families": shares(found), "kinds": shares(by_kind)}
 
 
 def dataset_scores(gaussian_maps: np.ndarray, masks: np.ndarray, views: list[dict],
@@ -552,7 +561,7 @@ def markdown_report(report: dict) -> str:
         for head, m in zip(heads, models, strict=True):
             r = m["object_recall"]
             fams = ", ".join(f"{n} {_fmt(f['recall'])} ({f['objects']})"
-                             for n, f in r["families"].items())
+                             for n, f in {**r["families"], **r.get("kinds", {})}.items())
             lines.append(f"| {head} | {_fmt(r['recall'])} ({r['objects']}) | {fams} |")
     if models and len(models[0].get("datasets", {})) > 1:
         lines += ["", "## Per dataset (with the Gaussian)", "",

@@ -207,6 +207,12 @@ def aggregate(summaries: list[dict]) -> dict:
         "left_offered": (sum(o.get("offered_at_end", False) for s in offered
                              for o in s["objects"] if o["location"] == "tote")
                          if offered else None),
+        # The same objects by family (and kind, for procedural ones): what the detector
+        # leaves when an episode stops with sealable objects in the tote.
+        "left_offered_by_kind": (dict(sorted(Counter(
+            _family_and_kind(o) for s in offered for o in s["objects"]
+            if o["location"] == "tote" and o.get("offered_at_end")).items()))
+            if offered else None),
         "sealable_clearance_rate": (sealable_delivered / len(sealable) if sealable
                                     else None),
         "outcomes": dict(Counter(a["outcome"] for a in attempts)),
@@ -258,6 +264,12 @@ def wall_per_pick(attempts: list[dict]) -> dict:
                 sum(bool(a.get("captured_during_carry")) for a in picks) / len(picks), 4)}
 
 
+def _family_and_kind(summary_object: dict) -> str:
+    """An object's family, with its kind where the family has kinds ("procedural/puck")."""
+    family = summary_object.get("family", "cylinder")
+    return f"{family}/{summary_object['kind']}" if summary_object.get("kind") else family
+
+
 def _outcomes_by_family(summaries: list[dict]) -> dict[str, dict[str, int]]:
     """Attempt outcomes per object family (by the attempt's target object)."""
     table: dict[str, Counter] = {}
@@ -288,6 +300,9 @@ def markdown(result: dict, *, title: str) -> str:
         ("clearance of those (delivered / sealable)",
          fmt(result.get("sealable_clearance_rate"))),
         ("objects left that the oracle would still offer", fmt(result.get("left_offered"))),
+        ("those, by family", ", ".join(f"{k}: {v}" for k, v in
+                                       (result.get("left_offered_by_kind") or {}).items())
+         or "-"),
         ("attempts per object", fmt(result["attempts_per_object"], 2)),
         ("picks per hour (simulated time)", fmt(result["picks_per_hour_sim"], 0)),
         ("mean cycle time of a successful pick (s)", fmt(result["mean_cycle_time_s"], 2)),

@@ -42,15 +42,22 @@ def test_aggregate_counts_attempts_and_clearance():
 
 def test_aggregate_counts_the_objects_left_that_the_oracle_would_still_offer():
     left = _summary(["success"], 1)
-    left["objects"] = [{"location": "drop_bin", "offered_at_end": False},
-                       {"location": "tote", "offered_at_end": True},
-                       {"location": "tote", "offered_at_end": False}]
+    left["objects"] = [{"location": "drop_bin", "offered_at_end": False, "family": "box"},
+                       {"location": "tote", "offered_at_end": True, "family": "procedural",
+                        "kind": "puck"},
+                       {"location": "drop_bin", "offered_at_end": True, "family": "sphere"},
+                       {"location": "tote", "offered_at_end": True, "family": "cylinder"},
+                       {"location": "tote", "offered_at_end": False, "family": "box"}]
     old = _summary(["success"], 1)  # From before it was recorded: not counted.
     old["objects"] = [{"location": "tote"}]
-    assert aggregate([left, old])["left_offered"] == 1
+    assert aggregate([left, old])["left_offered"] == 2
+    assert aggregate([left, old])["left_offered_by_kind"] == {"cylinder": 1,
+                                                              "procedural/puck": 1}
     assert aggregate([old])["left_offered"] is None
-    assert "| objects left that the oracle would still offer | 1 |" in benchmark.markdown(
-        aggregate([left, old]), title="t")
+    assert aggregate([old])["left_offered_by_kind"] is None
+    report = benchmark.markdown(aggregate([left, old]), title="t")
+    assert "| objects left that the oracle would still offer | 2 |" in report
+    assert "| those, by family | cylinder: 1, procedural/puck: 1 |" in report
 
 
 def test_aggregate_breaks_the_cycle_into_phases_and_counts_fallbacks_and_lost_deliveries():

@@ -271,7 +271,8 @@ def test_object_recall_counts_every_graspable_object_at_the_floor():
     cells[5:15, 5:15], mask[8:10, 8:10] = 3, 1  # a box, graspable in the middle
     cells[30:40, 30:40], mask[33:35, 33:35] = 4, 1  # a puck, graspable in the middle
     cells[50:60, 50:60] = 5  # a capsule with no graspable cell: not counted
-    view = {"object_cells": cells, "family_of_body": {3: "box", 4: "procedural", 5: "capsule"}}
+    view = {"object_cells": cells, "family_of_body": {3: "box", 4: "procedural", 5: "capsule"},
+            "spec_of_body": {4: {"name": "procedural_01", "kind": "puck"}}}
     prob = np.zeros((64, 64), np.float32)
     prob[9, 9] = 0.9  # the box's patch is offered
     prob[31, 31] = 0.95  # the puck scores high only beside its patch...
@@ -281,6 +282,7 @@ def test_object_recall_counts_every_graspable_object_at_the_floor():
     assert result["objects"] == 2 and result["recall"] == 0.5
     assert result["families"] == {"box": {"objects": 1, "recall": 1.0},
                                   "procedural": {"objects": 1, "recall": 0.0}}
+    assert result["kinds"] == {"procedural/puck": {"objects": 1, "recall": 0.0}}
     prob[33, 34] = 0.3  # at the floor is offered
     assert object_recall(prob[None], mask[None], [view])["recall"] == 1.0
     assert object_recall(prob[None], mask[None], [view], floor=0.85)["recall"] == 0.5

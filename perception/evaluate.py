@@ -432,7 +432,7 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
         candidates = {"unchecked": candidate_scores(prob, views, None),
                       "seal_check": summarise_candidates(checked)}
         gaussian_maps = np.stack([suction_map(p, gaussian=True) for p in prob])
-        models.append({"weights": str(path), "name": Path(path).name, "mode": mode,
+        models.append({"weights": str(path), "name": _model_name(path, weights), "mode": mode,
                        "width": model.width, "points": key[1], "meta": meta,
                        "images": len(x), **score_maps(prob, masks),
                        "families": family_scores(gaussian_maps, masks, families),
@@ -456,6 +456,15 @@ def evaluate(*, data: str | list[str], weights: list[str], out: str, batch_size:
     (out_dir / "metrics.md").write_text(markdown_report(report))
     plot_pr_curves(models, out_dir / "pr_curves.png")
     return report
+
+
+def _model_name(path: str | Path, weights: list[str]) -> str:
+    """A weights file's name in the reports: its file name, with its folder where another
+    of the weights has the same file name (``members/seed0.pt`` and ``m9/seed0.pt``)."""
+    name = Path(path).name
+    if sum(Path(other).name == name for other in weights) > 1:
+        return f"{Path(path).parent.name}/{name}"
+    return name
 
 
 def _fmt(value: float | None) -> str:

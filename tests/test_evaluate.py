@@ -287,3 +287,11 @@ def test_object_recall_counts_every_graspable_object_at_the_floor():
     assert object_recall(prob[None], mask[None], [view])["recall"] == 1.0
     assert object_recall(prob[None], mask[None], [view], floor=0.85)["recall"] == 0.5
     assert object_recall(prob[None], mask[None], [view], floor=0.95)["recall"] == 0.0
+
+
+def test_weights_of_the_same_file_name_are_told_apart_in_the_reports():
+    from perception.evaluate import _model_name
+
+    weights = ["data/members/seed0.pt", "runs/m9/seed0.pt", "perception/weights/rgbpoints.pt"]
+    assert [_model_name(w, weights) for w in weights] == ["members/seed0.pt", "m9/seed0.pt",
+                                                          "rgbpoints.pt"]

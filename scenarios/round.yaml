@@ -1,0 +1,105 @@
+# Fourteen round objects near the 20 mm cup's curvature limit dropped into a tote beside a WidowX 250:
+# lying capsules and cylinders from 15 to 30 mm radius (the labels and the seal check stop at 20-22 mm),
+# ellipsoids and balls, with a few boxes among them; seen from above by an RGB-D camera. Units: metres, kilograms, seconds.
+random_seed: 3
+simulation_duration: 90.0         # at most this long after the clutter settled (s)
+
+plant_config:                     # compliant hydroelastic cylinders, SAP solver
+  time_step: 0.004
+  contact_model: hydroelastic_with_fallback
+  discrete_contact_approximation: sap
+
+robot:
+  model: wx250s_suction.sdf       # in station/models/, or a path
+  base_pose:
+    translation: [0.0, 0.0, 0.0]
+  # waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate (rad)
+  home_positions: [0.0, -1.85, 1.55, 0.0, 0.8, 0.0]
+
+bin:                              # the tote the objects are picked from
+  pose:
+    translation: [0.30, 0.0, 0.0]
+  inner_size: [0.22, 0.30]
+  wall_height: 0.10
+
+drop_bin:                         # sized for the 14 objects' loose pile (8.4 L)
+  pose:
+    translation: [0.0, 0.32, 0.0]
+  inner_size: [0.30, 0.28]
+  wall_height: 0.10
+
+clutter:                          # round objects across the cup's curvature limit
+  count: 14
+  drop_height: 0.01                # lowest layer's release height above the floor
+  settle_time: 2.5
+  families:
+  - family: capsule                # the side seals only from about 22 mm radius
+    share: 4
+    radius_range: [0.015, 0.030]
+    length_range: [0.030, 0.070]
+    mass_range: [0.020, 0.100]
+  - family: cylinder               # lying ones as capsules; standing ones show a flat top
+    share: 3
+    radius_range: [0.015, 0.030]
+    length_range: [0.050, 0.110]
+    mass_range: [0.020, 0.120]
+  - family: ellipsoid
+    share: 3
+    radius_range: [0.018, 0.042]
+    mass_range: [0.020, 0.120]
+  - family: sphere
+    share: 2
+    radius_range: [0.018, 0.040]
+    mass_range: [0.020, 0.120]
+  - family: box
+    share: 2
+    size_range: [0.030, 0.080]
+    density_range: [150.0, 600.0]
+camera:
+  config:
+    name: overhead
+    width: 640
+    height: 480
+    focal: !FovDegrees { y: 45.0 }
+    z_near: 0.1
+    z_far: 2.0
+    depth: true
+    label: true
+    X_PB:
+      translation: [0.30, 0.0, 0.65]
+      rotation: !Rpy { deg: [180.0, 0.0, 90.0] }
+  depth_noise:
+    enabled: true
+    stddev_m: 0.0005
+    stddev_quadratic: 0.002
+    dropout_fraction: 0.01
+    edge_dropout: 0.5
+
+suction:                          # a 20 mm bellows cup on a 60 kPa vacuum (about 18.8 N)
+  cup_diameter: 0.020
+  vacuum_kpa: 60.0
+  seal_distance: 0.004
+  max_seal_angle_deg: 20.0
+  rise_time_s: 0.03
+  decay_time_s: 0.03
+
+detector:
+  source: unet                    # the shipped RGB-Points U-net; or oracle, heuristic
+
+planner:
+  approach: auto                  # vertical (the paper), normal, or auto: vertical unless the face tilts
+  pregrasp_standoff_m: 0.06
+  lift_direction: up              # straight up out of the clutter (or axis: back along the cup)
+  lift_height_m: 0.10
+  carry_clearance_m: 0.16         # tip height above the tote rim before carrying
+  drop_height_m: 0.15
+
+task:                             # stop after this many attempts or this long
+  max_attempts: 30
+  max_time_s: 90.0
+  max_consecutive_failures: 5
+
+replay:
+  enabled: true
+  path: replay.html
+  frames_per_second: 30

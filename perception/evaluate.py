@@ -44,9 +44,9 @@ a miss), the share with none, and per family of the object it lands on.
 
 ``object_recall``: of the objects with a graspable cell, the share whose best graspable
 cell scores at least the station's floor (0.3, the U-net's ``detector.min_score``) with
-the Gaussian, overall and per family. Top-1 scores each image's best object only; this
-scores every object, so the ones the map barely marks, which an episode leaves in the
-tote when nothing else is offered, show here.
+the Gaussian, overall, per family and per kind (``procedural/puck``). Top-1 scores each
+image's best object only; this scores every object, so the ones the map barely marks,
+which an episode leaves in the tote when nothing else is offered, show here.
 
 With several dataset directories, ``datasets`` scores each one on its own too:
 top-1 and precision at 0.98 with the Gaussian, and the first candidate with the

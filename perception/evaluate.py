@@ -189,18 +189,16 @@ def score_maps(prob: np.ndarray, masks: np.ndarray) -> dict:
     return result
 
 
-def family_map(scene: dict[str, np.ndarray], crop) -> tuple[np.ndarray, list[str]]:
-    """(64x64 int map of each pixel's object family index, -1 off objects; family names)."""
-    label = encode_mask(scene["label"].astype(np.int32), crop)
-    out = np.full(label.shape, -1, dtype=np.int32)
-    if "objects_json" not in scene:
-        return out, []
-    specs = json.loads(str(scene["objects_json"]))
-    bodies = scene["object_specs"][:, 3].astype(int)
-    families = [object_family(spec) for spec in specs]
-    names = sorted(set(families))
-    for family, body in zip(families, bodies, strict=True):
-        out[label == body] = names.index(family)
+def family_map(object_cells: np.ndarray, specs: dict[int, dict]) -> tuple[np.ndarray,
+                                                                          list[str]]:
+    """(64x64 int map of each cell's object family index, -1 off objects; family names),
+    from the 64x64 map of label values and each object's spec by its label value
+    (:func:`_specs_of_bodies`)."""
+    out = np.full(object_cells.shape, -1, dtype=np.int32)
+    family_of_body = {body: object_family(spec) for body, spec in specs.items()}
+    names = sorted(set(family_of_body.values()))
+    for body, family in family_of_body.items():
+        out[object_cells == body] = names.index(family)
     return out, names
 
 
@@ -218,14 +216,15 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
         for entry in entries:
             scene = load_scene(data_dir, entry)
             x, target, crop = encode_scene(scene, mode, points=points)
-            index_map, names = family_map(scene, crop)
             specs = _specs_of_bodies(scene)
+            object_cells = encode_mask(scene["label"].astype(np.int32), crop)
+            index_map, names = family_map(object_cells, specs)
             xs.append(x)
             masks.append(target)
             families.append(np.array([""] + names, dtype=object)[index_map + 1])
             views.append({"crop": crop, "depth": scene["depth"], "K": scene["K"],
                           "scene": entry.get("id", ""),
-                          "object_cells": encode_mask(scene["label"].astype(np.int32), crop),
+                          "object_cells": object_cells,
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
                           "family_of_body": {b: object_family(s) for b, s in specs.items()},
@@ -241,7 +240,6 @@ def _specs_of_bodies(scene: dict[str, np.ndarray]) -> dict[int, dict]:
     specs = json.loads(str(scene["objects_json"]))
     bodies = scene["object_specs"][:, 3].astype(int)
     return {int(b): spec for spec, b in zip(specs, bodies, strict=True)}
-
 
 
 _SUMMARY_KEYS = ("kind", "radius", "length", "sides", "semi_axes", "extents")

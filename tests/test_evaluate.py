@@ -11,6 +11,7 @@ from perception.bench_detector import make_red_threshold_model, write_synthetic_
 from perception.encoding import Crop
 from perception.evaluate import (
     STATION_SEAL_CHECK,
+    _specs_of_bodies,
     candidate_scores,
     evaluate,
     family_map,
@@ -90,7 +91,7 @@ def test_family_map_reads_the_objects_of_a_scene():
                                                        [0.02, 0.05, 0.1, 9]]),
              "objects_json": np.array(json.dumps([{"class": "BoxSpec"},
                                                   {"family": "cylinder"}]))}
-    index_map, names = family_map(scene, Crop(0, 0, 64, 64, 64, 64))
+    index_map, names = family_map(label, _specs_of_bodies(scene))
     assert names == ["box", "cylinder"]
     assert (index_map[:32] == 0).all() and (index_map[32:, :32] == 1).all()
     assert (index_map[32:, 32:] == -1).all()

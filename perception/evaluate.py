@@ -77,7 +77,9 @@ from perception.errors import UserError, cli_entry
 from perception.postprocess import select_candidates, suction_map
 from perception.scene_files import object_family
 from perception.seal_check import (
+    BOUND_SIGMAS,
     CURVATURE_MARGIN,
+    CURVATURE_PATCH,
     LIP_GAP_MARGIN,
     SealCheck,
     gripper_seal_check,
@@ -477,6 +479,12 @@ def _seal_check_words(check: dict | None) -> str:
              if check["min_radius_m"] else "no curvature test",
              f"lip gap at most {check['max_lip_gap_m'] * 1000:.2f} mm"
              if check["max_lip_gap_m"] else "no lip-gap test"]
+    if "curvature_patch" in check and (check["min_radius_m"] or check["max_lip_gap_m"]):
+        tests.append(f"the curvature fitted over {check['curvature_patch']:g} cup radii")
+    if check.get("bound_sigmas"):
+        tests.append(f"and the fitted curvatures {check['bound_sigmas']:g} standard errors "
+                     f"tighter within {check['bound_min_radius_m'] * 1000:.1f} mm and "
+                     f"{check['bound_max_lip_gap_m'] * 1000:.2f} mm")
     return ", ".join(tests)
 
 
@@ -643,17 +651,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seal-lip-gap-margin", type=float, default=LIP_GAP_MARGIN,
                         help="and the 2 mm rim gap over this (detector.seal_lip_gap_margin; "
                              "0: no lip-gap test)")
+    parser.add_argument("--seal-curvature-patch", type=float, default=CURVATURE_PATCH,
+                        help="and the curvature fitted over this many cup radii "
+                             "(detector.seal_curvature_patch)")
+    parser.add_argument("--seal-bound-sigmas", type=float, default=BOUND_SIGMAS,
+                        help="and the fitted curvatures this many standard errors tighter "
+                             "at the gripper's own limits (detector.seal_bound_sigmas; 0: "
+                             "no bound tests)")
     args = parser.parse_args(argv)
     for key, value in (("--seal-curvature-margin", args.seal_curvature_margin),
-                       ("--seal-lip-gap-margin", args.seal_lip_gap_margin)):
+                       ("--seal-lip-gap-margin", args.seal_lip_gap_margin),
+                       ("--seal-bound-sigmas", args.seal_bound_sigmas)):
         if not value >= 0:
             raise UserError(f"expected >= 0, got {value}", key=key)
+    if not args.seal_curvature_patch >= 1:
+        raise UserError(f"expected >= 1 (cup radii), got {args.seal_curvature_patch}",
+                        key="--seal-curvature-patch")
     torch.set_num_threads(args.threads)
     evaluate(data=args.data, weights=args.weights, out=args.out, batch_size=args.batch_size,
              splits=tuple(args.splits), dihedral=args.test_time_augmentation,
              seal_check=gripper_seal_check(args.seal_curvature_margin,
                                            args.seal_lip_gap_margin,
-                                           cup_radius_m=CUP_RADIUS_M))
+                                           cup_radius_m=CUP_RADIUS_M,
+                                           bound_sigmas=args.seal_bound_sigmas,
+                                           curvature_patch=args.seal_curvature_patch))
     print((Path(args.out) / "metrics.md").read_text())
     return 0
 

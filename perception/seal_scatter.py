@@ -2,7 +2,7 @@
 
     python -m perception.seal_scatter [--shape ball|cylinder] [--radii 22 23 ...] [--frames 60]
         [--distance 0.57] [--curvature-margin 1.1] [--lip-gap-margin 1.1]
-        [--curvature-points 3000] [--seed 0]
+        [--curvature-points 3000] [--bound-sigmas 2] [--seed 0]
 
 Renders the ideal depth of one ball, or of one cylinder lying across the view, its
 top ``--distance`` straight ahead of a 640x480 camera with a 45 degree vertical field
@@ -12,9 +12,11 @@ per pixel, ``station.camera.DepthNoiseConfig``'s defaults) and runs the detector
 footprint check at the top as the detector does: the point at the 3x3 median depth,
 the normal fitted over the cup's radius, the gripper's curvature limit times
 ``--curvature-margin`` and its rim gap over ``--lip-gap-margin``
-(``station.sources.seal_check_of``).
+(``station.sources.seal_check_of``), the fit's curvatures ``--bound-sigmas`` standard
+errors tighter at the gripper's own limits.
 Prints per radius whether the gripper's cup seals there (its rim test on the true
-surface), the share of frames the check passes, and the fitted curvature radius. A
+surface), the share of frames the check passes, the fitted curvature radius, and
+the fit's scatter over the frames against the standard error it states. A
 radius the cup cannot seal should pass in no frame: the detector sees every object
 again in each frame, so a few percent is an attempt sooner or later.
 """
@@ -29,6 +31,7 @@ from perception.encoding import window_median_depth
 from perception.errors import UserError, cli_entry
 from perception.postprocess import fit_normal
 from perception.seal_check import (
+    BOUND_SIGMAS,
     CUP_DIAMETER_M,
     CURVATURE_FACTOR,
     CURVATURE_MARGIN,
@@ -37,7 +40,7 @@ from perception.seal_check import (
     LIP_SAMPLES,
     MAX_RIM_GAP_M,
     SealCheck,
-    footprint_curvatures,
+    footprint_curvature_fit,
     footprint_seals,
     gripper_seal_check,
     lip_gap,
@@ -90,12 +93,15 @@ def cup_seals(shape: str, radius_m: float, *, cup_radius_m: float, max_rim_gap_m
 def scatter(shape: str, radius_m: float, *, frames: int, distance_m: float, check: SealCheck,
             cup_radius_m: float, noise_stddev_m: float, noise_quadratic: float,
             rng: np.random.Generator) -> dict:
-    """{"passed", "fitted_mm": (10%, 50%, 90%)} over ``frames`` noisy frames."""
+    """{"passed", "fitted_mm": (10%, 50%, 90%), "scatter", "stated_error"} over ``frames``
+    noisy frames: the fitted radius's percentiles, the fitted curvature's standard
+    deviation over the frames and the median standard error the fit states (both as a
+    share of the true curvature)."""
     K = camera_matrix()
     ideal = shape_depth(shape, radius_m, distance_m, K)
     sigma = noise_stddev_m + noise_quadratic * ideal ** 2
     u, v = WIDTH // 2, HEIGHT // 2
-    passed, fitted = 0, []
+    passed, fitted, curvatures, errors = 0, [], [], []
     for _ in range(frames):
         depth = (ideal + rng.standard_normal(ideal.shape) * sigma).astype(np.float32)
         p_C = np.linalg.solve(K, [u, v, 1.0]) * window_median_depth(
@@ -105,12 +111,16 @@ def scatter(shape: str, radius_m: float, *, frames: int, distance_m: float, chec
             n_C = -p_C / np.linalg.norm(p_C)
         passed += footprint_seals(depth, K=K, p_C=p_C, n_C=n_C, radius_m=cup_radius_m,
                                   check=check)
-        k_first, _ = footprint_curvatures(depth, K=K, p_C=p_C, n_C=n_C,
-                                          radius_m=check.curvature_patch * cup_radius_m,
-                                          max_points=check.curvature_points)
+        k_first, _, error, _ = footprint_curvature_fit(
+            depth, K=K, p_C=p_C, n_C=n_C, radius_m=check.curvature_patch * cup_radius_m,
+            max_points=check.curvature_points)
         fitted.append(1000 / abs(k_first) if abs(k_first) > 0 else np.inf)
+        curvatures.append(abs(k_first))
+        errors.append(error)
     return {"passed": passed / frames,
-            "fitted_mm": [round(float(np.nanpercentile(fitted, q)), 2) for q in (10, 50, 90)]}
+            "fitted_mm": [round(float(np.nanpercentile(fitted, q)), 2) for q in (10, 50, 90)],
+            "scatter": round(float(np.nanstd(curvatures) * radius_m), 4),
+            "stated_error": round(float(np.nanmedian(errors) * radius_m), 4)}
 
 
 @cli_entry
@@ -130,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="the detector's seal_lip_gap_margin")
     parser.add_argument("--curvature-points", type=int, default=CURVATURE_POINTS,
                         help="depth points the curvature is fitted to")
+    parser.add_argument("--bound-sigmas", type=float, default=BOUND_SIGMAS,
+                        help="the detector's seal_bound_sigmas (0: no bound tests)")
     parser.add_argument("--cup-diameter", type=float, default=CUP_DIAMETER_M, help="(m)")
     parser.add_argument("--max-rim-gap", type=float, default=MAX_RIM_GAP_M,
                         help="(m) the gripper's suction.max_rim_gap")
@@ -150,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
              "a margin >= 0 (0: no curvature test)"),
             ("--lip-gap-margin", args.lip_gap_margin, args.lip_gap_margin >= 0,
              "a margin >= 0 (0: no lip-gap test)"),
+            ("--bound-sigmas", args.bound_sigmas, args.bound_sigmas >= 0,
+             "standard errors >= 0 (0: no bound tests)"),
             ("--cup-diameter", args.cup_diameter, 0 < args.cup_diameter <= 0.2,
              "a diameter in (0, 0.2] (m)"),
             ("--max-rim-gap", args.max_rim_gap, args.max_rim_gap > 0, "a gap > 0 (m)"),
@@ -165,14 +179,16 @@ def main(argv: list[str] | None = None) -> int:
                "curvature_factor": args.curvature_factor, "lip_samples": args.lip_samples}
     try:  # Every other value is checked above: what is left is the points' floor.
         check = gripper_seal_check(args.curvature_margin, args.lip_gap_margin,
-                                   curvature_points=args.curvature_points, **gripper)
+                                   curvature_points=args.curvature_points,
+                                   bound_sigmas=args.bound_sigmas, **gripper)
     except ValueError as error:
         raise UserError(str(error), key="--curvature-points") from None
     rng = np.random.default_rng(args.seed)
     rows = []
     print(f"{args.shape}, top {args.distance} m away, {args.frames} frames per radius, "
           f"margins {args.curvature_margin} (curvature) and {args.lip_gap_margin} (lip gap), "
-          f"{args.curvature_points} curvature points")
+          f"bounds {args.bound_sigmas} standard errors, {args.curvature_points} curvature "
+          f"points")
     for radius_mm in radii_mm:
         result = scatter(args.shape, radius_mm / 1000, frames=args.frames,
                          distance_m=args.distance, check=check,
@@ -182,8 +198,9 @@ def main(argv: list[str] | None = None) -> int:
         seals = cup_seals(args.shape, radius_mm / 1000, **gripper)
         low, mid, high = result["fitted_mm"]
         print(f"radius {radius_mm:5.1f} mm: cup seals {'yes' if seals else 'no '}; check "
-              f"passes {result['passed']:.2f}; fitted {mid:.1f} mm ({low:.1f}-{high:.1f})",
-              flush=True)
+              f"passes {result['passed']:.2f}; fitted {mid:.1f} mm ({low:.1f}-{high:.1f}); "
+              f"curvature scatter {100 * result['scatter']:.1f}%, stated error "
+              f"{100 * result['stated_error']:.1f}%", flush=True)
         rows.append({"radius_mm": radius_mm, "cup_seals": seals, **result})
     print(json.dumps(rows))
     return 0

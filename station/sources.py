@@ -16,6 +16,7 @@ from perception.encoding import MODES
 from perception.heuristic import HeuristicDetector
 from perception.inference import PRECISIONS, resolve_precision
 from perception.seal_check import (
+    BOUND_SIGMAS,
     CURVATURE_MARGIN,
     CURVATURE_PATCH,
     LIP_GAP_MARGIN,
@@ -69,11 +70,11 @@ class DetectorConfig:
     seal_min_on_plane: float = 0.9
     # The footprint's radius of curvature, fitted to the depth, must be at least this
     # multiple of the gripper's limit (suction.min_radius_of_curvature_factor cup radii):
-    # the test that skips thin cylinders and capsules lying down. Fitted to every pixel of
-    # its patch the radius scatters by about 4% under the station camera's noise: at 1.05
-    # lying cylinders under 20 mm pass in at most 2% of frames, and the 20.5-21.5 mm ones
-    # the cup seals in 17-73% (at 1.1: none, and 0-20%; python -m perception.seal_scatter
-    # --shape cylinder). 0 turns the test off.
+    # the test that skips thin cylinders and capsules lying down. Fitted over 2 cup radii
+    # the radius scatters by under 1% under the station camera's noise at 0.57 m, and
+    # seal_bound_sigmas guards the scatter, so the default holds the limit itself: no
+    # lying cylinder of 18-19.5 mm passes, a 20.5 mm one in 93% of frames (python -m
+    # perception.seal_scatter --shape cylinder). 0 turns the test off.
     seal_curvature_margin: float = CURVATURE_MARGIN
     # The gap the gripper's rim test would find under the lip, predicted from the two
     # fitted curvatures, must be at most suction.max_rim_gap over this: the test that
@@ -83,6 +84,12 @@ class DetectorConfig:
     # The disc the curvature is fitted over, in cup radii (>= 1). Wider than the lip, the
     # surface falls further from the plane, so the fit scatters less.
     seal_curvature_patch: float = CURVATURE_PATCH
+    # The fitted curvatures, this many of the fit's standard errors tighter, must still
+    # pass the gripper's own curvature limit and rim gap (no margins): the detector tries
+    # many footprints a frame, and on an object just under the limit the fit's scatter
+    # lets one through now and then, mostly in far or noisy views (python -m
+    # perception.seal_scatter --bound-sigmas 0). 0 turns these tests off.
+    seal_bound_sigmas: float = BOUND_SIGMAS
     # U-net inference precision: auto (bfloat16 where the CPU has AVX-512 BF16 / AMX,
     # else float32), float32 or bfloat16.
     precision: str = "auto"
@@ -135,6 +142,9 @@ def check_detector_config(detector: DetectorConfig, *, scenario_path: str = "") 
     if not detector.seal_lip_gap_margin >= 0:
         raise ConfigProblem("seal_lip_gap_margin", f"expected >= 0 (0: no lip-gap test), "
                             f"got {detector.seal_lip_gap_margin}")
+    if not detector.seal_bound_sigmas >= 0:
+        raise ConfigProblem("seal_bound_sigmas", f"expected >= 0 (standard errors; 0: no "
+                            f"bound tests), got {detector.seal_bound_sigmas}")
     if not detector.max_mm_per_pixel >= 0:
         raise ConfigProblem("max_mm_per_pixel", f"expected >= 0 (0: one crop), got "
                             f"{detector.max_mm_per_pixel}")
@@ -233,7 +243,8 @@ def seal_check_of(config: DetectorConfig, suction) -> SealCheck | None:
                               lip_samples=suction.rim_samples,
                               tolerance_m=config.seal_tolerance_m,
                               min_on_plane=config.seal_min_on_plane,
-                              curvature_patch=config.seal_curvature_patch)
+                              curvature_patch=config.seal_curvature_patch,
+                              bound_sigmas=config.seal_bound_sigmas)
 
 
 def _add_heuristic(builder: DiagramBuilder, station, scenario) -> HeuristicDetector:

@@ -128,9 +128,12 @@ def test_reports_for_two_models(tmp_path):
     assert "RGB-Points (red.pt)" in md and "RGB (grey.pt)" in md
     # The first candidates are checked as the station checks them: its curvature limit
     # and lip gap at its margin (or the one asked for, below).
-    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.021)
+    assert report["seal_check"]["min_radius_m"] == pytest.approx(0.02)
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.1)
-    assert "curvature radius at least 21.0 mm, lip gap at most 1.82 mm" in md
+    assert report["seal_check"]["bound_sigmas"] == 2.0
+    assert ("curvature radius at least 20.0 mm, lip gap at most 1.82 mm, the curvature "
+            "fitted over 2 cup radii, and the fitted curvatures 2 standard errors tighter "
+            "within 20.0 mm and 2.00 mm") in md
     png = (out / "pr_curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     # --splits all scores every scene (a dataset no model trained on).
@@ -143,7 +146,13 @@ def test_reports_for_two_models(tmp_path):
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.2)
     assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
                  "--seal-lip-gap-margin", "0"]) == 0
-    assert "curvature radius at least 21.0 mm, no lip-gap test" in (out / "metrics.md").read_text()
+    assert "curvature radius at least 20.0 mm, no lip-gap test" in (out / "metrics.md").read_text()
+    assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
+                 "--seal-curvature-patch", "1.5", "--seal-bound-sigmas", "0"]) == 0
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["seal_check"]["curvature_patch"] == 1.5
+    assert report["seal_check"]["bound_sigmas"] == 0.0
+    assert "standard errors" not in (out / "metrics.md").read_text()
 
 
 def test_errors_are_one_line(tmp_path, capsys):
@@ -164,6 +173,11 @@ def test_errors_are_one_line(tmp_path, capsys):
     assert main(["--data", str(data), "--weights", str(weights), "--out", str(tmp_path),
                  "--seal-lip-gap-margin", "-1"]) == 2
     assert "--seal-lip-gap-margin" in capsys.readouterr().err
+    for key, bad in (("--seal-bound-sigmas", "-1"), ("--seal-curvature-patch", "0.5")):
+        assert main(["--data", str(data), "--weights", str(weights), "--out", str(tmp_path),
+                     key, bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert key in err and "\n" not in err
     with pytest.raises(ValueError):
         evaluate(data=str(data), weights=[str(tmp_path / "none.pt")], out=str(tmp_path))
 

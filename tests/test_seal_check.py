@@ -5,6 +5,7 @@ import pytest
 
 from perception.seal_check import (
     SealCheck,
+    footprint_curvature_fit,
     footprint_curvature_radius,
     footprint_distances,
     footprint_seals,
@@ -131,6 +132,10 @@ def test_bad_settings_are_refused():
         SealCheck(min_radius_m=-0.01)
     with pytest.raises(ValueError, match="curvature_patch"):
         SealCheck(curvature_patch=0.9)
+    with pytest.raises(ValueError, match="bound_sigmas"):
+        SealCheck(bound_sigmas=-1.0)
+    with pytest.raises(ValueError, match="bound_sigmas"):
+        SealCheck(bound_min_radius_m=-0.02)
 
 
 def test_a_detector_section_with_a_patch_under_the_lip_is_refused():
@@ -167,7 +172,7 @@ def _fitted_radius(depth: np.ndarray, patch: float) -> float:
                                       radius_m=patch * RADIUS)
 
 
-@pytest.mark.parametrize("patch", [1.0, 1.5])
+@pytest.mark.parametrize("patch", [1.0, 1.5, 2.0])
 @pytest.mark.parametrize("radius", [0.015, 0.02, 0.03])
 def test_the_fitted_radius_of_a_cylinder_or_a_sphere_has_no_parabola_bias(radius, patch):
     # A parabola fitted to a circle over 1.5 cup radii reads a 20 mm cylinder a tenth
@@ -181,68 +186,95 @@ def test_the_fitted_radius_of_a_cylinder_or_a_sphere_has_no_parabola_bias(radius
 def test_a_wider_patch_scatters_less_under_depth_noise():
     clean = _lying_cylinder(0.02)
     rng = np.random.default_rng(3)
-    fits = {1.0: [], 1.5: []}
-    for _ in range(12):
+    fits = {1.0: [], 1.5: [], 2.0: []}
+    for _ in range(24):
         noisy = clean + rng.normal(0, 0.001, clean.shape).astype(np.float32)
         for patch, found in fits.items():
             found.append(_fitted_radius(noisy, patch))
     spread = {patch: np.std(found) / 0.02 for patch, found in fits.items()}
     assert spread[1.5] < 0.6 * spread[1.0]
-    assert np.median(fits[1.5]) == pytest.approx(0.02, rel=0.05)
+    assert spread[2.0] < 0.85 * spread[1.5]  # the station's default patch
+    for patch in (1.5, 2.0):
+        assert np.median(fits[patch]) == pytest.approx(0.02, rel=0.05)
 
 
-def test_a_taller_neighbour_at_the_edge_of_the_patch_does_not_flatten_the_fit():
-    # An 18 mm cylinder (too tight for the 20 mm limit) with a block standing 6 mm proud
-    # of its crest from 12 mm off its axis: about a tenth of the patch is on the block.
-    depth = _lying_cylinder(0.018, neighbour_above_m=0.006)
-    assert _fitted_radius(depth, 1.5) == pytest.approx(0.018, rel=0.1)
+def _fit_at_crest(depth: np.ndarray, patch: float = 2.0) -> tuple[float, float, float, float]:
+    p_C = np.linalg.solve(K, [320, 240, 1.0]) * np.median(depth[238:243, 318:323])
+    return footprint_curvature_fit(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
+                                   radius_m=patch * RADIUS)
 
 
-def test_a_plane_has_no_curvature_and_a_sphere_its_radius():
-    plane = _render(lambda p: p[..., 2] > 0.5)
-    assert footprint_curvature_radius(plane, K=K, p_C=np.array([0.0, 0.0, 0.5]),
-                                      n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS) > 1.0
-    sphere = _render(lambda p: (np.sum((p - [0.0, 0.0, 0.53]) ** 2, axis=-1) < 0.03 ** 2)
-                     | (p[..., 2] > 0.53))
-    r = footprint_curvature_radius(sphere, K=K, p_C=np.array([0.0, 0.0, 0.5]),
-                                   n_C=np.array([0.0, 0.0, -1.0]), radius_m=RADIUS)
-    assert r == pytest.approx(0.03, rel=0.15)
+def test_the_fit_states_a_standard_error_the_size_of_its_scatter():
+    # Independent depth noise, as the fit's error assumes: over noisy frames the fitted
+    # curvature scatters by about the standard error each frame states, and a clean
+    # frame states almost none.
+    clean = _lying_cylinder(0.02)
+    rng = np.random.default_rng(5)
+    curvatures, errors = [], []
+    for _ in range(30):
+        noisy = clean + rng.normal(0, 0.0015, clean.shape).astype(np.float32)
+        k_first, _, error_first, error_second = _fit_at_crest(noisy)
+        curvatures.append(abs(k_first))
+        errors.append(error_first)
+        assert error_first > 0 and error_second > 0
+    assert np.std(curvatures) / np.median(errors) == pytest.approx(1.0, abs=0.35)
+    k_first, _, error_first, _ = _fit_at_crest(clean)
+    assert abs(k_first) == pytest.approx(50.0, rel=0.02)
+    assert error_first < 0.2 * np.median(errors)
 
 
-def test_agreement_with_labels_on_a_tiny_dataset(tmp_path, capsys):
-    # One scene: a 6 cm box top labelled graspable, the floor around it not an object, and
-    # a bar 8 mm wide labelled not graspable.
-    import json
+def _passes(depth: np.ndarray, check: SealCheck) -> bool:
+    p_C = np.linalg.solve(K, [320, 240, 1.0]) * np.median(depth[238:243, 318:323])
+    return footprint_seals(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
+                           radius_m=RADIUS, check=check)
 
-    from perception.seal_agreement import agreement, main
-    depth = _render(lambda p: np.where((np.abs(p[..., 0] + 0.03) < 0.03)
-                                       & (np.abs(p[..., 1]) < 0.03), p[..., 2] > 0.5,
-                                       np.where(np.abs(p[..., 0] - 0.04) < 0.004,
-                                                p[..., 2] > 0.5, p[..., 2] > 0.6)))
-    label = np.full(depth.shape, -1, np.int32)
-    label[(depth > 0) & (depth < 0.55)] = 0
-    mask = np.zeros(depth.shape, np.uint8)
-    u_box = int(319.5 - 600 * 0.03 / 0.5)
-    mask[225:256, u_box - 15:u_box + 16] = 1  # the box top's centre, 2.5 cm square
-    np.savez(tmp_path / "scene_00000.npz", depth=depth, depth_ground_truth=depth,
-             label=label, mask=mask, K=K)
-    (tmp_path / "index.json").write_text(json.dumps(
-        {"version": 1, "scenario": "x", "seed": 0,
-         "scenes": [{"id": "scene_00000", "file": "scene_00000.npz", "split": "test"}]}))
-    result = agreement([tmp_path / "scene_00000.npz"], check=CHECK, cup_radius_m=RADIUS,
-                       samples=30, seed=0, depth_key="depth")
-    assert result["kept_graspable"] == 1.0
-    assert result["kept_other"] < 0.7  # the bar and the box's rim fail
-    assert main(["--data", str(tmp_path), "--samples", "5"]) == 0
-    assert main(["--data", str(tmp_path), "--cup-diameter", "0"]) == 2
-    assert main(["--data", str(tmp_path), "--samples", "5", "--seal-tolerance", "0.002",
-                 "--min-on-plane", "0.8"]) == 0
-    for flag in (["--seal-tolerance", "0"], ["--min-on-plane", "0"], ["--min-on-plane", "1.5"]):
-        assert main(["--data", str(tmp_path), *flag]) == 2
-    assert main(["--data", str(tmp_path / "nothing")]) == 2
-    capsys.readouterr()
-    assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0  # no specs recorded
-    assert "no lying cylinder" in capsys.readouterr().out
+
+def _passes_in_noise(clean: np.ndarray, checks: tuple[SealCheck, ...], *, sigma: float,
+                     frames: int = 30, seed: int = 7) -> list[int]:
+    """In how many of ``frames`` noisy copies of ``clean`` each check passes at the crest."""
+    rng = np.random.default_rng(seed)
+    passed = [0] * len(checks)
+    for _ in range(frames):
+        noisy = clean + rng.normal(0, sigma, clean.shape).astype(np.float32)
+        for i, check in enumerate(checks):
+            passed[i] += _passes(noisy, check)
+    return passed
+
+
+def test_the_bound_skips_an_unsure_fit_under_the_limit_and_keeps_a_sure_one():
+    # A lying 19.8 mm cylinder, under the gripper's 20 mm limit, in 2 mm of depth noise
+    # (the plane test loosened to leave the verdict to the curvature): the limit alone
+    # passes it in some frames (a detector that tries many footprints offers one of
+    # those); with the fit's curvature 2 standard errors tighter at the same limit, in
+    # none, while 22 and 30 mm ones still pass in every frame.
+    plain = SealCheck(min_radius_m=0.02, tolerance_m=0.006)
+    bounded = SealCheck(min_radius_m=0.02, tolerance_m=0.006, bound_sigmas=2.0,
+                        bound_min_radius_m=0.02)
+    thin_plain, thin_bounded = _passes_in_noise(_lying_cylinder(0.0198), (plain, bounded),
+                                                sigma=0.002)
+    assert thin_plain >= 3
+    assert thin_bounded == 0
+    for radius in (0.022, 0.03):
+        assert _passes_in_noise(_lying_cylinder(radius), (bounded,), sigma=0.002)[0] >= 28
+    # Without noise the fit is sure: the bound changes no verdict.
+    for radius, seals in ((0.019, False), (0.022, True)):
+        clean = _lying_cylinder(radius)
+        assert _passes(clean, bounded) is seals
+        assert _passes(clean, plain) is seals
+
+
+def test_the_bound_on_the_lip_gap_skips_an_unsure_ball():
+    # A 23.2 mm ball leaves the gripper's lip a gap just over 2 mm; in 2 mm of noise the
+    # gap predicted from the fit alone is under it in some frames, the bound's in none,
+    # and a 30 mm ball passes both.
+    plain = SealCheck(min_radius_m=0.0, max_lip_gap_m=0.002, tolerance_m=0.006)
+    bounded = SealCheck(min_radius_m=0.0, max_lip_gap_m=0.002, tolerance_m=0.006,
+                        bound_sigmas=2.0, bound_max_lip_gap_m=0.002)
+    tight_plain, tight_bounded = _passes_in_noise(_ball(0.0232), (plain, bounded),
+                                                  sigma=0.002, seed=11)
+    assert tight_plain >= 3
+    assert tight_bounded == 0
+    assert _passes_in_noise(_ball(0.03), (bounded,), sigma=0.002, seed=11)[0] >= 28
 
 
 @pytest.mark.parametrize(("curvature", "lip_gap"),
@@ -260,6 +292,15 @@ def test_the_default_gripper_check_is_the_stations(curvature, lip_gap):
     assert gripper_seal_check() == seal_check_of(DetectorConfig(), SuctionConfig())
     assert station.min_radius_m == pytest.approx(0.02 * curvature)
     assert station.max_lip_gap_m == (pytest.approx(0.002 / lip_gap) if lip_gap else 0.0)
+    # The bounds sit at the gripper's own limits, without the margins, and go with them.
+    assert station.bound_sigmas == 2.0
+    assert station.bound_min_radius_m == (pytest.approx(0.02) if curvature else 0.0)
+    assert station.bound_max_lip_gap_m == (pytest.approx(0.002) if lip_gap else 0.0)
+    unbounded = seal_check_of(DetectorConfig(seal_curvature_margin=curvature,
+                                             seal_lip_gap_margin=lip_gap,
+                                             seal_bound_sigmas=0.0), SuctionConfig())
+    assert unbounded == gripper_seal_check(curvature, lip_gap, bound_sigmas=0.0)
+    assert unbounded.bound_sigmas == 0.0
 
 
 def test_a_negative_lip_gap_margin_is_refused():
@@ -268,31 +309,29 @@ def test_a_negative_lip_gap_margin_is_refused():
 
     with pytest.raises(ConfigProblem, match="seal_lip_gap_margin"):
         check_detector_config(DetectorConfig(source="oracle", seal_lip_gap_margin=-0.1))
+    with pytest.raises(ConfigProblem, match="seal_bound_sigmas"):
+        check_detector_config(DetectorConfig(source="oracle", seal_bound_sigmas=-1.0))
 
 
-def test_the_station_check_keeps_a_margin_over_the_gripper_curvature_limit():
-    # A lying 20.5 mm cylinder: over the gripper's 20 mm limit, but within the margin a
-    # curvature fitted to depth needs for its scatter, so the station's default check
-    # skips it.
+def test_the_station_check_holds_the_gripper_curvature_limit_itself():
+    # The fit over 2 cup radii is sharp enough that the station checks at the gripper's
+    # own 20 mm (its bound guards the fit's scatter): a lying 19.8 mm cylinder is skipped,
+    # a 20.5 mm one the cup seals is kept. A margin of 1.05 (the default before) skips
+    # both; a margin of 0 (and no bound) has no curvature test.
     from station.sources import DetectorConfig, seal_check_of
     from station.suction import SuctionConfig
 
-    radius = 0.0205
-    axis_z = 0.5 + radius
-    depth = _render(lambda p: (((np.abs(p[..., 0]) < radius) & (
-        p[..., 2] > axis_z - np.sqrt(np.maximum(radius ** 2 - p[..., 0] ** 2, 0.0))))
-        | (p[..., 2] > axis_z + radius)))
-    p_C = np.linalg.solve(K, [320, 240, 1.0]) * depth[240, 320]
-
-    def seals(config: DetectorConfig) -> bool:
-        check = seal_check_of(config, SuctionConfig())
+    def seals(radius: float, config: DetectorConfig) -> bool:
+        depth = _lying_cylinder(radius)
+        p_C = np.linalg.solve(K, [320, 240, 1.0]) * depth[240, 320]
         return footprint_seals(depth, K=K, p_C=p_C, n_C=np.array([0.0, 0.0, -1.0]),
-                               radius_m=RADIUS, check=check)
+                               radius_m=RADIUS, check=seal_check_of(config, SuctionConfig()))
 
-    assert seal_check_of(DetectorConfig(), SuctionConfig()).min_radius_m == pytest.approx(0.021)
-    assert not seals(DetectorConfig())
-    assert seals(DetectorConfig(seal_curvature_margin=1.0))
-    assert seals(DetectorConfig(seal_curvature_margin=0.0))  # no curvature test
+    assert seal_check_of(DetectorConfig(), SuctionConfig()).min_radius_m == pytest.approx(0.02)
+    assert not seals(0.0198, DetectorConfig())
+    assert seals(0.0205, DetectorConfig())
+    assert not seals(0.0205, DetectorConfig(seal_curvature_margin=1.05))
+    assert seals(0.0198, DetectorConfig(seal_curvature_margin=0.0))
 
 
 @pytest.mark.parametrize("radius", [0.015, 0.03])

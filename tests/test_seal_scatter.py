@@ -29,10 +29,11 @@ STATION_MARGINS = (CURVATURE_MARGIN, LIP_GAP_MARGIN)
 
 def _passes(radius_m: float, *, shape: str = "ball",
             curvature_points: int = seal_scatter.CURVATURE_POINTS,
-            frames: int = 60, margins: tuple[float, float] = STATION_MARGINS) -> float:
-    return scatter(shape, radius_m, frames=frames, distance_m=0.57,
+            frames: int = 60, margins: tuple[float, float] = STATION_MARGINS,
+            bound_sigmas: float = seal_scatter.BOUND_SIGMAS, distance_m: float = 0.57) -> float:
+    return scatter(shape, radius_m, frames=frames, distance_m=distance_m,
                    check=gripper_seal_check(*margins, curvature_points=curvature_points,
-                                            **GRIPPER),
+                                            bound_sigmas=bound_sigmas, **GRIPPER),
                    cup_radius_m=GRIPPER["cup_radius_m"],
                    noise_stddev_m=seal_scatter.NOISE_STDDEV_M,
                    noise_quadratic=seal_scatter.NOISE_QUADRATIC,
@@ -66,16 +67,27 @@ def test_balls_the_cup_cannot_seal_are_almost_never_offered_under_noise():
     assert passed <= 1
 
 
-def test_the_curvature_margin_keeps_lying_cylinders_the_cup_seals_and_skips_thinner_ones():
-    # At the station's 1.05 lying cylinders under the gripper's 20 mm almost never pass
-    # under the camera's noise (19.5 mm in 1% of frames, 19.8 mm in 2%); at 1.1 (the
-    # margin before) most of the 20.5-21.5 mm ones that the cup seals were skipped, which
-    # cost the cylinders scenario 3 points of clearance.
-    assert sum(_passes(r, shape="cylinder") for r in (0.018, 0.019, 0.0195)) * 60 <= 1
-    kept = sum(_passes(r, shape="cylinder") for r in (0.0205, 0.021, 0.0215))
-    kept_at_1_1 = sum(_passes(r, shape="cylinder", margins=(1.1, 1.1))
-                      for r in (0.0205, 0.021, 0.0215))
-    assert kept >= kept_at_1_1 + 0.5, (kept, kept_at_1_1)
+def test_the_check_keeps_lying_cylinders_the_cup_seals_and_skips_thinner_ones():
+    # Under the camera's noise at 0.57 m the fit over 2 cup radii scatters by well under
+    # 1%: at the gripper's own 20 mm, with the bound, no lying cylinder under it passes
+    # and most of the 20.5-21.5 mm ones the cup seals do. The margin of 1.05 of the
+    # looser fit before skips almost all of those.
+    assert sum(_passes(r, shape="cylinder") for r in (0.0190, 0.0195, 0.0198)) == 0
+    kept = [_passes(r, shape="cylinder") for r in (0.0205, 0.021, 0.0215)]
+    assert min(kept) >= 0.8, kept
+    kept_at_1_05 = sum(_passes(r, shape="cylinder", margins=(1.05, LIP_GAP_MARGIN))
+                       for r in (0.0205, 0.021, 0.0215))
+    assert sum(kept) >= kept_at_1_05 + 0.5, (kept, kept_at_1_05)
+
+
+def test_the_bound_skips_thin_cylinders_in_a_far_view():
+    # At 0.85 m the fit scatters about three times as much: the gripper's limit alone
+    # lets lying cylinders just under it through in some frames, the bound in none.
+    thin = (0.0195, 0.0198)
+    alone = sum(_passes(r, shape="cylinder", bound_sigmas=0.0, distance_m=0.85) for r in thin)
+    bounded = sum(_passes(r, shape="cylinder", distance_m=0.85) for r in thin)
+    assert alone * 60 >= 3
+    assert bounded == 0
 
 
 def test_sealable_balls_and_cylinders_well_past_the_limit_are_kept():
@@ -92,12 +104,14 @@ def test_the_cli_prints_each_radius_and_rejects_bad_values(capsys):
     assert main(["--radii", "23", "28", "--frames", "3"]) == 0
     out = capsys.readouterr().out
     assert "radius  23.0 mm: cup seals no" in out and "radius  28.0 mm: cup seals yes" in out
+    assert "curvature scatter" in out and "stated error" in out
     assert main(["--frames", "0"]) == 2
     assert "--frames" in capsys.readouterr().err
     for key, bad in (("--curvature-points", "3"), ("--lip-samples", "2"),
                      ("--cup-diameter", "0"), ("--max-rim-gap", "-0.001"),
                      ("--noise-quadratic", "-1"), ("--distance", "5"),
-                     ("--curvature-margin", "-0.1"), ("--lip-gap-margin", "-1")):
+                     ("--curvature-margin", "-0.1"), ("--lip-gap-margin", "-1"),
+                     ("--bound-sigmas", "-1")):
         assert main([key, bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error:") and key in err and len(err.splitlines()) == 1

@@ -69,11 +69,11 @@ LIP_GAP_MARGIN = 1.1
 # The curvature is fitted over this many cup radii: past the lip a curved surface falls
 # further from the plane, so the fit scatters less than over the lip's disc alone. On a
 # lying 20 mm cylinder 2 cup radii reach its silhouette, and the fitted curvature
-# scattered by about 0.5% at 0.57 m and 1.5% at 0.85 m, against 2.5% and 6-7.6% over
-# 1.5 before the two-pass fit (python -m perception.seal_scatter --shape cylinder). The
-# circle correction keeps it exact on a cylinder or a ball of any radius; a neighbour
-# past a thin cylinder's silhouette (under 16 mm, which the plane test skips anyway) can
-# flatten it.
+# scattered by about 0.5% at 0.57 m and 1.5% at 0.85 m, against 3% and 6% over 1.5
+# cup radii before the two-pass fit (python -m perception.seal_scatter --shape
+# cylinder). The circle correction keeps it exact on a cylinder or a ball of any
+# radius; a neighbour past a thin cylinder's silhouette (under 16 mm, which the plane
+# test skips anyway) can flatten it.
 CURVATURE_PATCH = 2.0
 # The curvature is fitted to about this many depth points of the patch: every pixel of a
 # 2 cup-radius patch from 0.38 m away, for the scenarios' 640x480 camera at 45 degrees.

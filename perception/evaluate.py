@@ -191,13 +191,11 @@ def score_maps(prob: np.ndarray, masks: np.ndarray) -> dict:
     return result
 
 
-def family_map(object_cells: np.ndarray, specs: dict[int, dict]) -> tuple[np.ndarray,
-                                                                          list[str]]:
+def family_map(object_cells: np.ndarray, family_of_body: dict[int, str]
+               ) -> tuple[np.ndarray, list[str]]:
     """(64x64 int map of each cell's object family index, -1 off objects; family names),
-    from the 64x64 map of label values and each object's spec by its label value
-    (:func:`_specs_of_bodies`)."""
+    from the 64x64 map of label values and each object's family by its label value."""
     out = np.full(object_cells.shape, -1, dtype=np.int32)
-    family_of_body = {body: object_family(spec) for body, spec in specs.items()}
     names = sorted(set(family_of_body.values()))
     for body, family in family_of_body.items():
         out[object_cells == body] = names.index(family)
@@ -220,7 +218,8 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
             x, target, crop = encode_scene(scene, mode, points=points)
             specs = _specs_of_bodies(scene)
             object_cells = encode_mask(scene["label"].astype(np.int32), crop)
-            index_map, names = family_map(object_cells, specs)
+            family_of_body = {b: object_family(spec) for b, spec in specs.items()}
+            index_map, names = family_map(object_cells, family_of_body)
             xs.append(x)
             masks.append(target)
             families.append(np.array([""] + names, dtype=object)[index_map + 1])
@@ -229,7 +228,7 @@ def _load_test(data_dirs: list[str], mode: str, points: str,
                           "object_cells": object_cells,
                           "X_WC": scene["X_WC"], "mask": scene["mask"],
                           "workspace": (scene["workspace_min_W"], scene["workspace_max_W"]),
-                          "family_of_body": {b: object_family(s) for b, s in specs.items()},
+                          "family_of_body": family_of_body,
                           "spec_of_body": specs,
                           "label": scene["label"], "dataset": str(data_dir)})
     return np.stack(xs), np.stack(masks), families, views
@@ -481,10 +480,12 @@ def _seal_check_words(check: dict | None) -> str:
              if check["max_lip_gap_m"] else "no lip-gap test"]
     if "curvature_patch" in check and (check["min_radius_m"] or check["max_lip_gap_m"]):
         tests.append(f"the curvature fitted over {check['curvature_patch']:g} cup radii")
-    if check.get("bound_sigmas"):
+    limits = [f"{check[key] * 1000:{spec}} mm" for key, spec in
+              (("bound_min_radius_m", ".1f"), ("bound_max_lip_gap_m", ".2f"))
+              if check.get(key)]
+    if check.get("bound_sigmas") and limits:
         tests.append(f"and the fitted curvatures {check['bound_sigmas']:g} standard errors "
-                     f"tighter within {check['bound_min_radius_m'] * 1000:.1f} mm and "
-                     f"{check['bound_max_lip_gap_m'] * 1000:.2f} mm")
+                     f"tighter within {' and '.join(limits)}")
     return ", ".join(tests)
 
 

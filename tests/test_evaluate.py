@@ -24,6 +24,7 @@ from perception.evaluate import (
     top1_precision,
     top_fraction_precision,
 )
+from perception.scene_files import object_family
 from perception.unet import SuctionUNet, save_weights
 
 
@@ -91,7 +92,8 @@ def test_family_map_reads_the_objects_of_a_scene():
                                                        [0.02, 0.05, 0.1, 9]]),
              "objects_json": np.array(json.dumps([{"class": "BoxSpec"},
                                                   {"family": "cylinder"}]))}
-    index_map, names = family_map(label, _specs_of_bodies(scene))
+    index_map, names = family_map(label, {body: object_family(spec) for body, spec
+                                          in _specs_of_bodies(scene).items()})
     assert names == ["box", "cylinder"]
     assert (index_map[:32] == 0).all() and (index_map[32:, :32] == 1).all()
     assert (index_map[32:, 32:] == -1).all()
@@ -146,7 +148,10 @@ def test_reports_for_two_models(tmp_path):
     assert report["seal_check"]["max_lip_gap_m"] == pytest.approx(0.002 / 1.2)
     assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
                  "--seal-lip-gap-margin", "0"]) == 0
-    assert "curvature radius at least 20.0 mm, no lip-gap test" in (out / "metrics.md").read_text()
+    md = (out / "metrics.md").read_text()
+    assert "curvature radius at least 20.0 mm, no lip-gap test" in md
+    # The lip gap's bound goes with its test: only the curvature's is named.
+    assert "2 standard errors tighter within 20.0 mm." in md
     assert main(["--data", str(data), "--weights", str(oracle), "--out", str(out),
                  "--seal-curvature-patch", "1.5", "--seal-bound-sigmas", "0"]) == 0
     report = json.loads((out / "metrics.json").read_text())

@@ -1,4 +1,5 @@
-"""Network inputs from an RGB-D frame: RGB, RGB-D and RGB-Points (Shao & Hu, eq. 1).
+"""Network inputs from an RGB-D frame: RGB, RGB-D and RGB-Points (Shao & Hu, eq. 1), and
+RGB-Points with the surface curvature.
 
 The network sees a 128x128 crop: the pixel bounding box of the projected
 workspace box (the tote's inner volume), clipped to the image and resized.
@@ -12,6 +13,11 @@ Channels, all float32 in 0..1:
 - ``rgbpoints``: R, G, B, X, Y, Z with p_C = z K^-1 [u v 1]^T (eq. 1), then
   p_W = X_WC p_C; points outside the workspace box and pixels without depth
   are 0 (as in the paper).
+- ``rgbpoints_curvature`` (ours, not the paper's): ``rgbpoints`` and a seventh
+  channel, the surface's principal curvature k of larger magnitude on the 128x128
+  points (:mod:`perception.curvature`), as 0.5 + k CURVATURE_SCALE_M clipped to
+  0..1 (a ball of 10 mm radius or less is 1, a plane 0.5, a trough under 0.5);
+  0 where there is no point.
 
 How depth and points are scaled (``points``; a weights file records which it
 was trained with, see :func:`points_encoding`):
@@ -46,11 +52,13 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform
 
+from perception.curvature import principal_curvature
 from perception.errors import PerceptionError
 
-MODES: dict[str, int] = {"rgb": 3, "rgbd": 4, "rgbpoints": 6}
+MODES: dict[str, int] = {"rgb": 3, "rgbd": 4, "rgbpoints": 6, "rgbpoints_curvature": 7}
 POINT_ENCODINGS = ("metric", "box")
 SPAN_M = 0.5  # the metric encoding's scale: 1.0 in a channel is this many metres
+CURVATURE_SCALE_M = 0.005  # the curvature channel: k1 of 1 / (10 mm) reads 0.5 + 0.5
 INPUT_SIZE = 128
 OUTPUT_SIZE = 64
 SPLITS = ("train", "val", "test")
@@ -265,6 +273,25 @@ def _resize_valid(values: np.ndarray, valid: np.ndarray, size: int) -> np.ndarra
     return out.astype(np.float32)
 
 
+def curvature_channel(p_W: np.ndarray, valid: np.ndarray, inside: np.ndarray,
+                      size: int) -> np.ndarray:
+    """The ``rgbpoints_curvature`` channel (size, size): the principal curvature of larger
+    magnitude of the points resized to the network's grid, scaled about 0.5; 0 where
+    there is no point in the workspace box.
+
+    The curvature is of every point with depth (``valid``), not only of those in the box
+    (``inside``): a floor's noise puts half its points just under the box, and the half
+    left would read as a field of small bumps."""
+    p_grid = _resize_valid(np.nan_to_num(p_W), valid, size)
+    has_depth, has_point = (cv2.resize(m.astype(np.uint8), (size, size),
+                                       interpolation=cv2.INTER_NEAREST_EXACT).astype(bool)
+                            for m in (valid, inside))
+    k = np.where(has_point, principal_curvature(p_grid, has_depth), np.nan)
+    with np.errstate(invalid="ignore"):
+        scaled = np.clip(0.5 + k * CURVATURE_SCALE_M, 0.0, 1.0)
+    return np.where(np.isfinite(k), scaled, 0.0).astype(np.float32)
+
+
 def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
            X_WC: RigidTransform | np.ndarray, workspace_min_W: np.ndarray,
            workspace_max_W: np.ndarray, crop: Crop | None = None,
@@ -300,7 +327,7 @@ def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
         span = SPAN_M if points == "metric" else z_max - z_min
         d = np.clip((np.where(valid, z, 0.0) - z_min) / span, 0.0, 1.0)
         channels.append(_resize_valid(d, valid, size)[None])
-    elif mode == "rgbpoints":
+    elif mode.startswith("rgbpoints"):
         p_C = backproject(z, K=K, u0=crop.u0, v0=crop.v0)
         p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
         lo = np.asarray(workspace_min_W, dtype=float).reshape(3)
@@ -315,6 +342,8 @@ def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
             scaled = (p_W - lo) / (hi - lo)
         normalised = np.where(inside[..., None], scaled, 0.0)
         channels.append(_resize_valid(normalised, inside, size).transpose(2, 0, 1))
+        if mode == "rgbpoints_curvature":
+            channels.append(curvature_channel(p_W, valid, inside, size)[None])
     x = np.concatenate(channels, axis=0).astype(np.float32)
     return np.ascontiguousarray(x), crop
 

@@ -94,7 +94,9 @@ PAPER_TABLES = {  # Shao & Hu, Tables 2 (no Gaussian) and 3 (Gaussian), by thres
     "gaussian": {0.98: {"rgb": 0.7853, "rgbd": 0.8110, "rgbpoints": 0.9574},
                  0.85: {"rgb": 0.5970, "rgbd": 0.6717, "rgbpoints": 0.7489}},
 }
-MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points"}
+PAPER_MODES = ("rgb", "rgbd", "rgbpoints")  # the three inputs of the paper's tables
+MODE_TITLES = {"rgb": "RGB", "rgbd": "RGB-D", "rgbpoints": "RGB-Points",
+               "rgbpoints_curvature": "RGB-Points-curvature"}
 CUP_RADIUS_M = 0.01
 MIN_SCORE = 0.05  # the lowest score offered (the station offers the U-net's from 0.3, see
 # station.sources.MIN_SCORE; the measures here keep 0.05, as they were first reported)
@@ -504,7 +506,7 @@ def markdown_report(report: dict) -> str:
              "brackets); the paper's eq. 4 is ambiguous, this is the standard precision.", ""]
     for key, title in (("raw", "Table 2: different inputs (no Gaussian)"),
                        ("gaussian", "Table 3: with the Gaussian filter (eq. 3)")):
-        paper_heads = [f"paper {MODE_TITLES[m]}" for m in MODE_TITLES]
+        paper_heads = [f"paper {MODE_TITLES[m]}" for m in PAPER_MODES]
         lines += [f"## {title}", "", "| Threshold | " + " | ".join(heads + paper_heads) + " |",
                   "|---" * (1 + len(heads) + len(paper_heads)) + "|"]
         for t in THRESHOLDS:
@@ -512,7 +514,7 @@ def markdown_report(report: dict) -> str:
             for m in models:
                 tp = m[key]["threshold_precision"][f"{t:g}"]
                 cells.append(f"{_fmt(tp['per_image'])} ({_fmt(tp['pooled'])})")
-            cells += [f"{PAPER_TABLES[key][t][mode]:.4f}" for mode in MODE_TITLES]
+            cells += [f"{PAPER_TABLES[key][t][mode]:.4f}" for mode in PAPER_MODES]
             lines.append(f"| {t:g} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Top-1 and top-1% precision (as Zeng et al.)", "",

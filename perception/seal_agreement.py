@@ -3,6 +3,7 @@
     python -m perception.seal_agreement --data data/mixed [--scenes 30] [--samples 40] [--seed 0]
         [--seal-tolerance 0.003] [--min-on-plane 0.9]
     python -m perception.seal_agreement --data data/mixed --cylinder-radii [--scenes 80]
+        [--curvature-channel]
 
 On the last ``--scenes`` scenes of each dataset, samples ``--samples`` object
 pixels labelled graspable and as many labelled not, and runs the footprint
@@ -11,7 +12,9 @@ detector fits it. Prints, for the sensor's (degraded) depth and the clean
 depth, the share of graspable pixels it keeps and of the others it keeps.
 ``--cylinder-radii`` measures instead how the curvature radius fitted to the depth
 scatters about the true radius of lying cylinders, the reason for the station's
-curvature margin (``perception.seal_check.CURVATURE_MARGIN``).
+curvature margin (``perception.seal_check.CURVATURE_MARGIN``); with
+``--curvature-channel``, the radius the ``rgbpoints_curvature`` input channel reads
+there instead (:mod:`perception.curvature`, on the network's 128x128 grid).
 """
 
 import argparse
@@ -21,7 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.encoding import read_index, window_median_depth
+from perception.encoding import (
+    CURVATURE_SCALE_M,
+    INPUT_SIZE,
+    Crop,
+    encode,
+    read_index,
+    window_median_depth,
+)
 from perception.errors import UserError, cli_entry
 from perception.postprocess import fit_normal
 from perception.scene_files import read_scene
@@ -63,12 +73,34 @@ RADIUS_BANDS_M = ((0.012, 0.016), (0.016, 0.02), (0.02, 0.024), (0.024, 0.03), (
 LYING_CLASSES = ("CylinderSpec", "CapsuleSpec")  # a capsule's middle is a cylinder too
 
 
+def curvature_input(scene: dict, depth: np.ndarray) -> tuple[np.ndarray, Crop]:
+    """The scene's ``rgbpoints_curvature`` network input and its crop."""
+    return encode(scene["rgb"], depth, mode="rgbpoints_curvature", K=scene["K"],
+                  X_WC=scene["X_WC"], workspace_min_W=scene["workspace_min_W"],
+                  workspace_max_W=scene["workspace_max_W"])
+
+
+def channel_radius(x: np.ndarray, crop: Crop, u: int, v: int) -> float:
+    """The radius (m) the curvature channel of input ``x`` reads at image pixel (u, v):
+    1/k of the grid cell there (inf where it reads flat or concave, NaN where it has no
+    point)."""
+    row, col = crop.image_to_grid(u, v, size=INPUT_SIZE)
+    r, c = (int(np.clip(np.rint(float(a)), 0, INPUT_SIZE - 1)) for a in (row, col))
+    value = float(x[6, r, c])
+    if value == 0.0:
+        return float("nan")
+    k = (value - 0.5) / CURVATURE_SCALE_M
+    return 1.0 / k if k > 0 else float("inf")
+
+
 def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
-                         depth_key: str = "depth", curvature_patch: float = 1.0) -> np.ndarray:
+                         depth_key: str = "depth", curvature_patch: float = 1.0,
+                         channel: bool = False) -> np.ndarray:
     """(N, 2): each lying cylinder's (or capsule's) true radius and the curvature radius
     fitted to the depth at the visible top of its middle (axis within about 12 degrees of
     level, that pixel showing it) over a disc of ``curvature_patch`` cup radii, from the
-    scenes' saved specs and poses."""
+    scenes' saved specs and poses. ``channel``: the radius the curvature input channel
+    reads there instead (:func:`channel_radius`)."""
     rows = []
     for path in scene_files:
         scene = read_scene(path)
@@ -80,6 +112,7 @@ def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
         poses, bodies = scene["object_poses"], scene["object_specs"][:, 3].astype(int)
         depth[~(depth > 0)] = np.nan
         X_CW = np.linalg.inv(X_WC)
+        encoded = None  # the curvature input, made at the scene's first cylinder
         for record, X_WO, body in zip(records, poses, bodies, strict=True):
             axis_W = X_WO[:3, 2]
             if record.get("class") not in LYING_CLASSES or abs(axis_W[2]) > 0.2:
@@ -93,6 +126,10 @@ def lying_cylinder_radii(scene_files: list[Path], *, cup_radius_m: float,
                 continue
             z = window_median_depth(depth, np.array([u]), np.array([v]), 1)[0]
             if not np.isfinite(z):
+                continue
+            if channel:
+                encoded = encoded or curvature_input(scene, np.nan_to_num(depth))
+                rows.append((record["radius"], channel_radius(*encoded, u, v)))
                 continue
             p_C = np.linalg.solve(K, [u, v, 1.0]) * z
             n_C = fit_normal(depth, u=u, v=v, p_C=p_C, K=K, radius_m=cup_radius_m)
@@ -112,7 +149,7 @@ def radius_report(rows: np.ndarray, limits_m: tuple[float, ...]) -> list[str]:
         passes = ", ".join(f"{np.mean(fitted >= limit):.2f} pass {1000 * limit:.0f} mm"
                            for limit in limits_m)
         lines.append(f"radius {1000 * lo:.0f}-{1000 * hi:.0f} mm ({len(fitted)} cylinders): "
-                     f"fitted median {1000 * np.nanmedian(fitted):.1f} mm; {passes}")
+                     f"read median {1000 * np.nanmedian(fitted):.1f} mm; {passes}")
     return lines
 
 
@@ -139,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="instead: the fitted curvature radius of lying cylinders "
                              "against their true radius, and the share passing the limit "
                              "with and without the station's margin")
+    parser.add_argument("--curvature-channel", action="store_true",
+                        help="with --cylinder-radii: the radius the rgbpoints_curvature "
+                             "input channel reads instead of the seal check's fit")
     args = parser.parse_args(argv)
     if not args.seal_tolerance > 0:
         raise UserError(f"expected a positive tolerance (m), got {args.seal_tolerance}",
@@ -163,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cylinder_radii:
         files = [Path(d) / e["file"] for d in args.data for e in read_index(d)[-args.scenes:]]
         rows = lying_cylinder_radii(files, cup_radius_m=args.cup_diameter / 2,
-                                    curvature_patch=args.curvature_patch)
+                                    curvature_patch=args.curvature_patch,
+                                    channel=args.curvature_channel)
         limit = args.min_curvature_radius
         lines = radius_report(rows, (limit, CURVATURE_MARGIN * limit))
         print("\n".join(lines) if lines else "no lying cylinder is seen in these scenes "

@@ -1,6 +1,7 @@
 """Trains the suction U-net (Shao & Hu, eq. 2) on a dataset directory.
 
-    python -m perception.train --data DIR [DIR ...] --mode rgb|rgbd|rgbpoints --out FILE
+    python -m perception.train --data DIR [DIR ...] --mode rgb|rgbd|rgbpoints|rgbpoints_curvature
+        --out FILE
         [--epochs N --batch-size B --width W --seed S --workers 0 --resume]
         [--precision auto|float32|bfloat16] [--points metric|box]
 
@@ -67,7 +68,7 @@ from perception.errors import cli_entry
 from perception.inference import PRECISIONS, resolve_precision
 from perception.unet import SuctionUNet, atomic_torch_save, count_parameters, save_weights
 
-ALPHA = {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
+ALPHA = {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0, "rgbpoints_curvature": 2.0}
 OPTIMISER = "Adam (fused) lr {lr:g}, ExponentialLR gamma {decay:g} per epoch, weight decay {wd:g}"
 
 

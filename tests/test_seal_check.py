@@ -353,7 +353,10 @@ def test_lying_cylinder_radii_are_fitted_from_a_scene_file(tmp_path, radius, cap
     records = [{"class": "CylinderSpec", "radius": radius, "length": 0.1}]
     np.savez(tmp_path / "scene_00000.npz", depth=depth, label=label, K=K, X_WC=X_WC,
              object_poses=X_WO[None], object_specs=np.array([[radius, 0.1, 0.1, 3]]),
-             objects_json=np.array(json.dumps(records)))
+             objects_json=np.array(json.dumps(records)),
+             rgb=np.zeros((*depth.shape, 3), np.uint8),
+             workspace_min_W=np.array([-0.12, -0.12, 0.0]),
+             workspace_max_W=np.array([0.12, 0.12, 0.6]))
     (tmp_path / "index.json").write_text(json.dumps(
         {"version": 1, "scenario": "x", "seed": 0,
          "scenes": [{"id": "scene_00000", "file": "scene_00000.npz", "split": "test"}]}))
@@ -362,6 +365,13 @@ def test_lying_cylinder_radii_are_fitted_from_a_scene_file(tmp_path, radius, cap
     assert main(["--data", str(tmp_path), "--cylinder-radii"]) == 0
     out = capsys.readouterr().out
     assert "(1 cylinders)" in out and ("1.00 pass 20 mm" in out) is (radius > 0.02)
+    # The curvature input channel reads the same crest more coarsely: its smoothing takes
+    # in the drop at a thin cylinder's sides, which reads it thinner still (15 mm as
+    # about 11), but on the right side of the cup's 20 mm limit.
+    (row,) = lying_cylinder_radii([tmp_path / "scene_00000.npz"], cup_radius_m=RADIUS,
+                                  channel=True)
+    assert row[0] == radius and bool(row[1] > 0.02) is (radius > 0.02)
+    assert row[1] == pytest.approx(radius, rel=0.1 if radius > 0.02 else 0.3)
 
 
 def _ball(radius: float) -> np.ndarray:

@@ -43,7 +43,8 @@ def test_weighted_bce_is_eq_2():
     torch.testing.assert_close(weighted_bce(logits, y, 4.0), expected)
     big = torch.tensor([100.0, -100.0])  # stable where log(sigmoid) would underflow
     assert torch.isfinite(weighted_bce(big, torch.tensor([0.0, 1.0]), 2.0))
-    assert ALPHA == {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0}
+    # The paper's alphas; the curvature input (ours) keeps RGB-Points'.
+    assert ALPHA == {"rgb": 5.0, "rgbd": 4.0, "rgbpoints": 2.0, "rgbpoints_curvature": 2.0}
 
 
 def test_augment_transforms_input_and_target_alike():

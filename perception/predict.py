@@ -52,7 +52,7 @@ from perception.errors import PerceptionError, cli_entry
 from perception.inference import prepare_for_inference
 from perception.postprocess import overlay_maps
 from perception.seal_check import SealCheck
-from perception.shipped import shipped_weights_path
+from perception.shipped import DEFAULT_MODE, shipped_weights_path
 from perception.tiling import (
     MAX_MM_PER_PIXEL,
     input_scale_mm,
@@ -305,7 +305,7 @@ def encoding_frame(points_C: np.ndarray, *, X_WC: np.ndarray | None = None,
 def predict(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, *,
             X_WC: np.ndarray | None = None,
             workspace_W: tuple[np.ndarray, np.ndarray] | None = None,
-            weights: str | Path | None = None, mode: str = "rgbpoints", top_k: int = 5,
+            weights: str | Path | None = None, mode: str = DEFAULT_MODE, top_k: int = 5,
             cup_radius_m: float = 0.01, nms_radius_m: float = 0.03,
             precision: str = "auto",
             seal_check: SealCheck | None = DEFAULT_SEAL_CHECK,
@@ -499,7 +499,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="one crop of the workspace, however large (default: a workspace "
                         f"coarser than {MAX_MM_PER_PIXEL:g} mm per input pixel is seen in "
                         "tiles)")
-    parser.add_argument("--weights", help="U-net weights; default: the shipped RGB-Points")
+    parser.add_argument("--weights", help="U-net weights; default: the shipped "
+                        "RGB-Points-curvature ensemble")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
     parser.add_argument("--seal-tolerance", type=float, default=DEFAULT_SEAL_CHECK.tolerance_m,

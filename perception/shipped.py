@@ -3,8 +3,10 @@
 from pathlib import Path
 
 SHIPPED_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_MODE = "rgbpoints_curvature"  # the input of the station's default weights
 
 
 def shipped_weights_path(mode: str) -> Path:
-    """The shipped weights file of an input mode (``rgb``, ``rgbd`` or ``rgbpoints``)."""
+    """The shipped weights file of an input mode (``rgbpoints_curvature``, the default, or
+    ``rgbpoints``; any other mode's file is a user's to train)."""
     return SHIPPED_WEIGHTS_DIR / f"{mode}.pt"

@@ -23,7 +23,7 @@ from perception.seal_check import (
     SealCheck,
     gripper_seal_check,
 )
-from perception.shipped import shipped_weights_path
+from perception.shipped import DEFAULT_MODE, shipped_weights_path
 from perception.tiling import MAX_MM_PER_PIXEL
 from station.bins import bin_region, workspace_box
 from station.checks import ConfigProblem, at_least_one, one_of
@@ -43,7 +43,9 @@ class DetectorConfig:
     # "unet": the paper's U-net on the camera's colour and depth; "heuristic": depth
     # only, flat upward-facing high surfaces (the normal-variance baseline).
     source: str = "unet"
-    mode: str = "rgbpoints"  # U-net input: rgb, rgbd or rgbpoints
+    # U-net input: rgbpoints_curvature (RGB-Points and the surface's curvature, the
+    # shipped default), or the paper's rgb, rgbd or rgbpoints.
+    mode: str = DEFAULT_MODE
     # U-net weights; empty means the shipped perception/weights/<mode>.pt.
     weights: str = ""
     top_k: int = 5

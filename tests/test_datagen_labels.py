@@ -258,7 +258,7 @@ def test_the_first_candidates_of_the_shipped_model_are_picked_up(tmp_path, write
                         dataset_module.Variation(wide_camera_fraction=0.0))
     generate_dataset(scenario_path=write_scenario(text), out=tmp_path / "data", scenes=2, seed=4)
     summary, results = check_first_candidates(tmp_path / "data", weights=shipped_weights_path(
-        "rgbpoints"), scenes=2)
+        DetectorConfig().mode), scenes=2)
     assert summary["scenes"] == 2 and summary["offered"] == 2 and len(results) == 2
     assert summary["seal_curvature_margin"] == DetectorConfig().seal_curvature_margin
     assert summary["seal_lip_gap_margin"] == DetectorConfig().seal_lip_gap_margin

@@ -1,6 +1,5 @@
 """Tests for perception.inference: the batch-norm fold, channels-last and bf16 agreement."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,9 +23,11 @@ from perception.inference import (
     prepare_for_inference,
     resolve_precision,
 )
+from perception.shipped import shipped_weights_path
 from perception.unet import SuctionUNet, load_weights
 
-WEIGHTS = Path(__file__).resolve().parents[1] / "perception" / "weights" / "rgbpoints.pt"
+WEIGHTS = shipped_weights_path("rgbpoints")
+SHIPPED_MODES = ("rgbpoints", "rgbpoints_curvature")  # the two shipped files
 needs_bf16 = pytest.mark.skipif(not bf16_supported(), reason="CPU has no bf16 support")
 
 
@@ -43,13 +44,16 @@ def shipped(shipped_file) -> SuctionUNet:
     return shipped_file.members[0]
 
 
-def test_the_shipped_ensemble_runs_as_the_mean_of_its_fast_members(shipped_file, scenes):
-    assert isinstance(shipped_file, SuctionUNetEnsemble) and len(shipped_file.members) == 3
-    x = _encoded(scenes[:4])
-    fast = prepare_for_inference(shipped_file, precision="float32")
+@pytest.mark.parametrize("mode", SHIPPED_MODES)
+def test_the_shipped_ensembles_run_as_the_mean_of_their_fast_members(mode, scenes):
+    ensemble, _, meta = load_weights(shipped_weights_path(mode), mode=mode)
+    assert isinstance(ensemble, SuctionUNetEnsemble) and len(ensemble.members) == 3
+    assert meta["points"] == "metric"
+    x = _encoded(scenes[:4], mode)
+    fast = prepare_for_inference(ensemble, precision="float32")
     assert isinstance(fast, EnsembleInference)
-    torch.testing.assert_close(fast(x), _eager(shipped_file, x), rtol=1e-4, atol=2e-5)
-    members = torch.stack([_eager(m, x) for m in shipped_file.members])
+    torch.testing.assert_close(fast(x), _eager(ensemble, x), rtol=1e-4, atol=2e-5)
+    members = torch.stack([_eager(m, x) for m in ensemble.members])
     assert (members.amax(0) - members.amin(0)).max() > 1e-3  # the members differ
 
 
@@ -167,10 +171,13 @@ def test_compare_precisions_reports_agreement(shipped, scenes):
 
 
 @needs_bf16
-def test_bfloat16_agrees_with_float32_on_held_out_scenes(shipped, scenes):
+@pytest.mark.parametrize("mode", SHIPPED_MODES)
+def test_bfloat16_agrees_with_float32_on_held_out_scenes(mode, scenes):
     """bf16 is not float32 bit for bit, but its top-1 pixel is float32's on every scene
-    (within 2 px, or a peak float32 scores within 1e-3 of its best: a near tie)."""
-    x = _encoded(scenes)
+    (within 2 px, or a peak float32 scores within 1e-3 of its best: a near tie), for the
+    first member of each shipped file."""
+    shipped = load_weights(shipped_weights_path(mode), mode=mode)[0].members[0]
+    x = _encoded(scenes, mode)
     f32 = prepare_for_inference(shipped, precision="float32")(x)
     bf16 = prepare_for_inference(shipped, precision="bfloat16")(x)
     assert bf16.dtype == torch.float32 and bf16.shape == f32.shape

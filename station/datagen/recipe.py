@@ -1,8 +1,8 @@
 """The shipped U-net's recipe as one resumable command: its datasets, held-out sets, training.
 
     python -m station.datagen.recipe [--data data] [--part train|held-out|all]
-        [--train perception/weights/rgbpoints.pt [--seed 0 [1 2 ...]]] [--workers 2]
-        [--dry-run]
+        [--train perception/weights/rgbpoints_curvature.pt [--seed 0 [1 2 ...]]]
+        [--mode rgbpoints_curvature|rgbpoints|rgbd|rgb] [--workers 2] [--dry-run]
 
 Runs, in order, the ``station.datagen.dataset`` commands of the model card
 (``perception/weights/README.md``, "Data"): the eight training sets
@@ -10,10 +10,12 @@ Runs, in order, the ``station.datagen.dataset`` commands of the model card
 from (``--part held-out``: the six one-family household sets, the widget set
 and ``dr_mesh_parts``). Each set is resumable (scene i depends only on the seed
 and i), so an interrupted recipe is rerun as it was. With ``--train OUT``, the
-card's training command follows on the training sets (``--seed`` its seed).
-With several seeds, each is trained to ``DATA/members/seedN.pt`` and OUT is
-their ensemble (``perception.ensemble``): the shipped weights are seeds 0, 1
-and 2. ``--dry-run`` prints the commands only.
+card's training command follows on the training sets (``--seed`` its seed,
+``--mode`` its input: the station's default ``rgbpoints_curvature``, or
+``rgbpoints`` for the paper's RGB-Points weights). With several seeds, each is
+trained to ``DATA/members/MODE/seedN.pt`` and OUT is their ensemble
+(``perception.ensemble``): both shipped files are seeds 0, 1 and 2.
+``--dry-run`` prints the commands only.
 
 Generating with the current code gives the card's labels directly; its relabel
 steps are for sets made before the label fixes and are not part of the recipe.
@@ -26,6 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from perception.encoding import MODES
 from station.errors import UserError, cli_entry
 
 PARTS = ("train", "held-out", "all")
@@ -69,9 +72,9 @@ HELD_OUT_SETS = (
     DatasetStep("dr_mesh_parts", "scenarios/mesh_parts.yaml", 30, 12, workers=1),
 )
 
-# The model card's training command, less --data, --out and --seed.
-TRAIN_ARGS = ("--mode", "rgbpoints", "--epochs", "30", "--lr-decay", "0.9", "--batch-size", "16",
-              "--width", "0.5")
+# The model card's training command, less --data, --mode, --out and --seed.
+TRAIN_ARGS = ("--epochs", "30", "--lr-decay", "0.9", "--batch-size", "16", "--width", "0.5")
+DEFAULT_MODE = "rgbpoints_curvature"  # the station's default detector input
 
 
 def steps_of(part: str) -> tuple[DatasetStep, ...]:
@@ -82,30 +85,32 @@ def steps_of(part: str) -> tuple[DatasetStep, ...]:
             + (HELD_OUT_SETS if part in ("held-out", "all") else ()))
 
 
-def train_argv(data: Path, out: str, *, seed: int, workers: int) -> list[str]:
+def train_argv(data: Path, out: str, *, seed: int, workers: int,
+               mode: str = DEFAULT_MODE) -> list[str]:
     """The training command's arguments on the recipe's training sets."""
-    return ["--data", *(str(data / s.name) for s in TRAINING_SETS), *TRAIN_ARGS,
-            "--out", out, "--seed", str(seed), "--workers", str(workers)]
+    return ["--data", *(str(data / s.name) for s in TRAINING_SETS), "--mode", mode,
+            *TRAIN_ARGS, "--out", out, "--seed", str(seed), "--workers", str(workers)]
 
 
-def member_path(data: Path, seed: int) -> Path:
-    """Where an ensemble's member of this seed is trained."""
-    return data / "members" / f"seed{seed}.pt"
+def member_path(data: Path, seed: int, mode: str = DEFAULT_MODE) -> Path:
+    """Where an ensemble's member of this seed and input mode is trained."""
+    return data / "members" / mode / f"seed{seed}.pt"
 
 
 def commands(data: Path, *, part: str, workers: int, train: str | None,
-             seeds: tuple[int, ...] = (0,)) -> list[tuple[str, list[str]]]:
+             seeds: tuple[int, ...] = (0,), mode: str = DEFAULT_MODE
+             ) -> list[tuple[str, list[str]]]:
     """(module, argv) of every command the recipe runs, in order."""
     runs = [("station.datagen.dataset", step.argv(data, workers)) for step in steps_of(part)]
     if train is None:
         return runs
     if len(seeds) == 1:
         return runs + [("perception.train", train_argv(data, train, seed=seeds[0],
-                                                       workers=workers))]
-    members = [str(member_path(data, seed)) for seed in seeds]
+                                                       workers=workers, mode=mode))]
+    members = [str(member_path(data, seed, mode)) for seed in seeds]
     # --resume: a rerun keeps the members already trained (and continues a cut one).
-    runs += [("perception.train", [*train_argv(data, member, seed=seed, workers=workers),
-                                   "--resume"])
+    runs += [("perception.train", [*train_argv(data, member, seed=seed, workers=workers,
+                                               mode=mode), "--resume"])
              for seed, member in zip(seeds, members, strict=True)]
     return runs + [("perception.ensemble", [*members, "--out", train])]
 
@@ -121,6 +126,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="then train on the training sets and write these weights")
     parser.add_argument("--seed", type=int, nargs="+", default=[0],
                         help="the training seed; several: an ensemble of one network each")
+    parser.add_argument("--mode", default=DEFAULT_MODE, choices=sorted(MODES),
+                        help="the network's input (the paper's: rgb, rgbd, rgbpoints)")
     parser.add_argument("--workers", type=int, default=2, help="processes per command")
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     return parser.parse_args(argv)
@@ -138,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(args.seed)) != len(args.seed):
         raise UserError(f"expected distinct seeds, got {args.seed}", key="--seed")
     runs = commands(Path(args.data), part=args.part, workers=args.workers, train=args.train,
-                    seeds=tuple(args.seed))
+                    seeds=tuple(args.seed), mode=args.mode)
     missing = sorted({s.scenario for s in steps_of(args.part) if not Path(s.scenario).is_file()})
     if missing and not args.dry_run:
         raise UserError(f"expected to run from the repository root (the recipe's scenarios are "

@@ -500,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"coarser than {MAX_MM_PER_PIXEL:g} mm per input pixel is seen in "
                         "tiles)")
     parser.add_argument("--weights", help="U-net weights; default: the shipped "
-                        "RGB-Points-curvature ensemble")
+                        "RGB-Points ensemble")
     parser.add_argument("--top-k", type=int, default=5, help="candidates to report")
     parser.add_argument("--cup-diameter", type=float, default=0.02, help="suction cup (m)")
     parser.add_argument("--seal-tolerance", type=float, default=DEFAULT_SEAL_CHECK.tolerance_m,

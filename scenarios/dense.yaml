@@ -63,7 +63,7 @@ suction:                          # a 20 mm bellows cup on a 60 kPa vacuum (abou
   decay_time_s: 0.03
 
 detector:
-  source: unet                    # the shipped U-net (RGB-Points + curvature); or oracle, heuristic
+  source: unet                    # the shipped RGB-Points U-net; or oracle, heuristic
 
 planner:
   approach: auto                  # vertical (the paper), normal, or auto: vertical unless the face tilts

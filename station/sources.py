@@ -43,8 +43,9 @@ class DetectorConfig:
     # "unet": the paper's U-net on the camera's colour and depth; "heuristic": depth
     # only, flat upward-facing high surfaces (the normal-variance baseline).
     source: str = "unet"
-    # U-net input: rgbpoints_curvature (RGB-Points and the surface's curvature, the
-    # shipped default), or the paper's rgb, rgbd or rgbpoints.
+    # U-net input: rgbpoints (the paper's RGB-Points, the shipped default),
+    # rgbpoints_curvature (RGB-Points and the surface's curvature, shipped too), or the
+    # paper's rgb or rgbd (weights of your own).
     mode: str = DEFAULT_MODE
     # U-net weights; empty means the shipped perception/weights/<mode>.pt.
     weights: str = ""

@@ -39,7 +39,8 @@ def test_the_recipe_trains_as_the_model_card_does():
     (card,) = [argv for argv in _card_commands("perception.train")
                if "data/members/rgbpoints_curvature/seed0.pt" in argv]
     runs = recipe.commands(Path("data"), part="train", workers=2,
-                           train="perception/weights/rgbpoints_curvature.pt", seeds=(0, 1, 2))
+                           train="perception/weights/rgbpoints_curvature.pt", seeds=(0, 1, 2),
+                           mode="rgbpoints_curvature")
     ours = next(argv for module, argv in runs if module == "perception.train")
 
     def options(argv):
@@ -114,10 +115,9 @@ def test_several_seeds_train_members_then_write_their_ensemble(monkeypatch, tmp_
     assert recipe.main(["--data", str(tmp_path), "--part", "train", "--train", "e.pt",
                         "--seed", "0", "2"]) == 0
     trained = [argv for module, argv in calls if module == "perception.train"]
-    members = [str(tmp_path / "members" / "rgbpoints_curvature" / f"seed{s}.pt")
-               for s in (0, 2)]
+    members = [str(tmp_path / "members" / "rgbpoints" / f"seed{s}.pt") for s in (0, 2)]
     assert [a[a.index("--out") + 1] for a in trained] == members
-    assert all(a[a.index("--mode") + 1] == "rgbpoints_curvature" for a in trained)
+    assert all(a[a.index("--mode") + 1] == "rgbpoints" for a in trained)
     assert [a[a.index("--seed") + 1] for a in trained] == ["0", "2"]
     assert all("--resume" in a for a in trained)  # a rerun keeps the members made
     assert calls[-1] == ("perception.ensemble", [*members, "--out", "e.pt"])
@@ -132,15 +132,15 @@ def test_one_seed_trains_the_weights_themselves():
 
 
 def test_the_mode_picks_the_input_and_the_members_folder(monkeypatch, tmp_path):
-    """``--mode rgbpoints`` trains the paper's RGB-Points members, in their own folder, so
+    """``--mode rgbpoints_curvature`` trains the curvature members, in their own folder, so
     a rerun in the other mode never resumes the wrong network."""
     monkeypatch.chdir(REPO)
     calls = []
     monkeypatch.setattr(recipe, "_entry", lambda module: lambda argv: calls.append(
         (module, argv)) or 0)
     assert recipe.main(["--data", str(tmp_path), "--part", "train", "--train", "e.pt",
-                        "--seed", "0", "1", "--mode", "rgbpoints"]) == 0
+                        "--seed", "0", "1", "--mode", "rgbpoints_curvature"]) == 0
     trained = [argv for module, argv in calls if module == "perception.train"]
-    assert [a[a.index("--mode") + 1] for a in trained] == ["rgbpoints", "rgbpoints"]
+    assert [a[a.index("--mode") + 1] for a in trained] == ["rgbpoints_curvature"] * 2
     assert [a[a.index("--out") + 1] for a in trained] == [
-        str(tmp_path / "members" / "rgbpoints" / f"seed{s}.pt") for s in (0, 1)]
+        str(tmp_path / "members" / "rgbpoints_curvature" / f"seed{s}.pt") for s in (0, 1)]

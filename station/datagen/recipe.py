@@ -1,8 +1,8 @@
 """The shipped U-net's recipe as one resumable command: its datasets, held-out sets, training.
 
     python -m station.datagen.recipe [--data data] [--part train|held-out|all]
-        [--train perception/weights/rgbpoints_curvature.pt [--seed 0 [1 2 ...]]]
-        [--mode rgbpoints_curvature|rgbpoints|rgbd|rgb] [--workers 2] [--dry-run]
+        [--train perception/weights/rgbpoints.pt [--seed 0 [1 2 ...]]]
+        [--mode rgbpoints|rgbpoints_curvature|rgbd|rgb] [--workers 2] [--dry-run]
 
 Runs, in order, the ``station.datagen.dataset`` commands of the model card
 (``perception/weights/README.md``, "Data"): the eight training sets
@@ -11,8 +11,8 @@ from (``--part held-out``: the six one-family household sets, the widget set
 and ``dr_mesh_parts``). Each set is resumable (scene i depends only on the seed
 and i), so an interrupted recipe is rerun as it was. With ``--train OUT``, the
 card's training command follows on the training sets (``--seed`` its seed,
-``--mode`` its input: the station's default ``rgbpoints_curvature``, or
-``rgbpoints`` for the paper's RGB-Points weights). With several seeds, each is
+``--mode`` its input: the station's default ``rgbpoints``, the paper's RGB-Points,
+or ``rgbpoints_curvature`` for the curvature weights). With several seeds, each is
 trained to ``DATA/members/MODE/seedN.pt`` and OUT is their ensemble
 (``perception.ensemble``): both shipped files are seeds 0, 1 and 2.
 ``--dry-run`` prints the commands only.
@@ -74,7 +74,7 @@ HELD_OUT_SETS = (
 
 # The model card's training command, less --data, --mode, --out and --seed.
 TRAIN_ARGS = ("--epochs", "30", "--lr-decay", "0.9", "--batch-size", "16", "--width", "0.5")
-DEFAULT_MODE = "rgbpoints_curvature"  # the station's default detector input
+DEFAULT_MODE = "rgbpoints"  # the station's default detector input
 
 
 def steps_of(part: str) -> tuple[DatasetStep, ...]:

@@ -58,7 +58,7 @@ from perception.errors import PerceptionError
 MODES: dict[str, int] = {"rgb": 3, "rgbd": 4, "rgbpoints": 6, "rgbpoints_curvature": 7}
 POINT_ENCODINGS = ("metric", "box")
 SPAN_M = 0.5  # the metric encoding's scale: 1.0 in a channel is this many metres
-CURVATURE_SCALE_M = 0.005  # the curvature channel: k1 of 1 / (10 mm) reads 0.5 + 0.5
+CURVATURE_SCALE_M = 0.005  # the curvature channel: k of 1 / (10 mm) reads 0.5 + 0.5
 INPUT_SIZE = 128
 OUTPUT_SIZE = 64
 SPLITS = ("train", "val", "test")
@@ -327,7 +327,7 @@ def encode(rgb: np.ndarray, depth: np.ndarray, *, mode: str, K: np.ndarray,
         span = SPAN_M if points == "metric" else z_max - z_min
         d = np.clip((np.where(valid, z, 0.0) - z_min) / span, 0.0, 1.0)
         channels.append(_resize_valid(d, valid, size)[None])
-    elif mode.startswith("rgbpoints"):
+    elif mode in ("rgbpoints", "rgbpoints_curvature"):
         p_C = backproject(z, K=K, u0=crop.u0, v0=crop.v0)
         p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
         lo = np.asarray(workspace_min_W, dtype=float).reshape(3)

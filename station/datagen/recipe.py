@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from perception.encoding import MODES
+from perception.shipped import DEFAULT_MODE  # the station's default detector input
 from station.errors import UserError, cli_entry
 
 PARTS = ("train", "held-out", "all")
@@ -74,7 +75,6 @@ HELD_OUT_SETS = (
 
 # The model card's training command, less --data, --mode, --out and --seed.
 TRAIN_ARGS = ("--epochs", "30", "--lr-decay", "0.9", "--batch-size", "16", "--width", "0.5")
-DEFAULT_MODE = "rgbpoints"  # the station's default detector input
 
 
 def steps_of(part: str) -> tuple[DatasetStep, ...]:

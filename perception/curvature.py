@@ -94,7 +94,7 @@ def _window_median(values: np.ndarray, half: int) -> np.ndarray:
         return values
     h, w = values.shape
     padded = np.pad(values, half, constant_values=np.nan)
-    stride = max(1, half // 3)  # a sparse window: the same median for a fraction of the cost
+    stride = max(1, half // 3)  # wide windows are sampled sparsely (an approximate median)
     offsets = range(-half, half + 1, stride)
     stack = np.stack([padded[half + dv:half + dv + h, half + du:half + du + w]
                       for dv in offsets for du in offsets])
